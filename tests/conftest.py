@@ -1,0 +1,48 @@
+"""Shared test set-up: where the parity fixtures and datasets live.
+
+They are read from ``../shared`` next to the repository (override with
+``CRACKESS_SHARED``). Without them the tests that need them are skipped,
+unless ``CRACKESS_REQUIRE_SHARED=1`` (set by CI), where they fail instead.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("CRACKESS_SHARED", REPO.parent / "shared"))
+FIXTURES = SHARED / "fixtures"
+DATA = SHARED / "data"
+
+
+def _need(path: Path, what: str) -> Path:
+    if not path.exists():
+        msg = f"{what} not found at {path} (set CRACKESS_SHARED)"
+        if os.environ.get("CRACKESS_REQUIRE_SHARED") == "1":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return path
+
+
+@pytest.fixture(scope="session")
+def fixtures_dir() -> Path:
+    return _need(FIXTURES, "parity fixtures")
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    return _need(DATA, "crack datasets")
+
+
+@pytest.fixture
+def one_thread():
+    """Parity tests run single-threaded: a multi-threaded LayerNorm on 2-core
+    machines was seen to be off by ~6e-4 now and then in fresh processes."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
