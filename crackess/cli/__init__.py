@@ -1,1 +1,1 @@
-"""crackess.cli"""
+"""Command-line interface; see :mod:`crackess.cli.main`."""
