@@ -1,0 +1,143 @@
+"""The EdgeSAM model: image encoder + prompt encoder + mask decoder."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..errors import CheckpointError
+from ..weights import (
+    extract_state_dict,
+    is_crackess_checkpoint,
+    load_state_dict_checked,
+    make_checkpoint,
+    read_checkpoint,
+)
+from .image_encoder import RepViTImageEncoder
+from .mask_decoder import MaskDecoder
+from .prompt_encoder import PromptEncoder
+
+ARCH = "edgesam"
+# Constants on the 0..255 scale, RGB. Not in the checkpoint (non-persistent buffers).
+PIXEL_MEAN = (123.675, 116.28, 103.53)
+PIXEL_STD = (58.395, 57.12, 57.375)
+
+
+class EdgeSAM(nn.Module):
+    """EdgeSAM with segment-anything's three children.
+
+    ``image_encoder``: ``(B, 3, 1024, 1024)`` normalised, padded image ->
+    ``(B, 256, 64, 64)``. ``prompt_encoder`` and ``mask_decoder`` are SAM's.
+    ``img_size`` is the square model input side (1024).
+
+    Build the released architecture with ``EdgeSAM()`` and load weights
+    with :meth:`from_checkpoint`.
+    """
+
+    mask_threshold: float = 0.0
+
+    def __init__(self, image_encoder: nn.Module | None = None, prompt_encoder: PromptEncoder | None = None,
+                 mask_decoder: MaskDecoder | None = None, upsample_mode: str = "bicubic", img_size: int = 1024):
+        super().__init__()
+        self.img_size = img_size
+        self.image_encoder = image_encoder if image_encoder is not None else RepViTImageEncoder(upsample_mode=upsample_mode)
+        grid = img_size // 16
+        self.prompt_encoder = prompt_encoder if prompt_encoder is not None else PromptEncoder(
+            256, (grid, grid), (img_size, img_size), 16
+        )
+        self.mask_decoder = mask_decoder if mask_decoder is not None else MaskDecoder(256)
+        self.register_buffer("pixel_mean", torch.tensor(PIXEL_MEAN).view(-1, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(PIXEL_STD).view(-1, 1, 1), persistent=False)
+
+    @property
+    def device(self) -> torch.device:
+        return self.pixel_mean.device
+
+    def preprocess(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalise ``(B, 3, h, w)`` RGB 0..255 and zero-pad bottom/right to ``img_size``."""
+        x = (x - self.pixel_mean) / self.pixel_std
+        h, w = x.shape[-2:]
+        return torch.nn.functional.pad(x, (0, self.img_size - w, 0, self.img_size - h))
+
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        """Image embeddings of an already preprocessed ``(B, 3, 1024, 1024)`` batch."""
+        return self.image_encoder(x)
+
+    def decode(self, image_embeddings: torch.Tensor, points: tuple[torch.Tensor, torch.Tensor] | None = None,
+               boxes: torch.Tensor | None = None, mask_input: torch.Tensor | None = None,
+               multimask_output: bool | int = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """Prompt encoder + mask decoder in one call (1024-frame prompts).
+
+        Returns ``(low_res_logits (B, M, 256, 256), iou (B, M))``.
+        """
+        sparse, dense = self.prompt_encoder(points=points, boxes=boxes, masks=mask_input)
+        return self.mask_decoder(
+            image_embeddings=image_embeddings,
+            image_pe=self.prompt_encoder.get_dense_pe(),
+            sparse_prompt_embeddings=sparse,
+            dense_prompt_embeddings=dense,
+            multimask_output=multimask_output,
+        )
+
+    # ------------------------------------------------------------------ weights
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, *, upsample_mode: str = "bicubic", fuse: bool = False,
+                        map_location: str | torch.device = "cpu") -> "EdgeSAM":
+        """Load official EdgeSAM weights (``edge_sam.pth``, ``edge_sam_3x.pth``) or our own saves.
+
+        Accepts a flat state dict, one nested under ``model`` / ``state_dict``
+        (training checkpoints), fp16 or fp32, and files written by
+        :meth:`save`. Reading uses ``weights_only=True`` and maps to the CPU
+        first. Raises :class:`~crackess.CheckpointMismatchError` listing the
+        missing and unexpected keys when the file is not an EdgeSAM checkpoint.
+
+        Args:
+            upsample_mode: fusion upsampling, ``"bicubic"`` (official predictor)
+                or ``"bilinear"`` (official ONNX export).
+            fuse: fold conv+BN pairs after loading (faster, same outputs to ~1e-5).
+        """
+        obj = read_checkpoint(path)
+        return cls.from_state_dict(obj, upsample_mode=upsample_mode, fuse=fuse, source=os.fspath(path)).to(map_location)
+
+    @classmethod
+    def from_state_dict(cls, obj: Any, *, upsample_mode: str = "bicubic", fuse: bool = False,
+                        source: str = "state dict") -> "EdgeSAM":
+        if is_crackess_checkpoint(obj) and obj.get("arch") != ARCH:
+            raise CheckpointError(f"{source} is a crackess {obj.get('arch')!r} checkpoint, not {ARCH!r}")
+        lora = None
+        if is_crackess_checkpoint(obj):
+            lora = obj.get("config", {}).get("lora")
+            upsample_mode = obj.get("config", {}).get("upsample_mode", upsample_mode)
+        sd = extract_state_dict(obj, source=source)
+        model = cls(upsample_mode=upsample_mode)
+        if lora:
+            from ..layers.lora import inject_conv_lora
+
+            inject_conv_lora(model.image_encoder, **lora)
+        load_state_dict_checked(
+            model, sd, model_name="EdgeSAM",
+            hint="Expected the official EdgeSAM layout (image_encoder./prompt_encoder./mask_decoder. keys, "
+                 "unfused RepViT-M1). Detector files load with crackess.detect.YOLOv8.from_checkpoint.",
+        )
+        model.eval()
+        if fuse:
+            model.image_encoder.fuse()
+        return model
+
+    def save(self, path: str | os.PathLike, *, half: bool = False, meta: dict | None = None) -> None:
+        """Write a crackess checkpoint atomically (loads back with :meth:`from_checkpoint`)."""
+        from ..weights import atomic_save
+
+        if any(type(m).__name__ == "RepVGGDW" and m.fused_conv is not None for m in self.modules()):
+            raise CheckpointError("cannot save a fused model: its keys no longer match EdgeSAM checkpoints")
+        config = {"upsample_mode": self.image_encoder.upsample_mode}
+        lora = getattr(self.image_encoder, "_lora_config", None)
+        if lora is not None:
+            config["lora"] = dict(lora)
+        atomic_save(make_checkpoint(ARCH, self.state_dict(), config, meta, half=half), path)
+
+
+__all__ = ["EdgeSAM", "PIXEL_MEAN", "PIXEL_STD"]
