@@ -1,1 +1,1 @@
-"""crackess.export"""
+"""Export wrappers and the single-graph ONNX export."""

@@ -1,0 +1,95 @@
+"""Export wrappers: thin modules with fixed inputs and outputs around the tensor cores.
+
+The single-graph pipeline export builds on these. Input and output names of
+every graph are defined here and nowhere else.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+
+import torch
+from torch import nn
+
+from ..segment.edge_sam import EdgeSAM
+
+ENCODER_IO = (["image"], ["image_embeddings"])
+DECODER_IO = (["image_embeddings", "point_coords", "point_labels"], ["low_res_masks", "iou_predictions"])
+
+# Ops that TensorRT rejects or that need data-dependent shapes.
+FORBIDDEN_OPS = frozenset({"OneHot", "NonZero", "Unique", "Compress", "Loop", "If", "Scan", "SequenceConstruct"})
+
+
+class SegmenterEncoderGraph(nn.Module):
+    """``image (B, 3, H, W)`` normalised + padded -> ``image_embeddings (B, 256, H/16, W/16)``."""
+
+    def __init__(self, model: EdgeSAM):
+        super().__init__()
+        self.encoder = model.image_encoder
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.encoder(image)
+
+
+class SegmenterDecoderGraph(nn.Module):
+    """Prompt encoder + mask decoder with every prompt as a labelled point.
+
+    ``point_coords (B, N, 2)`` in the 1024 frame; ``point_labels (B, N)``:
+    1 positive, 0 negative, -1 padding, 2 box top-left, 3 box bottom-right.
+    A box is two points labelled 2 and 3, which gives exactly the box path;
+    no padding point is added. Outputs all four masks ``(B, 4, 256, 256)``
+    and IoU scores ``(B, 4)``.
+    """
+
+    def __init__(self, model: EdgeSAM):
+        super().__init__()
+        self.prompt_encoder = model.prompt_encoder
+        self.mask_decoder = model.mask_decoder
+
+    def forward(self, image_embeddings, point_coords, point_labels):
+        pe = self.prompt_encoder
+        sparse = pe.embed_points(point_coords, point_labels, pad=False)
+        b = point_coords.shape[0]
+        h, w = pe.image_embedding_size
+        dense = pe.no_mask_embed.weight.reshape(1, -1, 1, 1).expand(b, -1, h, w)
+        return self.mask_decoder.predict_masks(image_embeddings, pe.get_dense_pe(), sparse, dense)
+
+
+def export_onnx(module: nn.Module, args: tuple, path: str | os.PathLike, input_names, output_names,
+                opset: int = 17, dynamic_axes: dict | None = None) -> str:
+    """Export with the TorchScript exporter (``dynamo=False``).
+
+    The dynamo exporter was seen to store large folded constants (hundreds of
+    MB for one morphology op); the TorchScript one keeps graphs small.
+    """
+    module.eval()
+    with torch.no_grad():
+        torch.onnx.export(module, args, os.fspath(path), dynamo=False, opset_version=opset,
+                          input_names=list(input_names), output_names=list(output_names),
+                          dynamic_axes=dynamic_axes, do_constant_folding=True)
+    return os.fspath(path)
+
+
+def graph_op_types(path: str | os.PathLike) -> collections.Counter:
+    """Count the op types of an ONNX graph, including nested subgraphs."""
+    import onnx
+
+    model = onnx.load(os.fspath(path), load_external_data=False)
+    counts: collections.Counter = collections.Counter()
+
+    def walk(graph):
+        for node in graph.node:
+            counts[node.op_type] += 1
+            for attr in node.attribute:
+                if attr.g is not None and attr.g.node:
+                    walk(attr.g)
+                for g in attr.graphs:
+                    walk(g)
+
+    walk(model.graph)
+    return counts
+
+
+__all__ = ["SegmenterEncoderGraph", "SegmenterDecoderGraph", "export_onnx", "graph_op_types", "FORBIDDEN_OPS",
+           "ENCODER_IO", "DECODER_IO"]
