@@ -133,11 +133,19 @@ class EdgeSAM(nn.Module):
 
         if any(type(m).__name__ == "RepVGGDW" and m.fused_conv is not None for m in self.modules()):
             raise CheckpointError("cannot save a fused model: its keys no longer match EdgeSAM checkpoints")
+        from ..layers.lora import lora_layers
+
         config = {"upsample_mode": self.image_encoder.upsample_mode}
-        lora = getattr(self.image_encoder, "_lora_config", None)
-        if lora is not None:
-            config["lora"] = dict(lora)
-        atomic_save(make_checkpoint(ARCH, self.state_dict(), config, meta, half=half), path)
+        sd = self.state_dict()
+        layers = lora_layers(self.image_encoder)
+        if layers and all(m.merged for _, m in layers):
+            # Merged adapters live in the base weights: save the official layout, no adapter keys.
+            sd = {k: v for k, v in sd.items() if k.rsplit(".", 1)[-1] not in ("lora_A", "lora_B")}
+        elif layers:
+            if any(m.merged for _, m in layers):
+                raise CheckpointError("some ConvLoRA adapters are merged and some are not; merge or unmerge all")
+            config["lora"] = dict(self.image_encoder._lora_config)
+        atomic_save(make_checkpoint(ARCH, sd, config, meta, half=half), path)
 
 
 __all__ = ["EdgeSAM", "PIXEL_MEAN", "PIXEL_STD"]

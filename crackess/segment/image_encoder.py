@@ -219,11 +219,7 @@ class _FuseUp(nn.Module):
 def _replace_conv_bn(module: nn.Module) -> None:
     for name, child in list(module.named_children()):
         if isinstance(child, Conv2dBN):
-            # A ConvLoRA wrapper around `c` is merged by now; fold its base conv.
-            inner = child.c
-            base = getattr(inner, "base", None)
-            if base is not None:
-                child.c = base
+            # A merged ConvLoRA `c` already holds W0 + delta, so folding its weight is exact.
             setattr(module, name, child.fused())
         else:
             _replace_conv_bn(child)
