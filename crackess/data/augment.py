@@ -1,0 +1,266 @@
+"""Augmentations that suit cracks, as composable seeded callables.
+
+Every transform is ``t(sample, rng) -> Sample`` with ``rng`` a
+``numpy.random.Generator``: the same generator state gives the same output,
+and geometric changes are applied identically to image and mask.
+
+Why these and not others:
+
+- **Flips and 90 degree rotations** are exact pixel permutations: cracks run
+  in every direction, and a thin crack keeps every pixel.
+- **No arbitrary-angle rotation or shear**: interpolation blurs one-pixel
+  cracks into grey the mask cannot follow, and the corners need fill.
+- **Scale then crop** changes apparent crack width, which varies with camera
+  distance. The mask is resized as a float with the same interpolation as
+  the image and thresholded at 0.5, so mask edges follow image edges; a crack
+  thinner than about ``1 / scale`` pixels can vanish on downscaling, as it
+  would in a real lower-resolution photo. Padding, where the scaled image is
+  smaller than the crop, reflects image and mask alike (no black frame that a
+  model could learn).
+- **Colour jitter** (brightness, contrast, saturation, hue) touches only the
+  image: surfaces and lighting vary, crack geometry does not.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from .sample import Sample
+
+
+def _check_rng(rng: object) -> np.random.Generator:
+    if not isinstance(rng, np.random.Generator):
+        raise InputError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    return rng
+
+
+def _check_prob(name: str, p: float) -> float:
+    if not 0.0 <= float(p) <= 1.0:
+        raise InputError(f"{name} must be a probability in [0, 1], got {p!r}")
+    return float(p)
+
+
+def _replace(sample: Sample, image: np.ndarray, mask: np.ndarray) -> Sample:
+    return Sample(image=np.ascontiguousarray(image), mask=np.ascontiguousarray(mask), stem=sample.stem,
+                  source=sample.source)
+
+
+class Compose:
+    """Apply transforms in order, all drawing from the same generator."""
+
+    def __init__(self, transforms: Sequence[Callable[[Sample, np.random.Generator], Sample]]):
+        for t in transforms:
+            if not callable(t):
+                raise InputError(f"Compose takes callables, got {type(t).__name__}")
+        self.transforms = list(transforms)
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        _check_rng(rng)
+        for t in self.transforms:
+            sample = t(sample, rng)
+        return sample
+
+    def __repr__(self) -> str:
+        return f"Compose({self.transforms!r})"
+
+
+class RandomFlip:
+    """Flip left-right with probability ``p_h`` and up-down with ``p_v``."""
+
+    def __init__(self, p_h: float = 0.5, p_v: float = 0.5):
+        self.p_h = _check_prob("p_h", p_h)
+        self.p_v = _check_prob("p_v", p_v)
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        _check_rng(rng)
+        im, m = sample.image, sample.mask
+        # Always draw both numbers so later transforms see the same stream.
+        fh, fv = rng.random() < self.p_h, rng.random() < self.p_v
+        if fh:
+            im, m = im[:, ::-1], m[:, ::-1]
+        if fv:
+            im, m = im[::-1], m[::-1]
+        return _replace(sample, im, m) if (fh or fv) else sample
+
+    def __repr__(self) -> str:
+        return f"RandomFlip(p_h={self.p_h}, p_v={self.p_v})"
+
+
+class RandomRot90:
+    """With probability ``p`` rotate by 90, 180 or 270 degrees (equally likely).
+
+    A non-square ``(H, W)`` sample becomes ``(W, H)`` for 90 and 270.
+    """
+
+    def __init__(self, p: float = 0.75):
+        self.p = _check_prob("p", p)
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        _check_rng(rng)
+        go, k = rng.random() < self.p, int(rng.integers(1, 4))
+        if not go:
+            return sample
+        return _replace(sample, np.rot90(sample.image, k, axes=(0, 1)), np.rot90(sample.mask, k, axes=(0, 1)))
+
+    def __repr__(self) -> str:
+        return f"RandomRot90(p={self.p})"
+
+
+def _resize_pair(image: np.ndarray, mask: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    down = h < image.shape[0] or w < image.shape[1]
+    interp = cv2.INTER_AREA if down else cv2.INTER_LINEAR
+    im = cv2.resize(image, (w, h), interpolation=interp)
+    m = cv2.resize(mask.astype(np.float32), (w, h), interpolation=interp) >= 0.5
+    return im, m
+
+
+class Resize:
+    """Resize to a fixed ``(H, W)`` (deterministic; the rng is not used)."""
+
+    def __init__(self, size: tuple[int, int]):
+        self.size = _check_size(size)
+
+    def __call__(self, sample: Sample, rng: np.random.Generator | None = None) -> Sample:
+        h, w = self.size
+        if sample.mask.shape == (h, w):
+            return sample
+        im, m = _resize_pair(sample.image, sample.mask, h, w)
+        return _replace(sample, im, m)
+
+    def __repr__(self) -> str:
+        return f"Resize(size={self.size})"
+
+
+def _check_size(size) -> tuple[int, int]:
+    try:
+        h, w = (int(size), int(size)) if np.isscalar(size) else (int(size[0]), int(size[1]))
+    except (TypeError, ValueError, IndexError):
+        raise InputError(f"size must be an int or (H, W), got {size!r}") from None
+    if h <= 0 or w <= 0:
+        raise InputError(f"size must be positive, got {size!r}")
+    return h, w
+
+
+class RandomScaleCrop:
+    """Rescale by a random factor, then take a random ``size`` crop.
+
+    Arguments:
+        size: output ``(H, W)`` (or one int for square).
+        scale: ``(lo, hi)`` range of the factor, drawn log-uniformly so that
+            halving and doubling are equally likely.
+        prefer_crack: try up to ``tries`` crop positions and keep the first
+            that holds a crack pixel (when the scaled mask has any), so that
+            most crops of sparse crack images are not empty.
+
+    Output is always ``size``; a scaled image smaller than the crop is
+    reflect-padded, image and mask alike.
+    """
+
+    def __init__(self, size: int | tuple[int, int], scale: tuple[float, float] = (0.75, 1.33),
+                 prefer_crack: bool = True, tries: int = 10):
+        self.size = _check_size(size)
+        lo, hi = float(scale[0]), float(scale[1])
+        if not (0 < lo <= hi):
+            raise InputError(f"scale must be (lo, hi) with 0 < lo <= hi, got {scale!r}")
+        if tries < 1:
+            raise InputError(f"tries must be >= 1, got {tries!r}")
+        self.scale = (lo, hi)
+        self.prefer_crack = bool(prefer_crack)
+        self.tries = int(tries)
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        _check_rng(rng)
+        lo, hi = self.scale
+        s = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+        H, W = sample.mask.shape
+        h2, w2 = max(1, round(H * s)), max(1, round(W * s))
+        im, m = (sample.image, sample.mask) if (h2, w2) == (H, W) else _resize_pair(sample.image, sample.mask,
+                                                                                      h2, w2)
+        th, tw = self.size
+        ph, pw = max(0, th - h2), max(0, tw - w2)
+        if ph or pw:
+            # numpy's reflect handles pads longer than the side (and a 1-pixel side).
+            pad = ((ph // 2, ph - ph // 2), (pw // 2, pw - pw // 2))
+            im = np.pad(im, pad + ((0, 0),), mode="reflect")
+            m = np.pad(m, pad, mode="reflect")
+        h3, w3 = m.shape
+        want_crack = self.prefer_crack and bool(m.any())
+        y = x = 0
+        for _ in range(self.tries):
+            y = int(rng.integers(0, h3 - th + 1))
+            x = int(rng.integers(0, w3 - tw + 1))
+            if not want_crack or m[y:y + th, x:x + tw].any():
+                break
+        return _replace(sample, im[y:y + th, x:x + tw], m[y:y + th, x:x + tw])
+
+    def __repr__(self) -> str:
+        return f"RandomScaleCrop(size={self.size}, scale={self.scale}, prefer_crack={self.prefer_crack})"
+
+
+class ColorJitter:
+    """Random brightness, contrast, saturation and hue; the mask is untouched.
+
+    Factors are drawn uniformly: brightness and contrast and saturation from
+    ``[1 - v, 1 + v]``, hue shift from ``[-hue, hue]`` of a full turn. They are
+    applied in that fixed order, in float32, then rounded back to uint8.
+    """
+
+    def __init__(self, brightness: float = 0.25, contrast: float = 0.25, saturation: float = 0.25,
+                 hue: float = 0.02, p: float = 0.8):
+        for name, v in (("brightness", brightness), ("contrast", contrast), ("saturation", saturation)):
+            if not 0 <= v < 1:
+                raise InputError(f"{name} must be in [0, 1), got {v!r}")
+        if not 0 <= hue <= 0.5:
+            raise InputError(f"hue must be in [0, 0.5], got {hue!r}")
+        self.brightness, self.contrast, self.saturation, self.hue = brightness, contrast, saturation, hue
+        self.p = _check_prob("p", p)
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        _check_rng(rng)
+        go = rng.random() < self.p
+        fb, fc, fs = (rng.uniform(1 - v, 1 + v) for v in (self.brightness, self.contrast, self.saturation))
+        fh = rng.uniform(-self.hue, self.hue)
+        if not go:
+            return sample
+        im = sample.image.astype(np.float32)
+        im *= fb
+        gray_w = np.array([0.299, 0.587, 0.114], np.float32)
+        mean = float((im @ gray_w).mean())
+        im = (im - mean) * fc + mean
+        gray = (im @ gray_w)[:, :, None]
+        im = (im - gray) * fs + gray
+        im = np.clip(im, 0, 255)
+        if fh != 0.0:
+            hsv = cv2.cvtColor(im.astype(np.float32) / 255.0, cv2.COLOR_RGB2HSV)  # H in degrees
+            hsv[:, :, 0] = np.mod(hsv[:, :, 0] + fh * 360.0, 360.0)
+            im = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * 255.0
+        out = np.rint(np.clip(im, 0, 255)).astype(np.uint8)
+        return Sample(image=out, mask=sample.mask, stem=sample.stem, source=sample.source)
+
+    def __repr__(self) -> str:
+        return (f"ColorJitter(brightness={self.brightness}, contrast={self.contrast}, "
+                f"saturation={self.saturation}, hue={self.hue}, p={self.p})")
+
+
+def default_train_augment(size: int | tuple[int, int] | None = None) -> Compose:
+    """Flips, 90 degree rotations, colour jitter and (when ``size`` is given) scale/crop to ``size``."""
+    ts: list = [RandomFlip(), RandomRot90()]
+    if size is not None:
+        ts.append(RandomScaleCrop(size))
+    ts.append(ColorJitter())
+    return Compose(ts)
+
+
+__all__ = [
+    "Compose",
+    "RandomFlip",
+    "RandomRot90",
+    "Resize",
+    "RandomScaleCrop",
+    "ColorJitter",
+    "default_train_augment",
+]

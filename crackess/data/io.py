@@ -1,0 +1,417 @@
+"""Reading and writing images and masks, and turning arrays into RGB uint8.
+
+Every image that enters crackess goes through :func:`read_image` (files) or
+:func:`as_rgb_uint8` (arrays), and every mask through :func:`read_mask` or
+:func:`as_bool_mask`, so the conversion rules below hold everywhere.
+
+Conversion rules (files and arrays alike)
+-----------------------------------------
+- **Grayscale** is copied into all three channels.
+- **Alpha is dropped**: RGBA and LA keep their colour as stored, with no
+  compositing. Crack photographs carry alpha only as an export artefact, and
+  compositing would change the pixels a mask was drawn on.
+- **16-bit** samples are scaled to 8 bits with ``round(v * 255 / 65535)``
+  (so 0 -> 0, 65535 -> 255, no clipping of the top byte).
+- **Palette** images are expanded through their palette (transparency
+  dropped as above). CMYK, YCbCr, LAB and HSV files are converted to RGB by
+  Pillow.
+- **EXIF orientation is not applied.** The pixels are returned as stored,
+  because masks are aligned with the stored pixels, not with the rotated view.
+- **Size limit**: a file whose header declares more than
+  :data:`MAX_PIXELS` pixels is refused before any pixel is decoded
+  (decompression bombs). 150 MP covers a stitched 15000x10000 panorama; a
+  3500x2000 inspection frame is 7 MP.
+
+Array rules (:func:`as_rgb_uint8`)
+----------------------------------
+- Shapes ``(H, W)``, ``(H, W, 1)``, ``(H, W, 3)`` (taken as RGB: a BGR array
+  cannot be told apart and stays BGR) and ``(H, W, 4)`` (alpha dropped).
+  Channel-first ``(3, H, W)`` is refused with a hint, never guessed.
+- ``uint8``: as is. ``bool``: False -> 0, True -> 255. ``uint16``: scaled as
+  above. Other integer dtypes: accepted when every value lies in [0, 255].
+- Floating point: **must lie in [0, 1]** (the torch/kornia convention) and is
+  mapped by ``round(v * 255)``. Values outside by less than half an 8-bit step
+  (1/510) are clipped; anything further out, NaN or Inf is an error. A float
+  image in [0, 255] is refused rather than guessed: cast it to uint8 first.
+- Empty arrays and any other ndim or channel count are errors.
+
+Mask rules (:func:`read_mask`, :func:`as_bool_mask`)
+----------------------------------------------------
+- A file mask is crack where its value is above half the range (> 127 for
+  8-bit, > 32767 for 16-bit). Colour masks use the largest colour channel, so
+  a red, green or white annotation all count; alpha is ignored.
+- **0/1 masks**: a mask whose values are all 0 or 1 (and not all 0) is read as
+  a label map, 1 = crack. Without this rule such files would silently read as
+  empty.
+- Arrays: bool as is; integers nonzero = crack; floats must hold only 0 and 1
+  (threshold soft masks yourself).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import warnings
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from PIL import Image
+
+from ..errors import ImageError, ImageReadError, InputError, OutputError
+from ..weights import atomic_write_bytes
+
+#: Largest image, in pixels (width x height from the file header), that
+#: :func:`read_image` and :func:`read_mask` will decode.
+MAX_PIXELS = 150_000_000
+
+# Pillow refuses files above 2 x Image.MAX_IMAGE_PIXELS on its own; we check
+# first, with our own limit, so the error is ours and names the size.
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+# --------------------------------------------------------------------------
+# arrays
+# --------------------------------------------------------------------------
+
+def _to_numpy(array: Any, what: str) -> np.ndarray:
+    if isinstance(array, np.ndarray):
+        return array
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - torch is a dependency
+        torch = None
+    if torch is not None and isinstance(array, torch.Tensor):
+        return array.detach().cpu().numpy()
+    raise ImageError(f"{what} must be a numpy array (or torch tensor), got {type(array).__name__}")
+
+
+def _scale16(a: np.ndarray) -> np.ndarray:
+    # (v * 255 + 32767) // 65535 is round(v * 255 / 65535) in integers.
+    return ((a.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)
+
+
+def _describe(a: np.ndarray) -> str:
+    return f"shape {tuple(a.shape)}, dtype {a.dtype}"
+
+
+def as_rgb_uint8(array: Any, *, name: str = "image") -> np.ndarray:
+    """Validate an in-memory image and return it as ``(H, W, 3)`` uint8 RGB.
+
+    Arguments:
+        array: ``(H, W)``, ``(H, W, 1)``, ``(H, W, 3)`` or ``(H, W, 4)``
+            numpy array (a torch tensor in the same HWC layout is accepted).
+            Dtype and range rules are in the module docstring.
+        name: what to call the array in error messages.
+
+    Returns:
+        C-contiguous ``(H, W, 3)`` uint8 array. A contiguous uint8 RGB input
+        is returned as is, without a copy.
+
+    Raises:
+        ImageError: naming the problem (type, ndim, channels, empty, dtype,
+            NaN/Inf, range).
+    """
+    a = _to_numpy(array, name)
+    if a.ndim not in (2, 3):
+        raise ImageError(f"{name} must have 2 or 3 dimensions (H, W[, C]), got {_describe(a)}")
+    if a.size == 0:
+        raise ImageError(f"{name} is empty ({_describe(a)})")
+    if a.ndim == 3 and a.shape[2] not in (1, 3, 4):
+        hint = ""
+        if a.shape[0] in (1, 3, 4):
+            hint = "; it looks channel-first, transpose it to (H, W, C)"
+        raise ImageError(f"{name} must have 1, 3 or 4 channels last, got {_describe(a)}{hint}")
+    a = _values_to_uint8(a, name)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    c = a.shape[2]
+    if c == 1:
+        a = np.repeat(a, 3, axis=2)
+    elif c == 4:
+        a = a[:, :, :3]
+    return np.ascontiguousarray(a)
+
+
+def _values_to_uint8(a: np.ndarray, name: str) -> np.ndarray:
+    kind = a.dtype.kind
+    if a.dtype == np.uint8:
+        return a
+    if kind == "b":
+        return a.astype(np.uint8) * np.uint8(255)
+    if a.dtype == np.uint16:
+        return _scale16(a)
+    if kind in "iu":
+        lo, hi = int(a.min()), int(a.max())
+        if lo < 0 or hi > 255:
+            raise ImageError(
+                f"{name} has dtype {a.dtype} with values in [{lo}, {hi}]; integer images other than "
+                "uint8/uint16 must lie in [0, 255]"
+            )
+        return a.astype(np.uint8)
+    if kind == "f":
+        if not np.isfinite(a).all():
+            n_nan = int(np.isnan(a).sum())
+            n_inf = int(np.isinf(a).sum())
+            raise ImageError(f"{name} contains non-finite values ({n_nan} NaN, {n_inf} Inf)")
+        lo, hi = float(a.min()), float(a.max())
+        tol = 1.0 / 510.0
+        if lo < -tol or hi > 1.0 + tol:
+            hint = " (it looks like [0, 255]: cast it to uint8 first)" if hi <= 255.0 and lo >= 0 else ""
+            raise ImageError(f"float {name} must lie in [0, 1], got values in [{lo:.4g}, {hi:.4g}]{hint}")
+        return np.rint(np.clip(a.astype(np.float32), 0.0, 1.0) * 255.0).astype(np.uint8)
+    raise ImageError(f"{name} has unsupported dtype {a.dtype}")
+
+
+def as_bool_mask(mask: Any, *, name: str = "mask") -> np.ndarray:
+    """Validate a binary mask and return it as ``(H, W)`` bool.
+
+    Arguments:
+        mask: ``(H, W)`` array or tensor; ``(H, W, 1)`` and ``(1, H, W)`` are
+            squeezed. bool as is, integers nonzero = crack, floats must hold
+            only 0 and 1.
+
+    Raises:
+        InputError: wrong type, ndim, empty, NaN, or soft float values.
+    """
+    try:
+        m = _to_numpy(mask, name)
+    except ImageError as exc:
+        raise InputError(str(exc)) from None
+    if m.ndim == 3 and 1 in (m.shape[0], m.shape[2]):
+        m = m[0] if m.shape[0] == 1 else m[:, :, 0]
+    if m.ndim != 2:
+        raise InputError(f"{name} must be 2-D (H, W), got {_describe(m)}")
+    if m.size == 0:
+        raise InputError(f"{name} is empty ({_describe(m)})")
+    kind = m.dtype.kind
+    if kind == "b":
+        return m
+    if kind in "iu":
+        return m != 0
+    if kind == "f":
+        if not np.isfinite(m).all():
+            raise InputError(f"{name} contains NaN or Inf")
+        out = m != 0
+        if not np.array_equal(m[out], np.ones(int(out.sum()), m.dtype)):
+            raise InputError(
+                f"float {name} must hold only 0 and 1; threshold soft masks first (e.g. probs > 0.5)"
+            )
+        return out
+    raise InputError(f"{name} has unsupported dtype {m.dtype}")
+
+
+# --------------------------------------------------------------------------
+# files
+# --------------------------------------------------------------------------
+
+def _check_file(path: Any, what: str) -> Path:
+    if not isinstance(path, (str, os.PathLike)):
+        raise ImageReadError(f"{what} path must be a str or os.PathLike, got {type(path).__name__}")
+    p = Path(path)
+    if not p.exists():
+        raise ImageReadError(f"{what} file not found: {p}")
+    if p.is_dir():
+        raise ImageReadError(f"{what} path is a directory, not a file: {p}")
+    if p.stat().st_size == 0:
+        raise ImageReadError(f"{what} file is empty (0 bytes): {p}")
+    return p
+
+
+def _png_depth_and_colour(head: bytes) -> tuple[int, int] | None:
+    """Bit depth and colour type from a PNG's IHDR, or None if not a PNG."""
+    if len(head) < 29 or not head.startswith(_PNG_SIGNATURE) or head[12:16] != b"IHDR":
+        return None
+    return head[24], head[25]
+
+
+def _open_checked(p: Path, what: str, max_pixels: int) -> tuple[Image.Image, bytes]:
+    data = p.read_bytes()
+    try:
+        with warnings.catch_warnings():
+            # Pillow warns above its own (lower) limit; ours is checked below.
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            im = Image.open(io.BytesIO(data))
+    except Image.DecompressionBombError as exc:
+        raise ImageReadError(f"{what} {p} is too large to decode ({exc})") from None
+    except Exception as exc:  # Pillow raises UnidentifiedImageError, SyntaxError, struct.error ...
+        kind = "a text file" if _looks_like_text(data) else "not a recognised image format"
+        raise ImageReadError(f"{what} {p} cannot be read: {kind} ({type(exc).__name__})") from None
+    w, h = im.size
+    if w <= 0 or h <= 0:
+        raise ImageReadError(f"{what} {p} declares an empty size {w}x{h}")
+    if w * h > max_pixels:
+        raise ImageReadError(
+            f"{what} {p} declares {w}x{h} = {w * h / 1e6:.1f} MP, above the limit of "
+            f"{max_pixels / 1e6:.0f} MP (possible decompression bomb); nothing was decoded"
+        )
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            im.load()
+    except Exception as exc:
+        raise ImageReadError(
+            f"{what} {p} is corrupt or truncated ({im.format or 'unknown'} {w}x{h}): "
+            f"{type(exc).__name__}: {str(exc)[:200]}"
+        ) from None
+    return im, data
+
+
+def _looks_like_text(data: bytes) -> bool:
+    head = data[:512]
+    if not head:
+        return False
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError:
+        return False
+    return all(b >= 9 for b in head)
+
+
+def _pil_to_array(im: Image.Image, data: bytes, p: Path, what: str) -> np.ndarray:
+    """Decoded Pillow image -> (H, W) or (H, W, C) uint8/uint16 array, alpha kept."""
+    mode = im.mode
+    png = _png_depth_and_colour(data[:32])
+    if png is not None and png[0] == 16 and png[1] in (2, 6):
+        # Pillow keeps only the high byte of 16-bit colour PNGs; decode with
+        # OpenCV instead so the 16 -> 8 bit rule is the same for every file.
+        arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if arr is None or arr.dtype != np.uint16 or arr.ndim != 3:
+            raise ImageReadError(f"{what} {p}: cannot decode 16-bit colour PNG")
+        code = cv2.COLOR_BGRA2RGBA if arr.shape[2] == 4 else cv2.COLOR_BGR2RGB
+        return cv2.cvtColor(arr, code)
+    if mode in ("RGB", "L", "RGBA", "LA"):
+        return np.asarray(im)
+    if mode == "1":
+        return np.asarray(im, dtype=bool)
+    if mode.startswith("I;16"):
+        return np.asarray(im).astype(np.uint16)
+    if mode == "I":
+        a = np.asarray(im)
+        if a.min() < 0 or a.max() > 65535:
+            raise ImageReadError(f"{what} {p}: 32-bit integer image with values outside 0..65535")
+        return a.astype(np.uint16)
+    if mode == "F":
+        raise ImageReadError(f"{what} {p}: 32-bit float images are not supported; convert to 8 or 16 bit")
+    if mode in ("P", "PA"):
+        return np.asarray(im.convert("RGBA"))
+    try:
+        return np.asarray(im.convert("RGB"))
+    except Exception as exc:
+        raise ImageReadError(f"{what} {p}: unsupported image mode {mode!r} ({exc})") from None
+
+
+def read_image(path: str | os.PathLike, *, max_pixels: int = MAX_PIXELS) -> np.ndarray:
+    """Read an image file as ``(H, W, 3)`` uint8 RGB.
+
+    Conversion rules are in the module docstring (gray replicated, alpha
+    dropped, 16-bit scaled, EXIF orientation not applied).
+
+    Raises:
+        ImageReadError: missing file, directory, zero bytes, not an image
+            (e.g. text named ``.jpg``), truncated or corrupt data, or a header
+            size above ``max_pixels`` (checked before decoding).
+    """
+    p = _check_file(path, "image")
+    im, data = _open_checked(p, "image", max_pixels)
+    arr = _pil_to_array(im, data, p, "image")
+    return as_rgb_uint8(arr, name=f"image {p.name}")
+
+
+def read_mask(path: str | os.PathLike, *, max_pixels: int = MAX_PIXELS) -> np.ndarray:
+    """Read a mask file as ``(H, W)`` bool, True = crack.
+
+    Rules (module docstring): value above half the range is crack, colour
+    masks use their largest colour channel, all-0/1 files are label maps.
+
+    Raises:
+        ImageReadError: as :func:`read_image`.
+    """
+    p = _check_file(path, "mask")
+    im, data = _open_checked(p, "mask", max_pixels)
+    a = _pil_to_array(im, data, p, "mask")
+    if a.dtype == bool:
+        return a if a.ndim == 2 else a.any(axis=2)
+    if a.ndim == 3:
+        colour = a[:, :, :3] if a.shape[2] >= 3 else a[:, :, :1]
+        a = colour.max(axis=2)
+    half = 32767 if a.dtype == np.uint16 else 127
+    hi = int(a.max())
+    if hi == 1:
+        return a == 1
+    return a > half
+
+
+def write_png_atomic(path: str | os.PathLike, array: Any) -> Path:
+    """Write an array as PNG, atomically (temporary file, fsync, rename).
+
+    Arguments:
+        path: destination ending in ``.png``; missing parent folders are made.
+        array: ``(H, W)`` bool (written 0/255), uint8 or uint16 gray;
+            ``(H, W, 3)`` uint8 RGB; ``(H, W, 4)`` uint8 RGBA.
+
+    Returns:
+        The path written.
+
+    Raises:
+        InputError: wrong suffix, shape or dtype.
+        OutputError: the file could not be written.
+    """
+    if not isinstance(path, (str, os.PathLike)):
+        raise InputError(f"path must be a str or os.PathLike, got {type(path).__name__}")
+    p = Path(path)
+    if p.suffix.lower() != ".png":
+        raise InputError(f"write_png_atomic writes PNG; the path must end in .png, got {p.name!r}")
+    a = _to_numpy(array, "array")
+    if a.size == 0:
+        raise InputError(f"cannot write an empty array ({_describe(a)})")
+    if a.ndim == 2 and a.dtype == bool:
+        a = a.astype(np.uint8) * np.uint8(255)
+    if a.ndim == 2 and a.dtype in (np.uint8, np.uint16):
+        # OpenCV writes 16-bit gray faithfully; Pillow's I;16 path is lossy on some versions.
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(a))
+    elif a.ndim == 3 and a.shape[2] in (3, 4) and a.dtype == np.uint8:
+        code = cv2.COLOR_RGB2BGR if a.shape[2] == 3 else cv2.COLOR_RGBA2BGRA
+        ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(a), code))
+    else:
+        raise InputError(
+            "write_png_atomic takes (H, W) bool/uint8/uint16, (H, W, 3) or (H, W, 4) uint8; "
+            f"got {_describe(a)}"
+        )
+    if not ok:  # pragma: no cover - OpenCV fails only on absurd sizes
+        raise OutputError(f"PNG encoding failed for {p}")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return atomic_write_bytes(p, buf.tobytes())
+    except OSError as exc:
+        raise OutputError(f"cannot write {p}: {exc.strerror or exc}") from None
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """``(width, height)`` from the file header, without decoding pixels.
+
+    Raises:
+        ImageReadError: missing, empty or unreadable file.
+    """
+    p = _check_file(path, "image")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(p) as im:
+                return im.size
+    except Image.DecompressionBombError:
+        raise ImageReadError(f"image {p} is too large to decode") from None
+    except Exception as exc:
+        raise ImageReadError(f"image {p} cannot be read: {type(exc).__name__}") from None
+
+
+__all__ = [
+    "MAX_PIXELS",
+    "as_rgb_uint8",
+    "as_bool_mask",
+    "read_image",
+    "read_mask",
+    "write_png_atomic",
+    "image_size",
+]
