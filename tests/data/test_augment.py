@@ -1,0 +1,114 @@
+"""crackess.data.augment: seeded, and image and mask move together."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from crackess.data.augment import (
+    ColorJitter,
+    Compose,
+    RandomFlip,
+    RandomRot90,
+    RandomScaleCrop,
+    Resize,
+    default_train_augment,
+)
+from crackess.data.datasets import CrackDataset
+from crackess.data.sample import Sample
+from crackess.errors import InputError
+
+
+def _marked(h=20, w=30) -> Sample:
+    """An image whose red channel equals the mask, so any misalignment shows."""
+    rng = np.random.default_rng(0)
+    mask = np.zeros((h, w), bool)
+    mask[3 * h // 20:6 * h // 20 + 1, 2 * w // 30:25 * w // 30] = True
+    mask[8 * h // 20:18 * h // 20, 2 * w // 3] = True
+    img = rng.integers(0, 100, (h, w, 3), dtype=np.uint8)
+    img[..., 0] = np.where(mask, 255, 0)
+    return Sample(img, mask, "m", "test")
+
+
+def _aligned(s: Sample) -> bool:
+    return bool(((s.image[..., 0] > 127) == s.mask).all())
+
+
+@pytest.mark.parametrize("t", [RandomFlip(1.0, 1.0), RandomFlip(1.0, 0.0), RandomRot90(1.0)])
+def test_geometric_keep_alignment_and_pixels(t):
+    s = _marked()
+    rng = np.random.default_rng(5)
+    out = t(s, rng)
+    assert _aligned(out)
+    assert out.mask.sum() == s.mask.sum()
+    assert out.image.flags.c_contiguous and out.mask.flags.c_contiguous
+
+
+def test_rot90_swaps_sides_and_covers_all_angles():
+    s = _marked()
+    shapes = {RandomRot90(1.0)(s, np.random.default_rng(i)).mask.shape for i in range(30)}
+    assert shapes == {(20, 30), (30, 20)}
+    assert RandomRot90(0.0)(s, np.random.default_rng(0)) is s
+
+
+def test_scale_crop_size_alignment_and_crack_preference():
+    s = _marked()
+    t = RandomScaleCrop((16, 16), scale=(0.5, 2.0))
+    for i in range(20):
+        out = t(s, np.random.default_rng(i))
+        assert out.mask.shape == (16, 16) and out.image.shape == (16, 16, 3)
+        assert out.mask.any()  # prefer_crack finds the crack
+    # Upscaling keeps mask and image edges together (red channel resized alongside).
+    out = RandomScaleCrop((40, 60), scale=(2.0, 2.0))(s, np.random.default_rng(0))
+    assert ((out.image[..., 0] > 127) == out.mask).mean() > 0.98
+
+
+def test_scale_crop_pads_by_reflection_when_too_small():
+    s = _marked(6, 8)
+    out = RandomScaleCrop((32, 40), scale=(1.0, 1.0))(s, np.random.default_rng(0))
+    assert out.mask.shape == (32, 40)
+    assert _aligned(out)
+    assert RandomScaleCrop(5, scale=(1, 1))(_marked(1, 1), np.random.default_rng(0)).mask.shape == (5, 5)
+
+
+def test_color_jitter_leaves_mask_alone():
+    s = _marked()
+    out = ColorJitter(0.5, 0.5, 0.5, 0.1, p=1.0)(s, np.random.default_rng(1))
+    assert out.mask is s.mask
+    assert not np.array_equal(out.image, s.image)
+    assert out.image.dtype == np.uint8
+
+
+def test_same_seed_same_output_on_real_image(data_dir):
+    ds = CrackDataset(data_dir / "uav75", "val")
+    s = ds[0]
+    t = default_train_augment(size=256)
+    a = t(s, np.random.default_rng(42))
+    b = t(s, np.random.default_rng(42))
+    c = t(s, np.random.default_rng(43))
+    assert np.array_equal(a.image, b.image) and np.array_equal(a.mask, b.mask)
+    assert not np.array_equal(a.image, c.image)
+    assert a.mask.shape == (256, 256)
+
+
+def test_resize():
+    s = _marked()
+    out = Resize((10, 15))(s)
+    assert out.mask.shape == (10, 15)
+    assert Resize(20)(Sample(s.image[:, :20].copy(), s.mask[:, :20].copy(), "m", "t")).mask.shape == (20, 20)
+
+
+def test_bad_arguments():
+    s = _marked()
+    with pytest.raises(InputError, match="Generator"):
+        RandomFlip()(s, 0)
+    with pytest.raises(InputError, match="probability"):
+        RandomFlip(1.5)
+    with pytest.raises(InputError, match="scale"):
+        RandomScaleCrop(8, scale=(2.0, 1.0))
+    with pytest.raises(InputError, match="positive"):
+        Resize((0, 4))
+    with pytest.raises(InputError, match="callables"):
+        Compose([1])
+    with pytest.raises(InputError, match="hue"):
+        ColorJitter(hue=0.9)
