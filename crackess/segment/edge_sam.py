@@ -31,7 +31,9 @@ class EdgeSAM(nn.Module):
 
     ``image_encoder``: ``(B, 3, 1024, 1024)`` normalised, padded image ->
     ``(B, 256, 64, 64)``. ``prompt_encoder`` and ``mask_decoder`` are SAM's.
-    ``img_size`` is the square model input side (1024).
+    ``img_size`` is the square model input side: 1024 for the released
+    model; smaller multiples of 32 (e.g. 512) run the same weights on a
+    coarser grid, which CPU training uses. Nothing in the weights depends on it.
 
     Build the released architecture with ``EdgeSAM()`` and load weights
     with :meth:`from_checkpoint`.
@@ -42,6 +44,8 @@ class EdgeSAM(nn.Module):
     def __init__(self, image_encoder: nn.Module | None = None, prompt_encoder: PromptEncoder | None = None,
                  mask_decoder: MaskDecoder | None = None, upsample_mode: str = "bicubic", img_size: int = 1024):
         super().__init__()
+        if img_size % 32:
+            raise ValueError(f"img_size must be a multiple of 32, got {img_size}")
         self.img_size = img_size
         self.image_encoder = image_encoder if image_encoder is not None else RepViTImageEncoder(upsample_mode=upsample_mode)
         grid = img_size // 16
@@ -85,7 +89,7 @@ class EdgeSAM(nn.Module):
     # ------------------------------------------------------------------ weights
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, *, upsample_mode: str = "bicubic", fuse: bool = False,
-                        map_location: str | torch.device = "cpu") -> "EdgeSAM":
+                        img_size: int | None = None, map_location: str | torch.device = "cpu") -> "EdgeSAM":
         """Load official EdgeSAM weights (``edge_sam.pth``, ``edge_sam_3x.pth``) or our own saves.
 
         Accepts a flat state dict, one nested under ``model`` / ``state_dict``
@@ -98,21 +102,27 @@ class EdgeSAM(nn.Module):
             upsample_mode: fusion upsampling, ``"bicubic"`` (official predictor)
                 or ``"bilinear"`` (official ONNX export).
             fuse: fold conv+BN pairs after loading (faster, same outputs to ~1e-5).
+            img_size: model input side; default 1024, or what a crackess file recorded.
         """
         obj = read_checkpoint(path)
-        return cls.from_state_dict(obj, upsample_mode=upsample_mode, fuse=fuse, source=os.fspath(path)).to(map_location)
+        return cls.from_state_dict(obj, upsample_mode=upsample_mode, fuse=fuse, img_size=img_size,
+                                   source=os.fspath(path)).to(map_location)
 
     @classmethod
     def from_state_dict(cls, obj: Any, *, upsample_mode: str = "bicubic", fuse: bool = False,
-                        source: str = "state dict") -> "EdgeSAM":
+                        img_size: int | None = None, source: str = "state dict") -> "EdgeSAM":
         if is_crackess_checkpoint(obj) and obj.get("arch") != ARCH:
             raise CheckpointError(f"{source} is a crackess {obj.get('arch')!r} checkpoint, not {ARCH!r}")
         lora = None
+        size = 1024
         if is_crackess_checkpoint(obj):
-            lora = obj.get("config", {}).get("lora")
-            upsample_mode = obj.get("config", {}).get("upsample_mode", upsample_mode)
+            cfg = obj.get("config", {})
+            lora = cfg.get("lora")
+            upsample_mode = cfg.get("upsample_mode", upsample_mode)
+            size = int(cfg.get("img_size", size))
+        img_size = int(img_size or size)
         sd = extract_state_dict(obj, source=source)
-        model = cls(upsample_mode=upsample_mode)
+        model = cls(upsample_mode=upsample_mode, img_size=img_size)
         if lora:
             from ..layers.lora import inject_conv_lora
 
@@ -135,7 +145,7 @@ class EdgeSAM(nn.Module):
             raise CheckpointError("cannot save a fused model: its keys no longer match EdgeSAM checkpoints")
         from ..layers.lora import lora_layers
 
-        config = {"upsample_mode": self.image_encoder.upsample_mode}
+        config = {"upsample_mode": self.image_encoder.upsample_mode, "img_size": self.img_size}
         sd = self.state_dict()
         layers = lora_layers(self.image_encoder)
         if layers and all(m.merged for _, m in layers):

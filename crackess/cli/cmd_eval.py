@@ -1,0 +1,47 @@
+"""``crackess eval``: segmentation scores and FPS on a dataset split."""
+
+from __future__ import annotations
+
+import json
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval", help="precision / recall / IoU / Dice and FPS of a segmenter on a dataset",
+                       description="Evaluate a segmenter with ground-truth box prompts (the paper's protocol). "
+                                   "Prints per-image mean and pooled scores; --json writes them.")
+    p.add_argument("--segmenter", help="EdgeSAM checkpoint (official or crackess); random weights if absent")
+    p.add_argument("--lora", help="ConvLoRA adapter file to apply on top of --segmenter")
+    p.add_argument("--data", nargs="+", required=True, help="e.g. uav_crack_kaggle:val")
+    p.add_argument("--prompts", choices=["gt"], default="gt",
+                   help="gt: bounding boxes of the ground-truth cracks (detector boxes come with the pipeline)")
+    p.add_argument("--img-size", type=int, help="model input side (default: the checkpoint's, else 1024)")
+    p.add_argument("--max-images", type=int)
+    p.add_argument("--json", help="write the full report here")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..data.datasets import open_dataset
+    from ..segment import EdgeSAM
+    from ..train.evaluate import evaluate_segmenter
+    from ..weights import atomic_write_bytes
+
+    if args.segmenter:
+        model = EdgeSAM.from_checkpoint(args.segmenter, img_size=args.img_size)
+    else:
+        print("warning: no --segmenter given; evaluating random weights", flush=True)
+        model = EdgeSAM(img_size=args.img_size or 1024)
+    if args.lora:
+        from ..layers.lora import load_lora_adapters
+
+        load_lora_adapters(model.image_encoder, args.lora)
+    model.to(args.device).eval()
+    ds = open_dataset(args.data)
+    rep = evaluate_segmenter(model, ds, prompts=args.prompts, max_images=args.max_images,
+                             progress=not args.no_progress)
+    print(rep.table())
+    if args.json:
+        atomic_write_bytes(args.json, json.dumps(rep.to_dict(), indent=1).encode())
+    return 0

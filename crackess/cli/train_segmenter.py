@@ -1,0 +1,48 @@
+"""``crackess train segmenter``: ConvLoRA fine-tuning of EdgeSAM."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("segmenter", help="fine-tune EdgeSAM (ConvLoRA, DiceFocal loss)",
+                       description="Fine-tune the EdgeSAM segmenter on crack masks with ground-truth box prompts. "
+                                   "Defaults follow the CrackESS paper. Works under torchrun for DDP.")
+    p.add_argument("--data", nargs="+", required=True, help="training sets, e.g. uav_crack_kaggle:train or a path")
+    p.add_argument("--val", nargs="+", help="validation sets, e.g. uav_crack_kaggle:val")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, metrics.csv/json)")
+    p.add_argument("--checkpoint", help="starting EdgeSAM weights (official edge_sam.pth); random init if absent")
+    p.add_argument("--mode", choices=["lora", "full", "decoder"], default="lora",
+                   help="lora: ConvLoRA adapters only (paper); full: every weight; decoder: mask decoder only")
+    p.add_argument("--rank", type=int, default=8, help="ConvLoRA rank (2, 4, 8, 16)")
+    p.add_argument("--train-bn", action="store_true", help="also train the encoder's BatchNorm affine parameters")
+    p.add_argument("--train-decoder", action="store_true", help="also train the mask decoder")
+    p.add_argument("--epochs", type=int, default=100)
+    p.add_argument("--batch-size", type=int, default=4, help="per process")
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--img-size", type=int, default=1024, help="model input side (multiple of 32)")
+    p.add_argument("--amp", default="auto", choices=["auto", "off", "fp16", "bf16"])
+    p.add_argument("--device", default="auto")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=0)
+    p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--no-box-jitter", action="store_true")
+    p.add_argument("--max-steps", type=int, help="cap on steps per epoch (quick runs)")
+    p.add_argument("--max-val", type=int, help="cap on validation images")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--log-seen", action="store_true", help="write the sample indices each rank trained on")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..train.segmenter import SegmenterTrainConfig, train_segmenter
+
+    cfg = SegmenterTrainConfig(
+        data=args.data, val=args.val, out=args.out, checkpoint=args.checkpoint, mode=args.mode, rank=args.rank,
+        train_bn=args.train_bn, train_decoder=args.train_decoder, epochs=args.epochs, batch_size=args.batch_size,
+        lr=args.lr, img_size=args.img_size, amp=args.amp, device=args.device, seed=args.seed, workers=args.workers,
+        augment=not args.no_augment, box_jitter=not args.no_box_jitter, max_steps=args.max_steps,
+        max_val=args.max_val, resume=args.resume, progress=not args.no_progress, log_seen=args.log_seen,
+    )
+    train_segmenter(cfg)
+    return 0

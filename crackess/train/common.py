@@ -1,0 +1,133 @@
+"""Pieces every trainer shares: distributed set-up, run folders, logs, checkpoints."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import random
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from ..errors import InputError, OutputError
+from ..weights import atomic_save, atomic_write_bytes
+
+
+@dataclass
+class DistInfo:
+    """Where this process sits in a ``torchrun`` job (world 1 without one)."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def setup_distributed(device: str = "auto") -> DistInfo:
+    """Initialise ``torch.distributed`` from torchrun's environment, if present.
+
+    gloo on CPU, nccl on CUDA. Without ``WORLD_SIZE`` (or with 1) this is a
+    no-op and returns a single-process :class:`DistInfo`.
+    """
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise InputError("--device cuda was asked for, but CUDA is not available")
+        dev = torch.device("cuda", local if device == "cuda" else torch.device(device).index or 0)
+        torch.cuda.set_device(dev)
+    elif device == "cpu":
+        dev = torch.device("cpu")
+    else:
+        raise InputError(f"device must be auto, cpu or cuda[:N], got {device!r}")
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    return DistInfo(rank, world, local, dev)
+
+
+def cleanup_distributed() -> None:
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def prepare_run_dir(out: str | os.PathLike) -> Path:
+    """Create the run folder, failing early with a clear error if it is not writable."""
+    p = Path(out)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        probe = p / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise OutputError(f"cannot write to run folder {p}: {exc.strerror or exc}") from None
+    return p
+
+
+class MetricsLog:
+    """Per-epoch metrics as ``metrics.csv`` and ``metrics.json``, rewritten atomically.
+
+    On resume the rows after the resumed epoch are dropped, so a crash
+    between a log write and a checkpoint write never leaves duplicates.
+    """
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        self.rows: list[dict[str, Any]] = []
+        jp = self.folder / "metrics.json"
+        if jp.exists():
+            try:
+                self.rows = json.loads(jp.read_text())
+            except (OSError, ValueError):
+                self.rows = []
+
+    def truncate_after(self, epoch: int) -> None:
+        self.rows = [r for r in self.rows if r.get("epoch", -1) <= epoch]
+
+    def append(self, row: dict[str, Any]) -> None:
+        self.rows.append(row)
+        self.flush()
+
+    def flush(self) -> None:
+        atomic_write_bytes(self.folder / "metrics.json", json.dumps(self.rows, indent=1).encode())
+        keys: list[str] = []
+        for r in self.rows:
+            keys += [k for k in r if k not in keys]
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=keys)
+        w.writeheader()
+        w.writerows(self.rows)
+        atomic_write_bytes(self.folder / "metrics.csv", buf.getvalue().encode())
+
+
+def save_training_state(path: Path, checkpoint: dict[str, Any], train_state: dict[str, Any]) -> None:
+    """One atomic file: a loadable model checkpoint plus what resume needs."""
+    obj = dict(checkpoint)
+    obj["train_state"] = train_state
+    atomic_save(obj, path)
+
+
+__all__ = ["DistInfo", "setup_distributed", "cleanup_distributed", "seed_everything", "prepare_run_dir", "MetricsLog",
+           "save_training_state"]

@@ -1,0 +1,396 @@
+"""Fine-tune the EdgeSAM segmenter on crack masks (``crackess train segmenter``).
+
+The paper's recipe (Section IV-C): ConvLoRA rank 8 on the image encoder's SE
+and channel-mixer convs, DiceFocal loss, Adam lr 1e-4 without weight decay,
+batch 4, 100 epochs, ground-truth box prompts. Each training sample is one
+image with one of its crack boxes (jittered); the target is the crack mask
+inside that box.
+
+Runs on one process or under ``torchrun`` (DDP; gloo on CPU, nccl on GPU).
+Every epoch writes ``last.pt`` (and ``best.pt`` when validation improves)
+atomically; ``--resume`` continues from ``last.pt``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+from torch.utils.data.distributed import DistributedSampler
+from tqdm import tqdm
+
+from ..data.augment import default_train_augment
+from ..data.boxes import gt_box_prompts, jitter_boxes
+from ..data.datasets import open_dataset
+from ..errors import CheckpointError, InputError
+from ..layers.lora import inject_conv_lora, lora_parameter_count, trainable_parameter_count
+from ..segment.edge_sam import EdgeSAM
+from ..segment.transforms import get_preprocess_shape, resize_longest_side
+from ..weights import make_checkpoint, read_checkpoint
+from .common import DistInfo, MetricsLog, cleanup_distributed, prepare_run_dir, save_training_state, seed_everything, \
+    setup_distributed
+from .losses import DiceFocalLoss
+
+MODES = ("lora", "full", "decoder")
+
+
+@dataclass
+class SegmenterTrainConfig:
+    """Settings of one fine-tuning run; defaults are the paper's."""
+
+    data: Sequence[str] | Dataset
+    out: str
+    val: Sequence[str] | Dataset | None = None
+    checkpoint: str | None = None
+    mode: str = "lora"
+    rank: int = 8
+    train_bn: bool = False
+    train_decoder: bool = False
+    epochs: int = 100
+    batch_size: int = 4
+    lr: float = 1e-4
+    img_size: int = 1024
+    amp: str = "auto"
+    device: str = "auto"
+    seed: int = 0
+    workers: int = 0
+    augment: bool = True
+    box_jitter: bool = True
+    max_steps: int | None = None
+    max_val: int | None = None
+    resume: bool = False
+    progress: bool = True
+    data_root: str | None = None
+    log_seen: bool = False
+    extra: dict = field(default_factory=dict)
+
+
+class _Indexed(Dataset):
+    """Yields ``(index, sample)`` so per-sample randomness can be seeded by index."""
+
+    def __init__(self, ds):
+        self.ds = ds
+
+    def __len__(self):
+        return len(self.ds)
+
+    def __getitem__(self, i):
+        return i, self.ds[i]
+
+
+def _collate(items):
+    return items
+
+
+@dataclass
+class Batch:
+    """A model-ready batch. ``images``: ``(B, 3, S, S)`` normalised and padded;
+    ``boxes``: ``(B, 4)`` XYXY in the model frame; ``targets``: ``(B, 1, S, S)``
+    soft crack masks in [0, 1] (zero outside the prompt box and in the padding)."""
+
+    images: torch.Tensor
+    boxes: torch.Tensor
+    targets: torch.Tensor
+
+
+def make_batch(items, model: EdgeSAM, seed: int, epoch: int, jitter: bool, device) -> Batch:
+    """Resize every sample to the model frame and pick one box prompt per sample."""
+    s = model.img_size
+    imgs, boxes, targets = [], [], []
+    for index, sample in items:
+        h, w = sample.mask.shape
+        nh, nw = get_preprocess_shape(h, w, s)
+        img = resize_longest_side(sample.image, s)
+        # Area-resized soft targets keep one-pixel cracks that nearest-neighbour would drop.
+        m = np.clip(cv2_resize_area(sample.mask.astype(np.float32), nw, nh), 0.0, 1.0)
+        rng = np.random.default_rng((seed, epoch, index, 7))
+        cand = gt_box_prompts(sample.mask)
+        if len(cand) == 0:
+            box = np.array([0, 0, w, h], np.float32)
+        else:
+            box = cand[rng.integers(len(cand))]
+            if jitter:
+                box = jitter_boxes(box[None], rng, image_size=(h, w))[0]
+        sx, sy = nw / w, nh / h
+        bm = np.array([box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy], np.float32)
+        x0, y0 = int(math.floor(bm[0])), int(math.floor(bm[1]))
+        x1, y1 = int(math.ceil(bm[2])), int(math.ceil(bm[3]))
+        inside = np.zeros_like(m)
+        inside[max(y0, 0):y1, max(x0, 0):x1] = 1.0
+        t = np.zeros((s, s), np.float32)
+        t[:nh, :nw] = m * inside
+        imgs.append(torch.from_numpy(np.array(img, copy=True)).permute(2, 0, 1).float())
+        boxes.append(torch.from_numpy(bm))
+        targets.append(torch.from_numpy(t))
+    x = torch.stack([model.preprocess(i[None].to(device))[0] for i in imgs])
+    return Batch(x, torch.stack(boxes).to(device), torch.stack(targets)[:, None].to(device))
+
+
+def cv2_resize_area(a: np.ndarray, w: int, h: int) -> np.ndarray:
+    import cv2
+
+    if a.shape == (h, w):
+        return a
+    return cv2.resize(a, (w, h), interpolation=cv2.INTER_AREA)
+
+
+class SegmenterForTraining(nn.Module):
+    """encoder -> prompt encoder -> decoder on a batch; returns ``(B, 1, S, S)`` logits."""
+
+    def __init__(self, model: EdgeSAM):
+        super().__init__()
+        self.model = model
+
+    def forward(self, images: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+        emb = self.model.image_encoder(images)
+        low, _ = self.model.decode(emb, boxes=boxes, multimask_output=False)
+        return F.interpolate(low, images.shape[-2:], mode="bilinear", align_corners=False)
+
+
+def build_model(cfg: SegmenterTrainConfig, log) -> tuple[EdgeSAM, dict[str, int]]:
+    if cfg.mode not in MODES:
+        raise InputError(f"mode must be one of {MODES}, got {cfg.mode!r}")
+    if cfg.checkpoint:
+        model = EdgeSAM.from_checkpoint(cfg.checkpoint, img_size=cfg.img_size)
+        if hasattr(model.image_encoder, "_lora_config"):
+            raise CheckpointError("the starting checkpoint already has ConvLoRA adapters; pass the base model")
+    else:
+        model = EdgeSAM(img_size=cfg.img_size)
+        if cfg.mode == "lora":
+            log("warning: no --checkpoint; ConvLoRA on random weights only makes sense as a smoke test. "
+                "Pass the official edge_sam.pth, or use --mode full to train from scratch.")
+    enc_total = sum(p.numel() for p in model.image_encoder.parameters())
+    for p in model.parameters():
+        p.requires_grad_(cfg.mode == "full")
+    if cfg.mode == "lora":
+        inject_conv_lora(model.image_encoder, rank=cfg.rank, train_bn=cfg.train_bn)
+    if cfg.mode == "decoder" or cfg.train_decoder:
+        for p in model.mask_decoder.parameters():
+            p.requires_grad_(True)
+    counts = {
+        "encoder_params": enc_total,
+        "lora_params": lora_parameter_count(model.image_encoder),
+        "trainable_encoder": trainable_parameter_count(model.image_encoder),
+        "trainable_total": trainable_parameter_count(model),
+    }
+    return model, counts
+
+
+def summary_lines(cfg: SegmenterTrainConfig, counts: dict[str, int], n_train: int, n_val: int, dist: DistInfo) -> list[str]:
+    lines = [
+        f"segmenter fine-tuning: mode={cfg.mode} rank={cfg.rank if cfg.mode == 'lora' else '-'} "
+        f"train_bn={cfg.train_bn} img_size={cfg.img_size} device={dist.device} world={dist.world_size}",
+        f"  encoder parameters (frozen base): {counts['encoder_params']:,}",
+        f"  ConvLoRA parameters:              {counts['lora_params']:,}",
+        f"  trainable in the encoder:         {counts['trainable_encoder']:,}",
+        f"  trainable in total:               {counts['trainable_total']:,}",
+        f"  data: {n_train} train / {n_val} val images, batch {cfg.batch_size} per process, "
+        f"{cfg.epochs} epochs, Adam lr {cfg.lr:g}",
+    ]
+    if cfg.mode == "lora":
+        lines.append("  note: the paper's Table 4 lists 46,992 trainable parameters; that equals the encoder's "
+                     "BatchNorm affine parameters, not rank-8 ConvLoRA (265,600). See docs/finetuning.md.")
+    return lines
+
+
+def _amp_dtype(cfg: SegmenterTrainConfig, device: torch.device):
+    if cfg.amp == "off":
+        return None
+    if cfg.amp == "auto":
+        return torch.float16 if device.type == "cuda" else None
+    if cfg.amp in ("fp16", "bf16"):
+        if cfg.amp == "fp16" and device.type != "cuda":
+            raise InputError("--amp fp16 needs a CUDA device; use bf16 on CPU")
+        return torch.float16 if cfg.amp == "fp16" else torch.bfloat16
+    raise InputError(f"amp must be auto, off, fp16 or bf16, got {cfg.amp!r}")
+
+
+def train_segmenter(cfg: SegmenterTrainConfig) -> dict[str, Any]:
+    """Run the fine-tuning; returns the final summary (also in ``summary.json``)."""
+    if cfg.batch_size < 1 or cfg.epochs < 1:
+        raise InputError("batch_size and epochs must be >= 1")
+    dinfo = setup_distributed(cfg.device)
+    try:
+        return _train(cfg, dinfo)
+    finally:
+        cleanup_distributed()
+
+
+def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
+    import torch.distributed as dist
+
+    log = (lambda msg: print(msg, flush=True)) if dinfo.is_main else (lambda msg: None)
+    out = prepare_run_dir(cfg.out) if dinfo.is_main else Path(cfg.out)
+    seed_everything(cfg.seed)
+    train_ds = _dataset(cfg.data, cfg, default_train_augment() if cfg.augment else None)
+    val_ds = _dataset(cfg.val, cfg, None) if cfg.val else None
+    model, counts = build_model(cfg, log)
+    model.to(dinfo.device)
+    for line in summary_lines(cfg, counts, len(train_ds), len(val_ds) if val_ds else 0, dinfo):
+        log(line)
+
+    params = [p for p in model.parameters() if p.requires_grad]
+    if not params:
+        raise InputError("nothing to train: every parameter is frozen")
+    optimizer = torch.optim.Adam(params, lr=cfg.lr, weight_decay=0.0)
+    amp_dtype = _amp_dtype(cfg, dinfo.device)
+    scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
+    loss_fn = DiceFocalLoss()
+
+    metrics_log = MetricsLog(out) if dinfo.is_main else None
+    start_epoch, best, history = 0, -1.0, []
+    last_path, best_path = out / "last.pt", out / "best.pt"
+    if cfg.resume and last_path.exists():
+        state = read_checkpoint(last_path)
+        ts = state.get("train_state")
+        if not ts:
+            raise CheckpointError(f"{last_path} has no training state to resume from")
+        _load_trainable(model, state["state_dict"])
+        optimizer.load_state_dict(ts["optimizer"])
+        start_epoch, best = int(ts["epoch"]) + 1, float(ts["best"])
+        log(f"resumed from {last_path} (epoch {ts['epoch']} done, best val dice {best:.4f})")
+        if metrics_log is not None:
+            metrics_log.truncate_after(ts["epoch"])
+
+    net: nn.Module = SegmenterForTraining(model)
+    if dinfo.distributed:
+        net = nn.parallel.DistributedDataParallel(
+            net, device_ids=[dinfo.device.index] if dinfo.device.type == "cuda" else None,
+            find_unused_parameters=cfg.mode == "full",
+        )
+    sampler = DistributedSampler(_Indexed(train_ds), num_replicas=dinfo.world_size, rank=dinfo.rank,
+                                 shuffle=True, seed=cfg.seed, drop_last=True)
+    loader = DataLoader(_Indexed(train_ds), batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers,
+                        collate_fn=_collate, drop_last=True)
+    if len(loader) == 0:
+        raise InputError(f"{len(train_ds)} training images are fewer than one global batch of "
+                         f"{cfg.batch_size * dinfo.world_size}")
+
+    summary: dict[str, Any] = {}
+    for epoch in range(start_epoch, cfg.epochs):
+        sampler.set_epoch(epoch)
+        train_ds.set_epoch(epoch)
+        _set_train_mode(model, cfg)
+        t0, seen, loss_sum, steps = time.perf_counter(), 0, 0.0, 0
+        n_steps = len(loader) if cfg.max_steps is None else min(len(loader), cfg.max_steps)
+        bar = tqdm(total=n_steps, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not (cfg.progress and dinfo.is_main),
+                   dynamic_ncols=True, leave=False)
+        seen_idx: list[int] = []
+        for items in loader:
+            if steps >= n_steps:
+                break
+            seen_idx += [int(i) for i, _ in items]
+            batch = make_batch(items, model, cfg.seed, epoch, cfg.box_jitter, dinfo.device)
+            with torch.autocast(dinfo.device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+                logits = net(batch.images, batch.boxes)
+            loss = loss_fn(logits.float(), batch.targets)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"loss became {loss.item()} at epoch {epoch + 1} step {steps + 1}")
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.step(optimizer)
+            scaler.update()
+            steps += 1
+            seen += len(items) * dinfo.world_size
+            loss_sum += loss.item()
+            bar.set_postfix(loss=f"{loss_sum / steps:.4f}", img_s=f"{seen / (time.perf_counter() - t0):.2f}")
+            bar.update(1)
+        bar.close()
+        if cfg.log_seen:
+            import json
+
+            from ..weights import atomic_write_bytes
+
+            atomic_write_bytes(Path(cfg.out) / f"seen_rank{dinfo.rank}_epoch{epoch}.json", json.dumps(seen_idx).encode())
+        train_loss = loss_sum / max(steps, 1)
+        if dinfo.distributed:
+            t = torch.tensor([train_loss], device=dinfo.device)
+            dist.all_reduce(t)
+            train_loss = float(t) / dinfo.world_size
+        row: dict[str, Any] = {"epoch": epoch, "train_loss": train_loss, "steps": steps,
+                               "img_per_s": seen / max(time.perf_counter() - t0, 1e-9)}
+        if val_ds is not None and dinfo.is_main:
+            from .evaluate import evaluate_segmenter
+
+            rep = evaluate_segmenter(model, val_ds, max_images=cfg.max_val, progress=False)
+            row.update({f"val_{k}": v for k, v in rep.flat().items()})
+        val_dice = row.get("val_dice_per_image", -train_loss)
+        if dinfo.is_main:
+            improved = val_dice > best
+            best = max(best, val_dice)
+            ckpt = _checkpoint(model, cfg, counts, epoch)
+            save_training_state(last_path, ckpt, {"optimizer": optimizer.state_dict(), "epoch": epoch, "best": best,
+                                                  "config": _plain(cfg)})
+            if improved:
+                from ..weights import atomic_save
+
+                atomic_save(ckpt, best_path)
+            metrics_log.append(row)
+            log(f"epoch {epoch + 1}/{cfg.epochs}: loss {train_loss:.4f}" +
+                (f", val dice {row['val_dice_per_image']:.4f} (per image) / {row['val_dice_pooled']:.4f} (pooled)"
+                 if "val_dice_per_image" in row else ""))
+        history.append(row)
+        if dinfo.distributed:
+            dist.barrier()
+    summary = {"epochs_run": len(history), "history": history, "counts": counts, "best_val_dice": best,
+               "out": str(out)}
+    if dinfo.is_main:
+        import json
+
+        from ..weights import atomic_write_bytes
+
+        atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=1, default=str).encode())
+    return summary
+
+
+def _dataset(spec, cfg: SegmenterTrainConfig, transform):
+    """Dataset specs are opened here; a ready dataset object is used as it is."""
+    if isinstance(spec, Dataset):
+        return spec
+    return open_dataset(list(spec) if not isinstance(spec, str) else spec, data_root=cfg.data_root, seed=cfg.seed,
+                        transform=transform)
+
+
+def _set_train_mode(model: EdgeSAM, cfg: SegmenterTrainConfig) -> None:
+    model.train()
+    if cfg.mode != "full" and not cfg.train_bn:
+        # A frozen backbone keeps its running BatchNorm statistics; batch
+        # statistics of 4 crack crops would drift them away from the pretrained ones.
+        model.image_encoder.eval()
+
+
+def _load_trainable(model: EdgeSAM, sd: dict[str, torch.Tensor]) -> None:
+    own = model.state_dict()
+    missing = [k for k in own if k not in sd and not k.endswith("num_batches_tracked")]
+    if missing:
+        raise CheckpointError(f"resume checkpoint lacks {len(missing)} keys, e.g. {missing[:3]}")
+    model.load_state_dict({k: sd.get(k, own[k]) for k in own})
+
+
+def _checkpoint(model: EdgeSAM, cfg: SegmenterTrainConfig, counts: dict, epoch: int) -> dict[str, Any]:
+    config = {"upsample_mode": model.image_encoder.upsample_mode, "img_size": model.img_size}
+    if getattr(model.image_encoder, "_lora_config", None):
+        config["lora"] = dict(model.image_encoder._lora_config)
+    data = cfg.data if isinstance(cfg.data, (str, list, tuple)) else repr(cfg.data)
+    meta = {"epoch": epoch, "mode": cfg.mode, "data": data, "counts": counts}
+    return make_checkpoint("edgesam", model.state_dict(), config, meta)
+
+
+def _plain(cfg: SegmenterTrainConfig) -> dict:
+    """Config as plain data (weights-only loadable); dataset objects become their repr."""
+    out = {}
+    for f in fields(cfg):
+        v = getattr(cfg, f.name)
+        out[f.name] = repr(v) if isinstance(v, Dataset) else (list(v) if isinstance(v, tuple) else v)
+    return out
+
+
+__all__ = ["SegmenterTrainConfig", "train_segmenter", "make_batch", "SegmenterForTraining", "build_model"]

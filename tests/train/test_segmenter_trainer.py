@@ -1,0 +1,108 @@
+"""The segmenter trainer: learns on real images, resumes after kill -9, runs under DDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from crackess.segment import EdgeSAM
+from crackess.train.segmenter import SegmenterTrainConfig, train_segmenter
+
+SET = "uav_crack_kaggle:train"
+
+
+def _env(data_dir):
+    env = dict(os.environ)
+    env["CRACKESS_DATA"] = str(data_dir)
+    env["OMP_NUM_THREADS"] = "1"
+    return env
+
+
+def test_a_few_steps_on_real_images_make_the_loss_fall(tmp_path, data_dir, one_thread):
+    from crackess.data.datasets import open_dataset
+
+    ds = open_dataset(SET, data_root=data_dir)
+    ds.pairs = ds.pairs[:6]  # the same 6 images every epoch: a falling loss means they are being learnt
+    cfg = SegmenterTrainConfig(data=ds, out=str(tmp_path / "run"), mode="full", epochs=6, batch_size=2,
+                               lr=5e-4, img_size=128, max_steps=3, augment=False, box_jitter=False,
+                               progress=False)
+    summary = train_segmenter(cfg)
+    losses = [r["train_loss"] for r in summary["history"]]
+    print("losses", [round(x, 4) for x in losses])
+    assert losses[-1] < losses[0] - 0.02
+    m = EdgeSAM.from_checkpoint(tmp_path / "run" / "last.pt")
+    assert m.img_size == 128
+
+
+def _train_cmd(out, *extra):
+    return [sys.executable, "-m", "crackess", "train", "segmenter", "--data", SET, "--out", str(out),
+            "--img-size", "64", "--batch-size", "2", "--no-progress", *extra]
+
+
+def test_resume_after_kill_9_mid_epoch(tmp_path, data_dir):
+    out = tmp_path / "run"
+    cmd = _train_cmd(out, "--epochs", "3", "--max-steps", "6", "--mode", "decoder")
+    proc = subprocess.Popen(cmd, env=_env(data_dir), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    deadline = time.time() + 240
+    try:
+        while time.time() < deadline:
+            mj = out / "metrics.json"
+            if mj.exists() and len(json.loads(mj.read_text())) >= 1:
+                break
+            if proc.poll() is not None:
+                pytest.fail("trainer exited early:\n" + proc.stdout.read().decode())
+            time.sleep(0.05)
+        else:
+            pytest.fail("no epoch finished in time")
+        time.sleep(0.5)  # inside epoch 2 now
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    # Whatever the moment of the kill, last.pt loads and no temp file is mistaken for it.
+    state = torch.load(out / "last.pt", weights_only=True)
+    done = state["train_state"]["epoch"]
+    assert done in (0, 1)
+    EdgeSAM.from_checkpoint(out / "last.pt")
+    res = subprocess.run(cmd + ["--resume"], env=_env(data_dir), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "resumed from" in res.stdout
+    rows = json.loads((out / "metrics.json").read_text())
+    assert [r["epoch"] for r in rows] == [0, 1, 2]
+    final = torch.load(out / "last.pt", weights_only=True)
+    assert final["train_state"]["epoch"] == 2
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_ddp_two_gloo_processes_match_one_process(tmp_path, data_dir):
+    common = ["--epochs", "1", "--max-steps", "2", "--rank", "4", "--log-seen", "--lr", "1e-3"]
+    one = subprocess.run(_train_cmd(tmp_path / "one", *common[:], "--batch-size", "4"), env=_env(data_dir),
+                         capture_output=True, text=True, timeout=300)
+    assert one.returncode == 0, one.stdout + one.stderr
+    two = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
+         "-m", "crackess", "train", "segmenter", "--data", SET, "--out", str(tmp_path / "two"), "--img-size", "64",
+         "--no-progress", "--batch-size", "2", *common],
+        env=_env(data_dir), capture_output=True, text=True, timeout=300,
+    )
+    assert two.returncode == 0, two.stdout + two.stderr
+    r0 = json.loads((tmp_path / "two" / "seen_rank0_epoch0.json").read_text())
+    r1 = json.loads((tmp_path / "two" / "seen_rank1_epoch0.json").read_text())
+    single = json.loads((tmp_path / "one" / "seen_rank0_epoch0.json").read_text())
+    assert len(r0) == len(r1) == 4 and not set(r0) & set(r1)
+    assert sorted(r0 + r1) == sorted(single)
+    a = torch.load(tmp_path / "one" / "last.pt", weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "two" / "last.pt", weights_only=True)["state_dict"]
+    lora = [k for k in a if k.endswith("lora_B")]
+    assert lora and all(a[k].abs().sum() > 0 for k in lora)  # training moved the adapters
+    worst = max((a[k] - b[k]).abs().max().item() for k in a if a[k].is_floating_point())
+    print(f"1 process vs 2 gloo processes: max weight difference {worst:.2e}")
+    assert worst <= 1e-5
