@@ -467,6 +467,10 @@ def load_yolov8(path: str | os.PathLike):
 
     try:
         obj = read_checkpoint(path)
+    except (IndexError, TypeError, struct.error, MemoryError, RecursionError, UnicodeDecodeError) as exc:
+        # read_checkpoint does not map every way a garbage legacy pickle can fail
+        raise CheckpointError(f"{Path(path).name} is corrupt or not a torch checkpoint "
+                              f"({type(exc).__name__}: {str(exc)[:200]})") from None
     except UnsafeCheckpointError:
         # torch's weights-only loader refused a global; trainer files always need that.
         # The restricted unpickler re-reads the file and refuses anything off its own list.
