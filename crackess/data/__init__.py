@@ -1,1 +1,37 @@
-"""crackess.data"""
+"""crackess.data: reading images and masks, datasets, augmentations, crack boxes.
+
+See ``docs/data.md`` for the layouts, conversion rules and the crack rule.
+"""
+
+from .augment import ColorJitter, Compose, RandomFlip, RandomRot90, RandomScaleCrop, Resize, default_train_augment
+from .boxes import gt_box_prompts, jitter_boxes, label_cracks, mask_to_boxes
+from .datasets import CombinedDataset, CrackDataset, FolderPairDataset, KhanhhaDataset, PairDataset, open_dataset
+from .io import MAX_PIXELS, as_bool_mask, as_rgb_uint8, read_image, read_mask, write_png_atomic
+from .sample import Sample
+
+__all__ = [
+    "Sample",
+    "MAX_PIXELS",
+    "read_image",
+    "read_mask",
+    "as_rgb_uint8",
+    "as_bool_mask",
+    "write_png_atomic",
+    "PairDataset",
+    "CrackDataset",
+    "KhanhhaDataset",
+    "FolderPairDataset",
+    "CombinedDataset",
+    "open_dataset",
+    "Compose",
+    "RandomFlip",
+    "RandomRot90",
+    "RandomScaleCrop",
+    "Resize",
+    "ColorJitter",
+    "default_train_augment",
+    "label_cracks",
+    "mask_to_boxes",
+    "gt_box_prompts",
+    "jitter_boxes",
+]
