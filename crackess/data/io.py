@@ -49,7 +49,6 @@ Mask rules (:func:`read_mask`, :func:`as_bool_mask`)
 
 from __future__ import annotations
 
-import io
 import os
 import warnings
 from pathlib import Path
@@ -226,40 +225,48 @@ def _png_depth_and_colour(head: bytes) -> tuple[int, int] | None:
     return head[24], head[25]
 
 
-def _open_checked(p: Path, what: str, max_pixels: int) -> tuple[Image.Image, bytes]:
-    data = p.read_bytes()
+def _decode(p: Path, what: str, max_pixels: int) -> np.ndarray:
+    """Header check, full decode and mode handling: (H, W) or (H, W, C) uint8/uint16/bool, alpha kept.
+
+    The file is opened lazily, so an oversized header is refused before any
+    pixel data is read, let alone decoded.
+    """
+    with open(p, "rb") as f:
+        head = f.read(512)
     try:
         with warnings.catch_warnings():
             # Pillow warns above its own (lower) limit; ours is checked below.
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            im = Image.open(io.BytesIO(data))
+            im = Image.open(p)
     except Image.DecompressionBombError as exc:
-        raise ImageReadError(f"{what} {p} is too large to decode ({exc})") from None
-    except Exception as exc:  # Pillow raises UnidentifiedImageError, SyntaxError, struct.error ...
-        kind = "a text file" if _looks_like_text(data) else "not a recognised image format"
-        raise ImageReadError(f"{what} {p} cannot be read: {kind} ({type(exc).__name__})") from None
-    w, h = im.size
-    if w <= 0 or h <= 0:
-        raise ImageReadError(f"{what} {p} declares an empty size {w}x{h}")
-    if w * h > max_pixels:
         raise ImageReadError(
-            f"{what} {p} declares {w}x{h} = {w * h / 1e6:.1f} MP, above the limit of "
-            f"{max_pixels / 1e6:.0f} MP (possible decompression bomb); nothing was decoded"
-        )
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            im.load()
-    except Exception as exc:
-        raise ImageReadError(
-            f"{what} {p} is corrupt or truncated ({im.format or 'unknown'} {w}x{h}): "
-            f"{type(exc).__name__}: {str(exc)[:200]}"
+            f"{what} {p} is too large: it declares more pixels than Pillow will decode ({exc})"
         ) from None
-    return im, data
+    except Exception as exc:  # Pillow raises UnidentifiedImageError, SyntaxError, struct.error ...
+        kind = "a text file" if _looks_like_text(head) else "not a recognised image format"
+        raise ImageReadError(f"{what} {p} cannot be read: {kind} ({type(exc).__name__})") from None
+    with im:
+        w, h = im.size
+        if w <= 0 or h <= 0:
+            raise ImageReadError(f"{what} {p} declares an empty size {w}x{h}")
+        if w * h > max_pixels:
+            raise ImageReadError(
+                f"{what} {p} declares {w}x{h} = {w * h / 1e6:.1f} MP, above the limit of "
+                f"{max_pixels / 1e6:.0f} MP (possible decompression bomb); nothing was decoded"
+            )
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                im.load()
+        except Exception as exc:
+            raise ImageReadError(
+                f"{what} {p} is corrupt or truncated ({im.format or 'unknown'} {w}x{h}): "
+                f"{type(exc).__name__}: {str(exc)[:200]}"
+            ) from None
+        return _pil_to_array(im, head, p, what)
 
 
-def _looks_like_text(data: bytes) -> bool:
-    head = data[:512]
+def _looks_like_text(head: bytes) -> bool:
     if not head:
         return False
     try:
@@ -269,14 +276,15 @@ def _looks_like_text(data: bytes) -> bool:
     return all(b >= 9 for b in head)
 
 
-def _pil_to_array(im: Image.Image, data: bytes, p: Path, what: str) -> np.ndarray:
+def _pil_to_array(im: Image.Image, head: bytes, p: Path, what: str) -> np.ndarray:
     """Decoded Pillow image -> (H, W) or (H, W, C) uint8/uint16 array, alpha kept."""
     mode = im.mode
-    png = _png_depth_and_colour(data[:32])
+    png = _png_depth_and_colour(head[:32])
     if png is not None and png[0] == 16 and png[1] in (2, 6):
         # Pillow keeps only the high byte of 16-bit colour PNGs; decode with
-        # OpenCV instead so the 16 -> 8 bit rule is the same for every file.
-        arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        # OpenCV instead (Pillow has already proved the file whole) so the
+        # 16 -> 8 bit rule is the same for every file.
+        arr = cv2.imdecode(np.fromfile(p, np.uint8), cv2.IMREAD_UNCHANGED)
         if arr is None or arr.dtype != np.uint16 or arr.ndim != 3:
             raise ImageReadError(f"{what} {p}: cannot decode 16-bit colour PNG")
         code = cv2.COLOR_BGRA2RGBA if arr.shape[2] == 4 else cv2.COLOR_BGR2RGB
@@ -314,8 +322,7 @@ def read_image(path: str | os.PathLike, *, max_pixels: int = MAX_PIXELS) -> np.n
             size above ``max_pixels`` (checked before decoding).
     """
     p = _check_file(path, "image")
-    im, data = _open_checked(p, "image", max_pixels)
-    arr = _pil_to_array(im, data, p, "image")
+    arr = _decode(p, "image", max_pixels)
     return as_rgb_uint8(arr, name=f"image {p.name}")
 
 
@@ -329,8 +336,7 @@ def read_mask(path: str | os.PathLike, *, max_pixels: int = MAX_PIXELS) -> np.nd
         ImageReadError: as :func:`read_image`.
     """
     p = _check_file(path, "mask")
-    im, data = _open_checked(p, "mask", max_pixels)
-    a = _pil_to_array(im, data, p, "mask")
+    a = _decode(p, "mask", max_pixels)
     if a.dtype == bool:
         return a if a.ndim == 2 else a.any(axis=2)
     if a.ndim == 3:
