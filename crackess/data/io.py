@@ -39,7 +39,9 @@ Mask rules (:func:`read_mask`, :func:`as_bool_mask`)
 ----------------------------------------------------
 - A file mask is crack where its value is above half the range (> 127 for
   8-bit, > 32767 for 16-bit). Colour masks use the largest colour channel, so
-  a red, green or white annotation all count; alpha is ignored.
+  a red, green or white annotation all count; alpha is ignored, unless every
+  colour value is 0 and alpha varies (an annotation drawn only in alpha),
+  where alpha is the mask.
 - **0/1 masks**: a mask whose values are all 0 or 1 (and not all 0) is read as
   a label map, 1 = crack. Without this rule such files would silently read as
   empty.
@@ -340,8 +342,13 @@ def read_mask(path: str | os.PathLike, *, max_pixels: int = MAX_PIXELS) -> np.nd
     if a.dtype == bool:
         return a if a.ndim == 2 else a.any(axis=2)
     if a.ndim == 3:
-        colour = a[:, :, :3] if a.shape[2] >= 3 else a[:, :, :1]
-        a = colour.max(axis=2)
+        n_colour = 3 if a.shape[2] >= 3 else 1
+        colour = a[:, :, :n_colour].max(axis=2)
+        has_alpha = a.shape[2] in (2, 4)
+        if has_alpha and not colour.any() and a[:, :, -1].min() != a[:, :, -1].max():
+            # Black everywhere, drawn only in alpha: some tools annotate that way.
+            colour = a[:, :, -1]
+        a = colour
     half = 32767 if a.dtype == np.uint16 else 127
     hi = int(a.max())
     if hi == 1:

@@ -103,6 +103,14 @@ def test_mask_rules(tmp_path):
     red[0, 0] = (255, 0, 0)
     Image.fromarray(red).save(tmp_path / "red.png")
     assert read_mask(tmp_path / "red.png").tolist() == [[True, False], [False, False]]
+    alpha_only = np.zeros((2, 2, 4), np.uint8)
+    alpha_only[1, 0, 3] = 255
+    Image.fromarray(alpha_only, "RGBA").save(tmp_path / "alpha.png")
+    assert read_mask(tmp_path / "alpha.png").tolist() == [[False, False], [True, False]]
+    white_on_opaque = np.full((2, 2, 4), 255, np.uint8)
+    white_on_opaque[0, :, :3] = 0
+    Image.fromarray(white_on_opaque, "RGBA").save(tmp_path / "rgba.png")
+    assert read_mask(tmp_path / "rgba.png").tolist() == [[False, False], [True, True]]
     cv2.imwrite(str(tmp_path / "m16.png"), np.array([[0, 65535, 30000]], np.uint16))
     assert read_mask(tmp_path / "m16.png").tolist() == [[False, True, False]]
     jpg = np.zeros((16, 16), np.uint8)
