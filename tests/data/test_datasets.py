@@ -74,8 +74,12 @@ def test_dataset_errors_on_shared_data(data_dir):
         open_dataset("crack5000", data_root=data_dir)
 
 
-def test_verify_real_set(data_dir):
-    CrackDataset(data_dir / "uav75", "val").verify()
+@pytest.mark.parametrize("name, n", [("crack500_448", 600), ("uav_crack_kaggle", 315), ("uav75", 75),
+                                     ("crackforest_cfd", 118)])
+def test_every_shared_set_opens_and_verifies(data_dir, name, n):
+    ds = open_dataset(name, data_root=data_dir)
+    assert len(ds) == n
+    ds.verify()  # every image/mask pair has equal sizes, from the headers
 
 
 def test_augmentation_is_seeded_per_item_and_epoch(data_dir):
