@@ -8,6 +8,15 @@ import torch
 from crackess.detect import YOLOv8
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _single_thread():
+    """The machines these run on have two shared cores; one thread avoids oversubscription."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def yolo_dir(fixtures_dir):
     return fixtures_dir / "yolov8"
