@@ -27,6 +27,7 @@ the zip members with :func:`torch.frombuffer`, with bounds checks, never via
 from __future__ import annotations
 
 import collections
+import io
 import math
 import os
 import pickle
@@ -42,6 +43,8 @@ from ..errors import CheckpointError, CheckpointMismatchError, UnsafeCheckpointE
 from ..weights import extract_state_dict, is_crackess_checkpoint, load_state_dict_checked, read_checkpoint
 
 ARCH = "yolov8"
+# A v8 model's object pickle is ~100 KB; the tensors live in separate members.
+MAX_PICKLE_BYTES = 64 * 1024 * 1024
 
 
 # --------------------------------------------------------------------------- inert stand-ins
@@ -278,13 +281,18 @@ class TrainerUnpickler(pickle.Unpickler):
         if key in self._storages:
             return self._storages[key]
         member = f"{self._prefix}data/{key}"
+        itemsize = torch.empty((), dtype=stype.dtype).element_size()
         try:
-            raw = self._zip.read(member)
+            info = self._zip.getinfo(member)
+            # checked before reading, so a compressed member cannot inflate into memory first
+            if info.file_size != numel * itemsize:
+                raise CheckpointError(f"tensor data {member!r} holds {info.file_size} bytes, "
+                                      f"expected {numel * itemsize}")
+            raw = self._zip.read(info)
         except KeyError:
             raise CheckpointError(f"tensor data {member!r} is missing from the archive: file is truncated") from None
         except (zipfile.BadZipFile, OSError, EOFError) as exc:
             raise CheckpointError(f"cannot read tensor data {member!r}: {exc}") from None
-        itemsize = torch.empty((), dtype=stype.dtype).element_size()
         if len(raw) != numel * itemsize:
             raise CheckpointError(f"tensor data {member!r} holds {len(raw)} bytes, expected {numel * itemsize}")
         t = torch.frombuffer(bytearray(raw), dtype=stype.dtype) if raw else torch.empty(0, dtype=stype.dtype)
@@ -357,11 +365,11 @@ def unpickle_trainer_file(path: str | os.PathLike) -> tuple[Any, list[str]]:
         if order != "little":
             raise CheckpointError(f"{p.name}: byte order {order!r} is not supported")
         try:
+            if zf.getinfo(prefix + "data.pkl").file_size > MAX_PICKLE_BYTES:
+                raise CheckpointError(f"{p.name}: data.pkl is larger than {MAX_PICKLE_BYTES} bytes; refusing")
             data = zf.read(prefix + "data.pkl")
         except (zipfile.BadZipFile, OSError, EOFError) as exc:
             raise CheckpointError(f"{p.name}: cannot read data.pkl: {exc}") from None
-        import io
-
         up = TrainerUnpickler(io.BytesIO(data), zf, prefix)
         try:
             obj = up.load()

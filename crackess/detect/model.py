@@ -290,6 +290,8 @@ class YOLOv8(nn.Module):
         self.scale, self.nc = scale, nc
         self.names = dict(names) if names is not None else {i: ("crack" if nc == 1 else f"class{i}") for i in range(nc)}
         self.imgsz = int(imgsz)
+        #: where the weights came from; filled by :meth:`from_checkpoint`
+        self.checkpoint_info: dict = {}
         ch = lambda c: scaled_channels(c, spec)  # noqa: E731
         rep = lambda n: scaled_repeats(n, spec)  # noqa: E731
         c = [ch(x) for x in (64, 128, 256, 512, 1024)]

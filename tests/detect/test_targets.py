@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from crackess.data.io import read_image, read_mask
+from crackess.data.io import read_mask
 from crackess.detect.targets import crack_boxes, place, targets_from_boxes
 
 

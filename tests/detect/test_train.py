@@ -8,7 +8,6 @@ import shutil
 
 import numpy as np
 import pytest
-import torch
 
 import crackess.train.detector as td
 from crackess.cli.main import main
