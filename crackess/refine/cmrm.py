@@ -1,0 +1,529 @@
+"""CMRM as batched tensor code: every step works on ``(B, 1, H, W)`` mask batches.
+
+No Python loop runs over crops, contours or points; every shape is fixed by
+the settings (component capacity, slices, points per map), so the module
+exports to one static ONNX graph. The reference it must agree with is
+:mod:`crackess.refine.reference` (the paper's Algorithms 1 and 2).
+
+Steps, for a batch of masks ``M`` (initial) and ``M'`` (crop re-segmentation),
+all in the same ``H x W`` mask frame:
+
+1. ``diff = M & ~M'``, ``inter = M & M'``.
+2. Erosion by OpenCV's elliptical kernels (sizes 3..31), exact: a pixel
+   survives when, for every kernel row, the horizontal foreground run at
+   that row is long enough (run lengths by prefix doubling, then one
+   comparison per kernel row).
+3. 8-connected components by min-label propagation with pointer jumping.
+4. Up to ``capacity`` components per map: contour area by bit-quad counting
+   (equal to ``cv2.contourArea`` of the external contour for components
+   without holes), bounding rectangles, area filter ``> min_area``.
+5. Algorithm 2 per component: ``n - 1`` column (or row) slices, run centres
+   by prefix-doubling run lengths, the middle centre by a triangular matmul.
+6. Point selection (first / random, farthest, farthest-from-both), with
+   ties broken by the smallest linear index, as in the reference.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import InputError
+from .reference import DEFAULT_MIN_AREA, DEFAULT_SLICES, KERNEL_SIZES, ellipse_kernel
+
+
+# ----------------------------------------------------------------------------- erosion
+@lru_cache(maxsize=None)
+def ellipse_half_widths(size: int) -> tuple[int, ...]:
+    """Half-width of each row of OpenCV's ``size x size`` ellipse, from the centre row outwards.
+
+    Row ``c + r`` spans columns ``c - w(r) .. c + w(r)``; the kernel is checked
+    to be symmetric and row-convex, so erosion can be written per row.
+    """
+    k = ellipse_kernel(size).astype(bool)
+    c = size // 2
+    widths = []
+    for r in range(c + 1):
+        cols = np.flatnonzero(k[c + r])
+        w = int(cols.max() - c) if cols.size else -1
+        row = np.zeros(size, bool)
+        if w >= 0:
+            row[c - w:c + w + 1] = True
+        if not (np.array_equal(k[c + r], row) and np.array_equal(k[c - r], row)):  # pragma: no cover
+            raise RuntimeError(f"ellipse kernel {size} is not symmetric and row-convex")
+        widths.append(w)
+    return tuple(widths)
+
+
+def _shift_fill(x: torch.Tensor, step: int, dim: int, fill: float) -> torch.Tensor:
+    """``x`` moved by ``step`` along ``dim`` (positive: y[p] = x[p - step]); ``fill`` enters."""
+    n = x.shape[dim]
+    if abs(step) >= n:
+        return torch.full_like(x, fill)
+    pad_shape = list(x.shape)
+    pad_shape[dim] = abs(step)
+    pad = torch.full(pad_shape, fill, dtype=x.dtype, device=x.device)
+    if step > 0:
+        return torch.cat([pad, x.narrow(dim, 0, n - step)], dim=dim)
+    return torch.cat([x.narrow(dim, -step, n + step), pad], dim=dim)
+
+
+def horizontal_radius(fg: torch.Tensor) -> torch.Tensor:
+    """For ``(B, H, W)`` 0/1 maps: the largest ``w`` with ``[x - w, x + w]`` all foreground, -1 on background.
+
+    Pixels outside the image count as foreground, so the border never erodes
+    (OpenCV's default border for erosion). Run lengths come from prefix
+    doubling: ``log2(W)`` shifted additions in each direction.
+    """
+    v = fg.float()
+    big = float(4 * fg.shape[-1])
+    a, b = v, v
+    step = 1
+    while step <= fg.shape[-1]:
+        a = a + (a == step).float() * _shift_fill(a, step, -1, big)
+        b = b + (b == step).float() * _shift_fill(b, -step, -1, big)
+        step *= 2
+    return torch.minimum(a, b) - 1
+
+
+def erode_ellipse(fg: torch.Tensor, size: torch.Tensor | int, max_size: int = max(KERNEL_SIZES)) -> torch.Tensor:
+    """Binary erosion of ``(B, 1, H, W)`` maps by OpenCV's elliptical kernel, one size per map.
+
+    ``size`` is an int or a ``(B,)`` tensor of odd sizes. A pixel survives when
+    every kernel row ``r`` finds a long enough horizontal foreground run at
+    row ``y + r``: ``radius(y + r, x) >= w(|r|)``. That is one comparison per
+    kernel row, whatever the kernel size, and equals ``cv2.erode`` exactly.
+    """
+    if fg.dim() != 4 or fg.shape[1] != 1:
+        raise InputError(f"erode_ellipse expects (B, 1, H, W), got {tuple(fg.shape)}")
+    bsz = fg.shape[0]
+    rad = horizontal_radius(fg[:, 0] > 0.5)
+    c_max = max_size // 2
+    table = torch.full((max(KERNEL_SIZES) + 1, 2 * c_max + 1), -1.0)
+    for k in range(1, max_size + 1, 2):
+        for r, w in enumerate(ellipse_half_widths(k)):
+            table[k, c_max + r] = table[k, c_max - r] = float(w)
+    if isinstance(size, int):
+        size = torch.full((bsz,), size, dtype=torch.long)
+    thr = table.to(fg.device)[size.long().to(fg.device)]  # (B, 2c+1); -1 = no constraint at that row
+    big = float(4 * fg.shape[-1])
+    out = torch.ones_like(rad, dtype=torch.bool)
+    for j in range(2 * c_max + 1):
+        r = j - c_max
+        shifted = _shift_fill(rad, -r, 1, big) if r else rad  # radius at row y + r
+        out = out & (shifted >= thr[:, j].reshape(bsz, 1, 1))
+    return (out & (fg[:, 0] > 0.5))[:, None]
+
+
+def erode_bank(fg: torch.Tensor, sizes: tuple[int, ...] = KERNEL_SIZES) -> torch.Tensor:
+    """Erode ``(B, 1, H, W)`` binary maps by every size in ``sizes`` -> ``(B, K, H, W)`` bool."""
+    bsz, k = fg.shape[0], len(sizes)
+    rep = fg[None].expand(k, *fg.shape).reshape(k * bsz, *fg.shape[1:])
+    size = torch.tensor(sizes, device=fg.device)[:, None].expand(k, bsz).reshape(-1)
+    return erode_ellipse(rep, size).reshape(k, bsz, *fg.shape[-2:]).transpose(0, 1)
+
+
+# ----------------------------------------------------------------------------- components
+def _run_lengths_dir(fg: torch.Tensor, dim: int, sign: int) -> torch.Tensor:
+    """Length of the foreground run that ends at each pixel, looking back along ``sign * dim``."""
+    a = fg.float()
+    step = 1
+    while step < fg.shape[dim]:
+        a = a + (a == step).float() * _shift_fill(a, sign * step, dim, 0.0)
+        step *= 2
+    return a
+
+
+def _run_masks(runs: torch.Tensor, length: int) -> list[torch.Tensor]:
+    """``runs > 2**k`` for every doubling step: fixed for a map, reused every round."""
+    out, step = [], 1
+    while step < length:
+        out.append(runs > step)
+        step *= 2
+    return out
+
+
+def _run_min(lab: torch.Tensor, masks: list[torch.Tensor], dim: int, sign: int, big: float) -> torch.Tensor:
+    """Prefix minimum of labels along foreground runs (prefix doubling)."""
+    for k, mask in enumerate(masks):
+        lab = torch.where(mask, torch.minimum(lab, _shift_fill(lab, sign * (1 << k), dim, big)), lab)
+    return lab
+
+
+def connected_components(fg: torch.Tensor, iterations: int | None = None) -> torch.Tensor:
+    """8-connected labels of ``(B, H, W)`` bool maps.
+
+    Each foreground pixel gets the smallest linear index ``y * W + x`` of its
+    component (so a component's *root* is the pixel whose label equals its
+    own index); background gets ``H * W``.
+
+    One round: the minimum label spreads along whole horizontal and vertical
+    foreground runs at once (prefix doubling, log2 of the side in steps),
+    then through the 3x3 neighbourhood (the diagonal links of
+    8-connectivity), then along pointers (``L = L[L]``). A long thin crack
+    therefore needs about as many rounds as it has bends, not as many as it
+    has pixels: real crack masks at 256 x 256 converge in about 10 rounds
+    where plain 3x3 propagation needs about 170 (``docs/cmrm.md``).
+
+    ``iterations=None`` runs until nothing changes (eager use); export passes
+    a fixed count. Returns float32 labels (exact integers below 2**24).
+    """
+    b, h, w = fg.shape
+    n = h * w
+    idx = torch.arange(n, device=fg.device, dtype=torch.float32).reshape(1, h, w).expand(b, h, w)
+    big = float(n)
+    bigt = torch.full_like(idx, big)
+    runs = [(d, sgn, _run_masks(_run_lengths_dir(fg, d, sgn), fg.shape[d])) for d in (1, 2) for sgn in (1, -1)]
+    lab = torch.where(fg, idx, bigt)
+    step = 0
+    while True:
+        m = lab
+        for d, sgn, r in runs:
+            m = _run_min(m, r, d, sgn, big)
+        m = -F.max_pool2d(-m[:, None], 3, stride=1, padding=1)[:, 0]
+        m = torch.where(fg, m, bigt)
+        ptr = torch.where(fg, m, idx).reshape(b, n).long()
+        jumped = torch.gather(m.reshape(b, n), 1, ptr).reshape(b, h, w)
+        new = torch.where(fg, torch.minimum(m, jumped), bigt)
+        step += 1
+        if iterations is not None:
+            lab = new
+            if step >= iterations:
+                break
+            continue
+        if torch.equal(new, lab):
+            break
+        lab = new
+    return lab
+
+
+@dataclass
+class Components:
+    """Fixed-capacity component table of a batch of maps (mask pixels, ``x`` = column).
+
+    ``valid (B, C)``: slot holds a component with area > ``min_area``;
+    ``area (B, C)``: contour area; ``x, y, w, h (B, C)``: bounding rectangle
+    as ``cv2.boundingRect``; ``overflow (B,)``: components that did not fit.
+    """
+
+    valid: torch.Tensor
+    area: torch.Tensor
+    x: torch.Tensor
+    y: torch.Tensor
+    w: torch.Tensor
+    h: torch.Tensor
+    overflow: torch.Tensor
+
+
+def component_table(fg: torch.Tensor, capacity: int = 32, min_area: float = DEFAULT_MIN_AREA,
+                    iterations: int | None = None) -> Components:
+    """Label ``(B, H, W)`` bool maps and measure up to ``capacity`` components each.
+
+    Components are taken in the order of their root index (topmost, then
+    leftmost pixel). The area is the bit-quad count
+    ``#(2x2 blocks fully inside) + 0.5 * #(blocks with 3 pixels inside)``,
+    which is the area of the polygon through the centres of the boundary
+    pixels, i.e. ``cv2.contourArea`` of the external contour when the
+    component has no holes.
+    """
+    b, h, w = fg.shape
+    n = h * w
+    lab = connected_components(fg, iterations)
+    idx = torch.arange(n, device=fg.device, dtype=torch.float32).reshape(1, h, w)
+    root = fg & (lab == idx)
+    score = torch.where(root, float(n) - idx, torch.zeros_like(lab)).reshape(b, n)
+    k = min(capacity, n)
+    top, _ = torch.topk(score, k, dim=1)
+    valid = top > 0
+    root_id = float(n) - top
+    # A 2x2 block with 3 or 4 foreground pixels lies in one component: give it that component's label.
+    fgf = fg.float()[:, None]
+    quad = (F.avg_pool2d(fgf, 2, stride=1) * 4.0)[:, 0]                              # (B, H-1, W-1)
+    qval = (quad > 3.5).float() + 0.5 * ((quad > 2.5) & (quad < 3.5)).float()
+    qlab = -F.max_pool2d(-lab[:, None], 2, stride=1)[:, 0]
+    eq_q = (qlab.reshape(b, 1, -1) == root_id[:, :, None]).float()                  # (B, C, (H-1)(W-1))
+    area = (eq_q @ qval.reshape(b, -1, 1))[..., 0]
+    eq = (lab[:, None] == root_id[:, :, None, None]) & valid[:, :, None, None]      # (B, C, H, W)
+    rows = eq.any(3).float()                                                         # (B, C, H)
+    cols = eq.any(2).float()                                                         # (B, C, W)
+    ys = torch.arange(h, device=fg.device, dtype=torch.float32)
+    xs = torch.arange(w, device=fg.device, dtype=torch.float32)
+    y0 = torch.div(root_id, w, rounding_mode="floor")  # the root is the topmost pixel
+    y1 = (rows * ys).amax(2)
+    x0 = (cols * (w - xs)).amax(2)
+    x0 = w - x0
+    x1 = (cols * xs).amax(2)
+    keep = valid & (area > min_area)
+    zero = torch.zeros_like(x0)
+    overflow = (root.reshape(b, n).sum(1) - valid.sum(1)).clamp(min=0)
+    return Components(
+        valid=keep, area=area,
+        x=torch.where(keep, x0, zero), y=torch.where(keep, y0, zero),
+        w=torch.where(keep, x1 - x0 + 1, zero), h=torch.where(keep, y1 - y0 + 1, zero),
+        overflow=overflow,
+    )
+
+
+# ----------------------------------------------------------------------------- Algorithm 2
+def _shift(x: torch.Tensor, step: int, forward: bool) -> torch.Tensor:
+    """``x[..., p - step]`` (forward) or ``x[..., p + step]``, zero outside."""
+    if forward:
+        return F.pad(x, (step, 0))[..., : x.shape[-1]]
+    return F.pad(x, (0, step))[..., step:]
+
+
+def run_lengths(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """For ``(..., L)`` 0/1 floats: lengths of the run ending at / starting at each position."""
+    length = v.shape[-1]
+    a, b = v, v
+    step = 1
+    while step < length:
+        a = a + (a == step).float() * _shift(a, step, True)
+        b = b + (b == step).float() * _shift(b, step, False)
+        step *= 2
+    return a, b
+
+
+def middle_run_centre(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """find-centers plus ``C[len(C) // 2]`` on ``(..., L)`` 0/1 slices.
+
+    Returns ``(position (...), found (...) bool, one_hot (..., L))``.
+    """
+    length = v.shape[-1]
+    a, b = run_lengths(v)
+    centre = (v > 0) & ((a - 1) == torch.div(a + b - 1, 2, rounding_mode="floor"))
+    cf = centre.float()
+    tri = torch.triu(torch.ones(length, length, device=v.device), diagonal=1)
+    before = cf @ tri  # number of centres strictly before each position
+    total = cf.sum(-1, keepdim=True)
+    pick = centre & (before == torch.div(total, 2, rounding_mode="floor"))
+    pos = torch.arange(length, device=v.device, dtype=torch.float32)
+    pf = pick.float()
+    return (pf * pos).sum(-1), total[..., 0] > 0, pf
+
+
+@dataclass
+class Candidates:
+    """Candidate points of a batch of maps: ``xy (B, Q, 2)`` mask pixels, ``valid (B, Q)``."""
+
+    xy: torch.Tensor
+    valid: torch.Tensor
+    soft_xy: torch.Tensor | None = None
+
+
+def slice_candidates(eroded: torch.Tensor, comps: Components, n: int = DEFAULT_SLICES,
+                     soft: torch.Tensor | None = None) -> Candidates:
+    """Algorithm 2 for every component slot: ``(B, C * (n - 1))`` candidates.
+
+    ``eroded`` is ``(B, H, W)`` 0/1. With ``soft`` (``(B, H, W)`` in [0, 1],
+    whose 0.5 threshold is ``eroded``) the along-slice coordinate is also
+    given as the soft-map centroid of the chosen run (``soft_xy``), which
+    is differentiable with respect to ``soft``.
+    """
+    bsz, h, w = eroded.shape
+    c = comps.valid.shape[1]
+    i = torch.arange(1, n, device=eroded.device, dtype=torch.float32).reshape(1, 1, n - 1)
+    horiz = (comps.w > comps.h)[:, :, None]
+    step_c = torch.div(comps.w, n, rounding_mode="floor")[:, :, None]
+    step_r = torch.div(comps.h, n, rounding_mode="floor")[:, :, None]
+    col = comps.x[:, :, None] + i * step_c  # (B, C, n-1) column of a vertical slice
+    row = comps.y[:, :, None] + i * step_r  # row of a horizontal slice
+    q = c * (n - 1)
+    xs = torch.arange(w, device=eroded.device, dtype=torch.float32)
+    ys = torch.arange(h, device=eroded.device, dtype=torch.float32)
+    # Gather columns / rows by one-hot matmuls (static shapes, no data-dependent indexing).
+    col_oh = (xs.reshape(1, 1, w) == col.reshape(bsz, q, 1)).float()          # (B, Q, W)
+    row_oh = (ys.reshape(1, 1, h) == row.reshape(bsz, q, 1)).float()          # (B, Q, H)
+    er = eroded.float()
+    col_vals = col_oh @ er.transpose(1, 2)                                     # (B, Q, H)
+    row_vals = row_oh @ er                                                     # (B, Q, W)
+    y0 = comps.y[:, :, None].expand(-1, -1, n - 1).reshape(bsz, q, 1)
+    hh = comps.h[:, :, None].expand(-1, -1, n - 1).reshape(bsz, q, 1)
+    x0 = comps.x[:, :, None].expand(-1, -1, n - 1).reshape(bsz, q, 1)
+    ww = comps.w[:, :, None].expand(-1, -1, n - 1).reshape(bsz, q, 1)
+    col_vals = col_vals * ((ys >= y0) & (ys < y0 + hh)).float()
+    row_vals = row_vals * ((xs >= x0) & (xs < x0 + ww)).float()
+    ypos, yfound, yoh = middle_run_centre(col_vals)
+    xpos, xfound, xoh = middle_run_centre(row_vals)
+    hz = horiz.expand(-1, -1, n - 1).reshape(bsz, q)
+    px = torch.where(hz, col.reshape(bsz, q), xpos)
+    py = torch.where(hz, ypos, row.reshape(bsz, q))
+    found = torch.where(hz, yfound, xfound)
+    valid = found & comps.valid[:, :, None].expand(-1, -1, n - 1).reshape(bsz, q)
+    xy = torch.stack([px, py], dim=-1)
+    soft_xy = None
+    if soft is not None:
+        sf = soft.float()
+        scol = col_oh @ sf.transpose(1, 2)
+        srow = row_oh @ sf
+        sy = _run_centroid(col_vals, yoh, scol, ys)
+        sx = _run_centroid(row_vals, xoh, srow, xs)
+        soft_xy = torch.stack([torch.where(hz, px, sx), torch.where(hz, sy, py)], dim=-1)
+    return Candidates(xy=xy, valid=valid, soft_xy=soft_xy)
+
+
+def _run_centroid(hard: torch.Tensor, one_hot: torch.Tensor, soft: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    """Soft-map centroid over the run of ``hard`` that contains the one-hot position."""
+    a, b = run_lengths(hard)
+    p = (one_hot * pos).sum(-1, keepdim=True)
+    start = p - ((one_hot * a).sum(-1, keepdim=True) - 1)
+    end = p + ((one_hot * b).sum(-1, keepdim=True) - 1)
+    win = ((pos >= start) & (pos <= end)).float() * soft
+    return (win * pos).sum(-1) / win.sum(-1).clamp(min=1e-6)
+
+
+# ----------------------------------------------------------------------------- selection
+def select_candidates(cands: Candidates, count: int, width: int, generator: torch.Generator | None = None,
+                      deterministic: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Lines 15-18 of Algorithm 1 on ``(B, Q)`` candidates -> ``(B, count, 2)`` points, ``(B, count)`` valid.
+
+    First point: smallest linear index (deterministic) or uniform among the
+    valid candidates (``generator``). Then ``count - 1`` times the candidate
+    farthest from the points chosen so far (max of the min distance); ties
+    go to the smallest linear index. Also returns the soft coordinates of
+    the chosen candidates when ``cands.soft_xy`` is set.
+    """
+    xy, valid = cands.xy, cands.valid
+    bsz, q = valid.shape
+    lin = xy[..., 1] * width + xy[..., 0]
+    big = float(2 ** 23)
+    if deterministic:
+        key = torch.where(valid, lin, big)
+        first = _argmin_first(key, lin, big)
+    else:
+        u = torch.rand(bsz, q, generator=generator, device=xy.device) if generator is not None else \
+            torch.rand(bsz, q, device=xy.device)
+        first = torch.where(valid, u, -1.0).argmax(1)
+    chosen = [first]
+    pts = [_take(xy, first)]
+    dmin = ((xy - pts[0][:, None]) ** 2).sum(-1)
+    for _ in range(count - 1):
+        d = torch.where(valid, dmin, -1.0)
+        dmax = d.amax(1, keepdim=True)
+        tie = valid & (d == dmax)
+        nxt = _argmin_first(torch.where(tie, lin, big), lin, big)
+        chosen.append(nxt)
+        p = _take(xy, nxt)
+        pts.append(p)
+        dmin = torch.minimum(dmin, ((xy - p[:, None]) ** 2).sum(-1))
+    any_valid = valid.any(1, keepdim=True).expand(-1, count)
+    points = torch.stack(pts, dim=1)
+    soft = None
+    if cands.soft_xy is not None:
+        soft = torch.stack([_take(cands.soft_xy, i) for i in chosen], dim=1)
+    return points, any_valid, soft
+
+
+def _argmin_first(key: torch.Tensor, lin: torch.Tensor, big: float) -> torch.Tensor:
+    # argmin picks one of the minimal keys; keys are linear indices, so equal keys are equal points.
+    return key.argmin(1)
+
+
+def _take(xy: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    return torch.gather(xy, 1, index[:, None, None].expand(-1, 1, xy.shape[-1]))[:, 0]
+
+
+# ----------------------------------------------------------------------------- the module
+@dataclass
+class CMRMPrompts:
+    """Point prompts CMRM derives for a batch of crops (mask-pixel frame).
+
+    ``points (B, 2k, 2)`` as ``(x, y)``, negatives first; ``labels (B, 2k)``:
+    0 negative (from ``M & ~M'``), 1 positive (from ``M & M'``), -1 padding;
+    ``refine (B,)``: any point found (else the initial mask is kept);
+    ``diff``, ``inter``: the eroded maps ``(B, H, W)``; ``soft_points``: the
+    differentiable coordinates in soft mode.
+    """
+
+    points: torch.Tensor
+    labels: torch.Tensor
+    refine: torch.Tensor
+    diff: torch.Tensor
+    inter: torch.Tensor
+    soft_points: torch.Tensor | None = None
+    overflow: torch.Tensor | None = None
+
+
+POINTS_PER_SET = {2: 1, 4: 2, 6: 3}
+
+
+def extract_prompts(m: torch.Tensor, m2: torch.Tensor, kernel: torch.Tensor, points: int = 4, *,
+                    sizes: tuple[int, ...] = KERNEL_SIZES, min_area: float = DEFAULT_MIN_AREA,
+                    n: int = DEFAULT_SLICES, capacity: int = 32, deterministic: bool = True,
+                    generator: torch.Generator | None = None, cc_iterations: int | None = None) -> CMRMPrompts:
+    """Tensor CMRM point extraction for a batch.
+
+    Args:
+        m, m2: ``(B, 1, H, W)`` masks ``M`` and ``M'`` (bool, or floats where > 0.5 is crack).
+        kernel: ``(B,)`` integer indices into ``sizes`` (hard selection), or
+            ``(B, K)`` weights over the bank that sum to 1 (soft selection: the
+            maps are eroded with the weighted mean of the bank).
+        points: 2, 4 or 6 (one, two or three points per map).
+    """
+    if points not in POINTS_PER_SET:
+        raise InputError(f"points must be 2, 4 or 6, got {points!r}")
+    if m.dim() != 4 or m.shape[1] != 1 or m.shape != m2.shape:
+        raise InputError(f"M and M' must both be (B, 1, H, W), got {tuple(m.shape)} and {tuple(m2.shape)}")
+    k = POINTS_PER_SET[points]
+    a = (m > 0.5) if m.dtype != torch.bool else m
+    b2 = (m2 > 0.5) if m2.dtype != torch.bool else m2
+    maps = torch.cat([a & ~b2, a & b2], dim=0)  # (2B, 1, H, W): diff then inter
+    bsz = m.shape[0]
+    sizes_t = torch.tensor(sizes, device=m.device)
+    soft = None
+    if kernel.dim() == 1:
+        if kernel.shape[0] != bsz:
+            raise InputError(f"kernel has {kernel.shape[0]} entries for {bsz} crops")
+        size = sizes_t[kernel.long().clamp(0, len(sizes) - 1)]
+        eroded = erode_ellipse(maps, torch.cat([size, size]))[:, 0]      # (2B, H, W)
+    elif kernel.dim() == 2 and kernel.shape == (bsz, len(sizes)):
+        # Soft selection: the weighted mean of the whole bank; its 0.5 level set drives the hard steps.
+        bank = erode_bank(maps, sizes).float()                            # (2B, K, H, W)
+        w2 = torch.cat([kernel, kernel], 0)
+        soft = (bank * w2[:, :, None, None]).sum(1)
+        hard_idx = w2.argmax(1)
+        eroded = torch.gather(bank, 1, hard_idx[:, None, None, None].expand(-1, 1, *bank.shape[-2:]))[:, 0] > 0.5
+    else:
+        raise InputError(f"kernel must be (B,) indices or (B, {len(sizes)}) weights, got {tuple(kernel.shape)}")
+    comps = component_table(eroded, capacity, min_area, cc_iterations)
+    cands = slice_candidates(eroded.float(), comps, n, soft)
+    pts, ok, soft_pts = select_candidates(cands, k, m.shape[-1], generator, deterministic)
+    neg, pos = pts[:bsz], pts[bsz:]
+    lab_neg = torch.where(ok[:bsz], 0, -1)
+    lab_pos = torch.where(ok[bsz:], 1, -1)
+    points_t = torch.cat([neg, pos], dim=1)
+    labels = torch.cat([lab_neg, lab_pos], dim=1)
+    points_t = torch.where(labels[..., None] >= 0, points_t, torch.zeros_like(points_t))
+    soft_out = None
+    if soft_pts is not None:
+        soft_out = torch.cat([soft_pts[:bsz], soft_pts[bsz:]], dim=1)
+    return CMRMPrompts(points=points_t, labels=labels, refine=(labels >= 0).any(1), diff=eroded[:bsz],
+                       inter=eroded[bsz:], soft_points=soft_out, overflow=comps.overflow.reshape(2, bsz).T)
+
+
+class CMRMPointExtractor(nn.Module):
+    """Module form of :func:`extract_prompts`: stores the settings."""
+
+    def __init__(self, points: int = 4, sizes: tuple[int, ...] = KERNEL_SIZES, min_area: float = DEFAULT_MIN_AREA,
+                 n: int = DEFAULT_SLICES, capacity: int = 32, deterministic: bool = True,
+                 cc_iterations: int | None = None):
+        super().__init__()
+        if points not in POINTS_PER_SET:
+            raise InputError(f"points must be 2, 4 or 6, got {points!r}")
+        self.points, self.sizes, self.min_area, self.n = points, tuple(sizes), float(min_area), int(n)
+        self.capacity, self.deterministic, self.cc_iterations = int(capacity), bool(deterministic), cc_iterations
+
+    def forward(self, m, m2, kernel, generator: torch.Generator | None = None) -> CMRMPrompts:
+        return extract_prompts(m, m2, kernel, self.points, sizes=self.sizes, min_area=self.min_area, n=self.n,
+                               capacity=self.capacity, deterministic=self.deterministic, generator=generator,
+                               cc_iterations=self.cc_iterations)
+
+
+__all__ = ["ellipse_half_widths", "horizontal_radius", "erode_ellipse", "erode_bank", "connected_components", "component_table",
+           "Components", "run_lengths", "middle_run_centre", "slice_candidates", "Candidates", "select_candidates",
+           "extract_prompts", "CMRMPrompts", "CMRMPointExtractor", "POINTS_PER_SET"]

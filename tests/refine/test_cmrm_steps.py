@@ -1,0 +1,109 @@
+"""Every tensor CMRM step against the NumPy/OpenCV reference of the paper's algorithm."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from crackess.refine import cmrm as T
+from crackess.refine import reference as R
+
+
+def test_ellipse_rows_rebuild_the_opencv_kernel():
+    for k in R.KERNEL_SIZES:
+        widths = T.ellipse_half_widths(k)
+        c = k // 2
+        rebuilt = np.zeros((k, k), np.uint8)
+        for r, w in enumerate(widths):
+            rebuilt[c + r, c - w:c + w + 1] = rebuilt[c - r, c - w:c + w + 1] = 1
+        assert np.array_equal(rebuilt, R.ellipse_kernel(k)), k
+
+
+def test_erosion_equals_cv2_for_every_kernel(mask_pairs):
+    maps = np.stack([m for m, _, _ in mask_pairs[:6]] + [np.ones((128, 128), bool)])
+    bank = T.erode_bank(torch.from_numpy(maps)[:, None])
+    for i, m in enumerate(maps):
+        for j, k in enumerate(R.KERNEL_SIZES):
+            assert np.array_equal(bank[i, j].numpy(), R.erode_ellipse(m.astype(np.uint8), k) > 0), (i, k)
+
+
+def test_per_crop_kernel_sizes(mask_pairs):
+    maps = np.stack([m for m, _, _ in mask_pairs[:5]])
+    sizes = torch.tensor([3, 7, 15, 23, 31])
+    out = T.erode_ellipse(torch.from_numpy(maps)[:, None], sizes)
+    for i in range(5):
+        assert np.array_equal(out[i, 0].numpy(), R.erode_ellipse(maps[i].astype(np.uint8), int(sizes[i])) > 0)
+
+
+def test_connected_components_do_not_split_real_cracks(mask_pairs):
+    maps = np.stack([m for m, _, _ in mask_pairs] + [np.eye(128, dtype=bool) | np.eye(128, dtype=bool)[::-1]])
+    lab = T.connected_components(torch.from_numpy(maps)).numpy()
+    for i, m in enumerate(maps):
+        n, ref = cv2.connectedComponents(m.astype(np.uint8), connectivity=8)
+        pairs = set(zip(lab[i][m].tolist(), ref[m].tolist()))
+        assert len(pairs) == n - 1 == len(np.unique(lab[i][m])), i  # same partition
+        # roots carry their own index: the smallest linear index of the component
+        for v in np.unique(lab[i][m]):
+            assert np.flatnonzero((lab[i] == v).ravel()).min() == v
+
+
+def test_a_long_thin_spiral_stays_one_component():
+    img = np.zeros((128, 128), np.uint8)
+    pts = [(int(64 + r * np.cos(t)), int(64 + r * np.sin(t))) for t, r in zip(np.linspace(0, 12 * np.pi, 900),
+                                                                              np.linspace(2, 60, 900))]
+    for a, b in zip(pts, pts[1:]):
+        cv2.line(img, a, b, 1, 1)
+    n, _ = cv2.connectedComponents(img, connectivity=8)
+    lab = T.connected_components(torch.from_numpy(img > 0)[None])[0]
+    assert len(torch.unique(lab[torch.from_numpy(img > 0)])) == n - 1 == 1
+
+
+def test_component_table_matches_contours(mask_pairs):
+    maps = [R.erode_ellipse(m.astype(np.uint8), 3) > 0 for m, _, _ in mask_pairs[:12]]
+    comps = T.component_table(torch.from_numpy(np.stack(maps)), capacity=64, min_area=50)
+    for i, m in enumerate(maps):
+        contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        ref = sorted(cv2.boundingRect(c) for c in contours if cv2.contourArea(c) > 50)
+        v = comps.valid[i]
+        mine = sorted(zip(comps.x[i][v].int().tolist(), comps.y[i][v].int().tolist(), comps.w[i][v].int().tolist(),
+                          comps.h[i][v].int().tolist()))
+        assert mine == ref, i
+
+
+def test_bit_quad_area_is_contour_area_for_simple_shapes():
+    shapes = []
+    for draw in (lambda im: cv2.rectangle(im, (10, 20), (40, 29), 1, -1),
+                 lambda im: cv2.circle(im, (64, 64), 20, 1, -1),
+                 lambda im: cv2.line(im, (5, 5), (100, 70), 1, 1),
+                 lambda im: cv2.ellipse(im, (60, 60), (40, 10), 30, 0, 360, 1, -1)):
+        im = np.zeros((128, 128), np.uint8)
+        draw(im)
+        shapes.append(im)
+    comps = T.component_table(torch.from_numpy(np.stack(shapes) > 0), capacity=4, min_area=-1)
+    for i, im in enumerate(shapes):
+        (c,), _ = cv2.findContours(im, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        assert comps.area[i][comps.valid[i]].tolist() == [pytest.approx(cv2.contourArea(c))]
+
+
+def test_find_centers_and_middle_centre():
+    rng = np.random.default_rng(3)
+    rows = (rng.random((200, 40)) < 0.45).astype(np.float32)
+    pos, found, _ = T.middle_run_centre(torch.from_numpy(rows))
+    for i, r in enumerate(rows):
+        c = R.find_centers(r)
+        assert bool(found[i]) == bool(c)
+        if c:
+            assert int(pos[i]) == c[len(c) // 2]
+
+
+def test_slice_candidates_match_extract_points(mask_pairs):
+    maps = [R.erode_ellipse(m.astype(np.uint8), 5) for m, _, _ in mask_pairs[:12]]
+    er = torch.from_numpy(np.stack(maps) > 0)
+    comps = T.component_table(er, capacity=64, min_area=50)
+    cands = T.slice_candidates(er.float(), comps)
+    for i, m in enumerate(maps):
+        ref = sorted(R.candidate_points(m, 50))
+        mine = sorted(tuple(int(v) for v in p) for p, ok in zip(cands.xy[i], cands.valid[i]) if ok)
+        assert mine == ref, i
