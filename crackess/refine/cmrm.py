@@ -61,16 +61,21 @@ def ellipse_half_widths(size: int) -> tuple[int, ...]:
 
 
 def _shift_fill(x: torch.Tensor, step: int, dim: int, fill: float) -> torch.Tensor:
-    """``x`` moved by ``step`` along ``dim`` (positive: y[p] = x[p - step]); ``fill`` enters."""
+    """``x`` moved by ``step`` along ``dim`` (positive: y[p] = x[p - step]); ``fill`` enters.
+
+    Written as a constant pad plus a slice, so an exported graph holds no
+    tensor-sized constants.
+    """
+    dim = dim % x.dim()
     n = x.shape[dim]
-    if abs(step) >= n:
-        return torch.full_like(x, fill)
-    pad_shape = list(x.shape)
-    pad_shape[dim] = abs(step)
-    pad = torch.full(pad_shape, fill, dtype=x.dtype, device=x.device)
-    if step > 0:
-        return torch.cat([pad, x.narrow(dim, 0, n - step)], dim=dim)
-    return torch.cat([x.narrow(dim, -step, n + step), pad], dim=dim)
+    step = max(-n, min(n, step))
+    pad = [0, 0] * (x.dim() - dim)
+    # F.pad lists (left, right) pairs from the last dim backwards.
+    j = 2 * (x.dim() - 1 - dim)
+    pad[j], pad[j + 1] = (step, 0) if step > 0 else (0, -step)
+    y = F.pad(x, pad, value=fill)
+    start = 0 if step > 0 else -step
+    return y.narrow(dim, start, n)
 
 
 def horizontal_radius(fg: torch.Tensor) -> torch.Tensor:
@@ -91,6 +96,17 @@ def horizontal_radius(fg: torch.Tensor) -> torch.Tensor:
     return torch.minimum(a, b) - 1
 
 
+@lru_cache(maxsize=None)
+def _row_thresholds(max_size: int) -> np.ndarray:
+    """``[size, c_max + r]`` = half-width the run at row offset ``r`` must reach; -1 = no row there."""
+    c_max = max_size // 2
+    table = np.full((max_size + 1, 2 * c_max + 1), -1.0, np.float32)
+    for k in range(1, max_size + 1, 2):
+        for r, w in enumerate(ellipse_half_widths(k)):
+            table[k, c_max + r] = table[k, c_max - r] = float(w)
+    return table
+
+
 def erode_ellipse(fg: torch.Tensor, size: torch.Tensor | int, max_size: int = max(KERNEL_SIZES)) -> torch.Tensor:
     """Binary erosion of ``(B, 1, H, W)`` maps by OpenCV's elliptical kernel, one size per map.
 
@@ -104,20 +120,15 @@ def erode_ellipse(fg: torch.Tensor, size: torch.Tensor | int, max_size: int = ma
     bsz = fg.shape[0]
     rad = horizontal_radius(fg[:, 0] > 0.5)
     c_max = max_size // 2
-    table = torch.full((max(KERNEL_SIZES) + 1, 2 * c_max + 1), -1.0)
-    for k in range(1, max_size + 1, 2):
-        for r, w in enumerate(ellipse_half_widths(k)):
-            table[k, c_max + r] = table[k, c_max - r] = float(w)
-    if isinstance(size, int):
-        size = torch.full((bsz,), size, dtype=torch.long)
+    table = torch.from_numpy(_row_thresholds(max_size))
     thr = table.to(fg.device)[size.long().to(fg.device)]  # (B, 2c+1); -1 = no constraint at that row
     big = float(4 * fg.shape[-1])
-    out = torch.ones_like(rad, dtype=torch.bool)
+    out = fg[:, 0] > 0.5
     for j in range(2 * c_max + 1):
         r = j - c_max
         shifted = _shift_fill(rad, -r, 1, big) if r else rad  # radius at row y + r
         out = out & (shifted >= thr[:, j].reshape(bsz, 1, 1))
-    return (out & (fg[:, 0] > 0.5))[:, None]
+    return out[:, None]
 
 
 def erode_bank(fg: torch.Tensor, sizes: tuple[int, ...] = KERNEL_SIZES) -> torch.Tensor:
@@ -175,21 +186,21 @@ def connected_components(fg: torch.Tensor, iterations: int | None = None) -> tor
     """
     b, h, w = fg.shape
     n = h * w
-    idx = torch.arange(n, device=fg.device, dtype=torch.float32).reshape(1, h, w).expand(b, h, w)
+    # Broadcast constants only: a full-size constant would be stored in exported graphs once per use.
+    idx = torch.arange(n, device=fg.device, dtype=torch.float32).reshape(1, h, w)
     big = float(n)
-    bigt = torch.full_like(idx, big)
     runs = [(d, sgn, _run_masks(_run_lengths_dir(fg, d, sgn), fg.shape[d])) for d in (1, 2) for sgn in (1, -1)]
-    lab = torch.where(fg, idx, bigt)
+    lab = torch.where(fg, idx, big)
     step = 0
     while True:
         m = lab
         for d, sgn, r in runs:
             m = _run_min(m, r, d, sgn, big)
         m = -F.max_pool2d(-m[:, None], 3, stride=1, padding=1)[:, 0]
-        m = torch.where(fg, m, bigt)
+        m = torch.where(fg, m, big)
         ptr = torch.where(fg, m, idx).reshape(b, n).long()
         jumped = torch.gather(m.reshape(b, n), 1, ptr).reshape(b, h, w)
-        new = torch.where(fg, torch.minimum(m, jumped), bigt)
+        new = torch.where(fg, torch.minimum(m, jumped), big)
         step += 1
         if iterations is not None:
             lab = new
@@ -236,7 +247,7 @@ def component_table(fg: torch.Tensor, capacity: int = 32, min_area: float = DEFA
     lab = connected_components(fg, iterations)
     idx = torch.arange(n, device=fg.device, dtype=torch.float32).reshape(1, h, w)
     root = fg & (lab == idx)
-    score = torch.where(root, float(n) - idx, torch.zeros_like(lab)).reshape(b, n)
+    score = torch.where(root, float(n) - idx, 0.0).reshape(b, n)
     k = min(capacity, n)
     top, _ = torch.topk(score, k, dim=1)
     valid = top > 0
@@ -259,7 +270,7 @@ def component_table(fg: torch.Tensor, capacity: int = 32, min_area: float = DEFA
     x0 = w - x0
     x1 = (cols * xs).amax(2)
     keep = valid & (area > min_area)
-    zero = torch.zeros_like(x0)
+    zero = 0.0
     overflow = (root.reshape(b, n).sum(1) - valid.sum(1)).clamp(min=0)
     return Components(
         valid=keep, area=area,
@@ -298,7 +309,8 @@ def middle_run_centre(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torc
     a, b = run_lengths(v)
     centre = (v > 0) & ((a - 1) == torch.div(a + b - 1, 2, rounding_mode="floor"))
     cf = centre.float()
-    tri = torch.triu(torch.ones(length, length, device=v.device), diagonal=1)
+    pos_i = torch.arange(length, device=v.device)
+    tri = (pos_i[:, None] < pos_i[None, :]).float()  # strictly upper triangular, no Trilu op
     before = cf @ tri  # number of centres strictly before each position
     total = cf.sum(-1, keepdim=True)
     pick = centre & (before == torch.div(total, 2, rounding_mode="floor"))
@@ -353,7 +365,7 @@ def slice_candidates(eroded: torch.Tensor, comps: Components, n: int = DEFAULT_S
     hz = horiz.expand(-1, -1, n - 1).reshape(bsz, q)
     px = torch.where(hz, col.reshape(bsz, q), xpos)
     py = torch.where(hz, ypos, row.reshape(bsz, q))
-    found = torch.where(hz, yfound, xfound)
+    found = (hz & yfound) | (~hz & xfound)
     valid = found & comps.valid[:, :, None].expand(-1, -1, n - 1).reshape(bsz, q)
     xy = torch.stack([px, py], dim=-1)
     soft_xy = None
@@ -498,7 +510,7 @@ def extract_prompts(m: torch.Tensor, m2: torch.Tensor, kernel: torch.Tensor, poi
     lab_pos = torch.where(ok[bsz:], 1, -1)
     points_t = torch.cat([neg, pos], dim=1)
     labels = torch.cat([lab_neg, lab_pos], dim=1)
-    points_t = torch.where(labels[..., None] >= 0, points_t, torch.zeros_like(points_t))
+    points_t = torch.where(labels[..., None] >= 0, points_t, 0.0)
     soft_out = None
     if soft_pts is not None:
         soft_out = torch.cat([soft_pts[:bsz], soft_pts[bsz:]], dim=1)

@@ -1,0 +1,115 @@
+"""The StarNet kernel-size head of CMRM (paper Section III-C).
+
+A small CNN looks at the crop's difference and intersection maps and picks
+one of the 15 odd kernel sizes 3..31 for the erosion. Structure as in the
+paper: a stem convolution, four StarNet stages of depth 1, 3x3 adaptive
+average pooling, three fully connected layers. The output is 15 logits
+over the kernel bank; two ways to train it are in
+:mod:`crackess.train.kernel_head`.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import CheckpointError, InputError
+from .reference import KERNEL_SIZES
+
+
+class ConvBN(nn.Sequential):
+    def __init__(self, cin: int, cout: int, k: int = 1, stride: int = 1, groups: int = 1, bn: bool = True):
+        layers: list[nn.Module] = [nn.Conv2d(cin, cout, k, stride, k // 2, groups=groups, bias=not bn)]
+        if bn:
+            layers.append(nn.BatchNorm2d(cout))
+        super().__init__(*layers)
+
+
+class StarBlock(nn.Module):
+    """Depthwise 7x7 -> two 1x1 expansions multiplied element-wise ("star") -> 1x1 -> depthwise 7x7, residual."""
+
+    def __init__(self, dim: int, mlp_ratio: int = 3):
+        super().__init__()
+        self.dw1 = ConvBN(dim, dim, 7, groups=dim)
+        self.f1 = nn.Conv2d(dim, mlp_ratio * dim, 1)
+        self.f2 = nn.Conv2d(dim, mlp_ratio * dim, 1)
+        self.g = ConvBN(mlp_ratio * dim, dim, 1)
+        self.dw2 = ConvBN(dim, dim, 7, groups=dim, bn=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.dw1(x)
+        y = F.relu6(self.f1(y)) * self.f2(y)
+        return x + self.dw2(self.g(y))
+
+
+class KernelHead(nn.Module):
+    """``(B, in_channels, S, S)`` maps -> ``(B, 15)`` logits over :data:`KERNEL_SIZES`.
+
+    ``in_channels`` defaults to 2: the difference map ``M & ~M'`` and the
+    intersection map ``M & M'``, resized to ``input_size``.
+    """
+
+    def __init__(self, in_channels: int = 2, width: int = 16, depths: tuple[int, ...] = (1, 1, 1, 1),
+                 input_size: int = 128, hidden: tuple[int, int] = (128, 64), sizes: tuple[int, ...] = KERNEL_SIZES):
+        super().__init__()
+        self.config = {"in_channels": in_channels, "width": width, "depths": list(depths), "input_size": input_size,
+                       "hidden": list(hidden), "sizes": list(sizes)}
+        self.input_size = input_size
+        self.register_buffer("sizes", torch.tensor(sizes, dtype=torch.float32), persistent=False)
+        self.stem = nn.Sequential(ConvBN(in_channels, width, 3, 2), nn.ReLU6())
+        stages, cin = [], width
+        for i, d in enumerate(depths):
+            cout = width * 2 ** i
+            stages.append(nn.Sequential(ConvBN(cin, cout, 3, 2), *[StarBlock(cout) for _ in range(d)]))
+            cin = cout
+        self.stages = nn.Sequential(*stages)
+        self.pool = nn.AdaptiveAvgPool2d(3)
+        self.fc = nn.Sequential(nn.Linear(cin * 9, hidden[0]), nn.ReLU(), nn.Linear(hidden[0], hidden[1]), nn.ReLU(),
+                                nn.Linear(hidden[1], len(sizes)))
+
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:
+        if maps.dim() != 4 or maps.shape[1] != self.config["in_channels"]:
+            raise InputError(f"KernelHead expects (B, {self.config['in_channels']}, H, W), got {tuple(maps.shape)}")
+        x = maps.float()
+        if x.shape[-2:] != (self.input_size, self.input_size):
+            x = F.interpolate(x, (self.input_size, self.input_size), mode="area")
+        x = self.stages(self.stem(x))
+        return self.fc(self.pool(x).flatten(1))
+
+    @staticmethod
+    def maps(m: torch.Tensor, m2: torch.Tensor) -> torch.Tensor:
+        """The head's input from ``(B, 1, H, W)`` masks: ``[M & ~M', M & M']``."""
+        a, b = (m > 0.5).float(), (m2 > 0.5).float()
+        return torch.cat([a * (1 - b), a * b], dim=1)
+
+    def expected_index(self, logits: torch.Tensor) -> torch.Tensor:
+        """Softmax-weighted kernel index in [0, 14] (differentiable; what the Huber loss sees)."""
+        idx = torch.arange(logits.shape[-1], device=logits.device, dtype=logits.dtype)
+        return (logits.softmax(-1) * idx).sum(-1)
+
+    def predict_index(self, logits: torch.Tensor) -> torch.Tensor:
+        """Hard choice: the arg-max kernel index ``(B,)``."""
+        return logits.argmax(-1)
+
+    def save(self, path: str | os.PathLike, meta: dict | None = None) -> None:
+        from ..weights import atomic_save, make_checkpoint
+
+        atomic_save(make_checkpoint("kernel-head", self.state_dict(), self.config, meta), path)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike) -> "KernelHead":
+        from ..weights import extract_state_dict, is_crackess_checkpoint, load_state_dict_checked, read_checkpoint
+
+        obj = read_checkpoint(path)
+        if is_crackess_checkpoint(obj) and obj.get("arch") != "kernel-head":
+            raise CheckpointError(f"{os.fspath(path)} is a crackess {obj.get('arch')!r} checkpoint, not a kernel head")
+        cfg = obj.get("config", {}) if is_crackess_checkpoint(obj) else {}
+        head = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+        load_state_dict_checked(head, extract_state_dict(obj, source=os.fspath(path)), model_name="KernelHead")
+        return head.eval()
+
+
+__all__ = ["KernelHead", "StarBlock"]

@@ -1,0 +1,119 @@
+"""The refinement step of CMRM: prompts from the masks, then a second decoder pass on the crop.
+
+Frames: every mask here is a crop's low-resolution decoder mask
+(``img_size / 4`` square, e.g. 256 x 256 for the 1024 model), in the crop's
+model frame (the crop resized so its longest side is ``img_size``, padded
+bottom/right). Boxes are in the crop's model frame (1024 pixels).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..errors import InputError
+from ..segment.edge_sam import EdgeSAM
+from .cmrm import CMRMPrompts, extract_prompts
+from .kernel_head import KernelHead
+from .reference import KERNEL_SIZES
+
+DEFAULT_KERNEL = 5  # fixed kernel size when no head is given
+
+
+@dataclass
+class RefineOutput:
+    """``low_res (B, 1, L, L)``: refined logits (or ``M``'s where CMRM found no point);
+    ``prompts``: the points used, in low-res mask pixels; ``points_model (B, P, 2)``: the
+    same points in the crop's model frame; ``kernel_index (B,)``; ``kernel_logits (B, 15)``
+    when a head chose the kernel."""
+
+    low_res: torch.Tensor
+    prompts: CMRMPrompts
+    points_model: torch.Tensor
+    kernel_index: torch.Tensor
+    kernel_logits: torch.Tensor | None = None
+
+
+class CrackMaskRefiner(nn.Module):
+    """CMRM on a batch of crops, reusing their image embeddings (the encoder is not run again).
+
+    Args:
+        segmenter: the EdgeSAM whose prompt encoder and mask decoder are reused.
+        points: 0 (no refinement), 2, 4 or 6.
+        kernel_head: picks the erosion kernel per crop; without one every crop
+            uses ``fixed_kernel``.
+        soft: train-time soft selection (kernel weights from the head's
+            softmax, differentiable point coordinates).
+        temperature: softmax temperature of the soft selection.
+    """
+
+    def __init__(self, segmenter: EdgeSAM, points: int = 4, kernel_head: KernelHead | None = None,
+                 fixed_kernel: int = DEFAULT_KERNEL, deterministic: bool = True, soft: bool = False,
+                 temperature: float = 1.0, capacity: int = 32, cc_iterations: int | None = None):
+        super().__init__()
+        if points not in (0, 2, 4, 6):
+            raise InputError(f"points must be 0, 2, 4 or 6, got {points!r}")
+        if fixed_kernel not in KERNEL_SIZES:
+            raise InputError(f"fixed_kernel must be one of {KERNEL_SIZES}, got {fixed_kernel!r}")
+        self.segmenter = segmenter
+        self.points = points
+        self.kernel_head = kernel_head
+        self.fixed_index = KERNEL_SIZES.index(fixed_kernel)
+        self.deterministic = deterministic
+        self.soft = soft
+        self.temperature = temperature
+        self.capacity = capacity
+        self.cc_iterations = cc_iterations
+
+    def choose_kernel(self, m: torch.Tensor, m2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if self.kernel_head is None:
+            return torch.full((m.shape[0],), self.fixed_index, dtype=torch.long, device=m.device), None
+        logits = self.kernel_head(KernelHead.maps(m, m2))
+        return logits.argmax(-1), logits
+
+    def forward(self, crop_embeddings: torch.Tensor, crop_boxes: torch.Tensor, m_low: torch.Tensor,
+                m2_low: torch.Tensor, generator: torch.Generator | None = None,
+                kernel_index: torch.Tensor | None = None) -> RefineOutput:
+        """Refine ``B`` crops.
+
+        Args:
+            crop_embeddings: ``(B, 256, g, g)`` encoder output of the crops.
+            crop_boxes: ``(B, 4)`` box prompts of the crops, crop model frame.
+            m_low: ``(B, 1, L, L)`` logits of ``M`` (the initial mask cut out of
+                the full-image segmentation and mapped into the crop frame).
+            m2_low: ``(B, 1, L, L)`` logits of ``M'`` (the crop re-segmented).
+            kernel_index: force kernel indices ``(B,)`` (for the target sweep).
+        """
+        if m_low.shape != m2_low.shape or m_low.dim() != 4 or m_low.shape[1] != 1:
+            raise InputError(f"m_low and m2_low must both be (B, 1, L, L), got {tuple(m_low.shape)} and "
+                             f"{tuple(m2_low.shape)}")
+        m, m2 = m_low > 0, m2_low > 0
+        logits = None
+        if kernel_index is None:
+            kernel_index, logits = self.choose_kernel(m, m2)
+        bsz, low = m_low.shape[0], m_low.shape[-1]
+        if self.points == 0:
+            empty = CMRMPrompts(points=m_low.new_zeros(bsz, 0, 2), labels=m_low.new_zeros(bsz, 0, dtype=torch.long),
+                                refine=torch.zeros(bsz, dtype=torch.bool, device=m_low.device), diff=m[:, 0] & ~m2[:, 0],
+                                inter=m[:, 0] & m2[:, 0])
+            return RefineOutput(m_low, empty, m_low.new_zeros(bsz, 0, 2), kernel_index, logits)
+        kernel_arg = kernel_index
+        if self.soft and logits is not None:
+            kernel_arg = torch.softmax(logits / self.temperature, dim=-1)
+        prompts = extract_prompts(m, m2, kernel_arg, self.points, capacity=self.capacity,
+                                  deterministic=self.deterministic, generator=generator,
+                                  cc_iterations=self.cc_iterations)
+        pts = prompts.soft_points if (self.soft and prompts.soft_points is not None) else prompts.points.float()
+        scale = self.segmenter.img_size / low
+        # Centre of low-res pixel p in model pixels (the prompt encoder adds the other 0.5 itself).
+        points_model = (pts + 0.5) * scale - 0.5
+        points_model = torch.where(prompts.labels[..., None] >= 0, points_model, torch.zeros_like(points_model))
+        refined, _ = self.segmenter.decode(crop_embeddings, points=(points_model, prompts.labels), boxes=crop_boxes,
+                                           multimask_output=False)
+        out = torch.where(prompts.refine[:, None, None, None], refined, m_low)
+        return RefineOutput(out, prompts, points_model, kernel_index, logits)
+
+
+__all__ = ["CrackMaskRefiner", "RefineOutput", "DEFAULT_KERNEL"]

@@ -1,0 +1,39 @@
+"""The tensor CMRM exports to one static ONNX graph that onnxruntime runs with identical results."""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+from crackess.export.cmrm_graph import CMRM_IO, CMRMPointsGraph
+from crackess.export.graphs import FORBIDDEN_OPS, export_onnx, graph_op_types
+
+
+def test_cmrm_points_export_matches_pytorch(tmp_path, mask_pairs):
+    import cv2
+
+    pairs = mask_pairs[:3]
+    m = torch.from_numpy(np.stack([cv2.resize(a.astype(np.uint8), (64, 64)) for a, _, _ in pairs])).float()[:, None]
+    m2 = torch.from_numpy(np.stack([cv2.resize(b.astype(np.uint8), (64, 64)) for _, b, _ in pairs])).float()[:, None]
+    k = torch.tensor([0, 1, 0])
+    graph = CMRMPointsGraph(points=4, capacity=8, cc_rounds=8)
+    path = export_onnx(graph, (m, m2, k), tmp_path / "cmrm.onnx", *CMRM_IO)
+    model = onnx.load(path)
+    onnx.checker.check_model(model, full_check=True)
+    ops = graph_op_types(path)
+    assert not set(ops) & (FORBIDDEN_OPS | {"ScatterND", "ScatterElements", "Trilu"}), ops
+    size = (tmp_path / "cmrm.onnx").stat().st_size
+    print(f"CMRM graph: {sum(ops.values())} nodes, {size / 1e6:.2f} MB")
+    assert size < 5e6
+    sess = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+    outs = sess.run(None, {"m": m.numpy(), "m2": m2.numpy(), "kernel_index": k.numpy()})
+    ref = graph(m, m2, k)
+    for o, r in zip(outs, ref):
+        assert np.array_equal(o, r.numpy())
+    # and a different input through the same graph
+    m3 = torch.flip(m, dims=[3])
+    outs = sess.run(None, {"m": m3.numpy(), "m2": m2.numpy(), "kernel_index": k.numpy()})
+    ref = graph(m3, m2, k)
+    assert all(np.array_equal(o, r.numpy()) for o, r in zip(outs, ref))

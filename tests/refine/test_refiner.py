@@ -1,0 +1,109 @@
+"""The refinement step: second decoder pass on the crop embedding, fallback, soft selection gradients."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import crackess
+from crackess.refine import CrackMaskRefiner, KernelHead
+from crackess.segment import EdgeSAM
+
+
+@pytest.fixture(scope="module")
+def seg():
+    torch.manual_seed(0)
+    return EdgeSAM(img_size=256).eval()
+
+
+def _masks():
+    m = torch.full((2, 1, 64, 64), -5.0)
+    m[:, :, 5:60, 5:40] = 5.0
+    m2 = m.clone()
+    m2[:, :, 30:60] = -5.0
+    m[1] = -5.0  # second crop: empty M -> no points -> keep M
+    return m, m2
+
+
+def _head():
+    head = KernelHead()
+    with torch.no_grad():
+        head.fc[-1].bias.copy_(torch.linspace(3, -3, 15))  # prefer small kernels
+    return head
+
+
+def test_refines_with_the_decoder_only_and_falls_back_to_m(seg):
+    m, m2 = _masks()
+    emb = torch.randn(2, 256, 16, 16)
+    boxes = torch.tensor([[20.0, 20.0, 160.0, 240.0]] * 2)
+    calls = {"enc": 0, "dec": 0}
+    h1 = seg.image_encoder.register_forward_hook(lambda *a: calls.__setitem__("enc", calls["enc"] + 1))
+    h2 = seg.mask_decoder.register_forward_hook(lambda *a: calls.__setitem__("dec", calls["dec"] + 1))
+    try:
+        with torch.no_grad():
+            out = CrackMaskRefiner(seg, points=4)(emb, boxes, m, m2)
+    finally:
+        h1.remove()
+        h2.remove()
+    assert calls == {"enc": 0, "dec": 1}
+    assert out.low_res.shape == (2, 1, 64, 64)
+    assert out.prompts.labels[0].tolist() == [0, 0, 1, 1]
+    assert bool(out.prompts.refine[0]) and not bool(out.prompts.refine[1])
+    assert torch.equal(out.low_res[1], m[1])          # no points: R = M
+    assert not torch.equal(out.low_res[0], m[0])      # points: the decoder's new mask
+    # low-res pixel p -> model-frame centre (p + 0.5) * 4 - 0.5
+    p = out.prompts.points[0, 0]
+    assert torch.allclose(out.points_model[0, 0], (p + 0.5) * 4 - 0.5)
+
+
+def test_zero_points_is_a_pass_through(seg):
+    m, m2 = _masks()
+    out = CrackMaskRefiner(seg, points=0)(torch.randn(2, 256, 16, 16), torch.zeros(2, 4), m, m2)
+    assert torch.equal(out.low_res, m) and out.prompts.labels.shape == (2, 0)
+
+
+def test_soft_selection_sends_gradients_to_the_head(seg):
+    m, m2 = _masks()
+    head = _head()
+    ref = CrackMaskRefiner(seg, points=4, kernel_head=head, soft=True)
+    out = ref(torch.randn(2, 256, 16, 16), torch.tensor([[20.0, 20.0, 160.0, 240.0]] * 2), m, m2)
+    out.low_res[0].sum().backward()
+    grads = [p.grad for p in head.parameters() if p.grad is not None]
+    assert grads and sum(g.abs().sum() for g in grads) > 0
+    assert out.prompts.soft_points is not None and out.prompts.soft_points.requires_grad
+
+
+def test_hard_selection_has_no_gradient_path_to_the_head(seg):
+    m, m2 = _masks()
+    head = _head()
+    out = CrackMaskRefiner(seg, points=4, kernel_head=head, soft=False)(
+        torch.randn(2, 256, 16, 16), torch.tensor([[20.0, 20.0, 160.0, 240.0]] * 2), m, m2)
+    assert out.kernel_logits is not None and out.kernel_index.shape == (2,)
+    assert not out.points_model.requires_grad
+
+
+def test_kernel_head_shapes_and_round_trip(tmp_path):
+    head = KernelHead().eval()
+    x = torch.rand(3, 2, 200, 150)
+    logits = head(x)
+    assert logits.shape == (3, 15)
+    e = head.expected_index(logits)
+    assert ((e >= 0) & (e <= 14)).all()
+    head.save(tmp_path / "head.pt")
+    back = KernelHead.from_checkpoint(tmp_path / "head.pt")
+    assert torch.equal(back(x), logits)
+    with pytest.raises(crackess.InputError, match="KernelHead expects"):
+        head(torch.rand(1, 3, 64, 64))
+    with pytest.raises(crackess.CheckpointError):
+        EdgeSAM().save(tmp_path / "seg.pt")
+        KernelHead.from_checkpoint(tmp_path / "seg.pt")
+
+
+def test_bad_refiner_settings(seg):
+    with pytest.raises(crackess.InputError, match="0, 2, 4 or 6"):
+        CrackMaskRefiner(seg, points=3)
+    with pytest.raises(crackess.InputError, match="fixed_kernel"):
+        CrackMaskRefiner(seg, fixed_kernel=4)
+    with pytest.raises(crackess.InputError, match=r"\(B, 1, L, L\)"):
+        CrackMaskRefiner(seg)(torch.zeros(1, 256, 16, 16), torch.zeros(1, 4), torch.zeros(1, 1, 8, 8),
+                              torch.zeros(1, 1, 8, 4))
