@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from ..errors import InputError
@@ -25,7 +26,7 @@ DEFAULT_KERNEL = 5  # fixed kernel size when no head is given
 @dataclass
 class RefineOutput:
     """``low_res (B, 1, L, L)``: refined logits (or ``M``'s where CMRM found no point);
-    ``prompts``: the points used, in low-res mask pixels; ``points_model (B, P, 2)``: the
+    ``prompts``: the points used, in work-size mask pixels; ``points_model (B, P, 2)``: the
     same points in the crop's model frame; ``kernel_index (B,)``; ``kernel_logits (B, 15)``
     when a head chose the kernel."""
 
@@ -47,11 +48,16 @@ class CrackMaskRefiner(nn.Module):
         soft: train-time soft selection (kernel weights from the head's
             softmax, differentiable point coordinates).
         temperature: softmax temperature of the soft selection.
+        work_size: CMRM works on masks of this side. The decoder's masks
+            (``img_size / 4``) are resized to it first: kernel sizes 3..31
+            and the area threshold 50 are in its pixels, and a 64 x 64 mask
+            (a 256 model) is too coarse for them.
     """
 
     def __init__(self, segmenter: EdgeSAM, points: int = 4, kernel_head: KernelHead | None = None,
                  fixed_kernel: int = DEFAULT_KERNEL, deterministic: bool = True, soft: bool = False,
-                 temperature: float = 1.0, capacity: int = 32, cc_iterations: int | None = None):
+                 temperature: float = 1.0, capacity: int = 32, cc_iterations: int | None = None,
+                 work_size: int = 256):
         super().__init__()
         if points not in (0, 2, 4, 6):
             raise InputError(f"points must be 0, 2, 4 or 6, got {points!r}")
@@ -66,6 +72,7 @@ class CrackMaskRefiner(nn.Module):
         self.temperature = temperature
         self.capacity = capacity
         self.cc_iterations = cc_iterations
+        self.work_size = int(work_size)
 
     def choose_kernel(self, m: torch.Tensor, m2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         if self.kernel_head is None:
@@ -89,11 +96,17 @@ class CrackMaskRefiner(nn.Module):
         if m_low.shape != m2_low.shape or m_low.dim() != 4 or m_low.shape[1] != 1:
             raise InputError(f"m_low and m2_low must both be (B, 1, L, L), got {tuple(m_low.shape)} and "
                              f"{tuple(m2_low.shape)}")
-        m, m2 = m_low > 0, m2_low > 0
+        if m_low.shape[-1] != self.work_size:
+            size = (self.work_size, self.work_size)
+            m_work = F.interpolate(m_low, size, mode="bilinear", align_corners=False)
+            m2_work = F.interpolate(m2_low, size, mode="bilinear", align_corners=False)
+        else:
+            m_work, m2_work = m_low, m2_low
+        m, m2 = m_work > 0, m2_work > 0
         logits = None
         if kernel_index is None:
             kernel_index, logits = self.choose_kernel(m, m2)
-        bsz, low = m_low.shape[0], m_low.shape[-1]
+        bsz, low = m_low.shape[0], m.shape[-1]
         if self.points == 0:
             empty = CMRMPrompts(points=m_low.new_zeros(bsz, 0, 2), labels=m_low.new_zeros(bsz, 0, dtype=torch.long),
                                 refine=torch.zeros(bsz, dtype=torch.bool, device=m_low.device), diff=m[:, 0] & ~m2[:, 0],

@@ -41,7 +41,7 @@ def test_refines_with_the_decoder_only_and_falls_back_to_m(seg):
     h2 = seg.mask_decoder.register_forward_hook(lambda *a: calls.__setitem__("dec", calls["dec"] + 1))
     try:
         with torch.no_grad():
-            out = CrackMaskRefiner(seg, points=4)(emb, boxes, m, m2)
+            out = CrackMaskRefiner(seg, points=4, work_size=64)(emb, boxes, m, m2)
     finally:
         h1.remove()
         h2.remove()
@@ -65,7 +65,7 @@ def test_zero_points_is_a_pass_through(seg):
 def test_soft_selection_sends_gradients_to_the_head(seg):
     m, m2 = _masks()
     head = _head()
-    ref = CrackMaskRefiner(seg, points=4, kernel_head=head, soft=True)
+    ref = CrackMaskRefiner(seg, points=4, kernel_head=head, soft=True, work_size=64)
     out = ref(torch.randn(2, 256, 16, 16), torch.tensor([[20.0, 20.0, 160.0, 240.0]] * 2), m, m2)
     out.low_res[0].sum().backward()
     grads = [p.grad for p in head.parameters() if p.grad is not None]
@@ -76,7 +76,7 @@ def test_soft_selection_sends_gradients_to_the_head(seg):
 def test_hard_selection_has_no_gradient_path_to_the_head(seg):
     m, m2 = _masks()
     head = _head()
-    out = CrackMaskRefiner(seg, points=4, kernel_head=head, soft=False)(
+    out = CrackMaskRefiner(seg, points=4, kernel_head=head, soft=False, work_size=64)(
         torch.randn(2, 256, 16, 16), torch.tensor([[20.0, 20.0, 160.0, 240.0]] * 2), m, m2)
     assert out.kernel_logits is not None and out.kernel_index.shape == (2,)
     assert not out.points_model.requires_grad
@@ -107,3 +107,12 @@ def test_bad_refiner_settings(seg):
     with pytest.raises(crackess.InputError, match=r"\(B, 1, L, L\)"):
         CrackMaskRefiner(seg)(torch.zeros(1, 256, 16, 16), torch.zeros(1, 4), torch.zeros(1, 1, 8, 8),
                               torch.zeros(1, 1, 8, 4))
+
+
+def test_masks_are_resized_to_the_work_size(seg):
+    m, m2 = _masks()
+    out = CrackMaskRefiner(seg, points=4, work_size=128)(torch.randn(2, 256, 16, 16),
+                                                         torch.tensor([[20.0, 20.0, 160.0, 240.0]] * 2), m, m2)
+    assert out.prompts.diff.shape == (2, 128, 128) and out.low_res.shape == (2, 1, 64, 64)
+    p = out.prompts.points[0, 0]
+    assert torch.allclose(out.points_model[0, 0], (p + 0.5) * 2 - 0.5)  # 256-px model / 128-px work frame

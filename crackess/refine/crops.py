@@ -1,0 +1,139 @@
+"""Regions of interest for CMRM: enlarge boxes, cut crops, move masks between frames.
+
+Frames (see ``docs/architecture.md``): *original* pixels of the full image;
+the *model frame* of an image or crop (longest side resized to ``S``,
+padded bottom/right to ``S x S``); its *low-res frame* (``S / 4`` square,
+the decoder's mask grid). Everything here is tensor code with static
+shapes: crops are sampled with ``grid_sample`` (bilinear, zero padding).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+ENLARGE = 0.2  # the paper's ROI: the box enlarged by 20 %
+
+
+def enlarge_boxes(boxes: torch.Tensor, image_hw: tuple[int, int], factor: float = ENLARGE,
+                  min_side: float = 8.0) -> torch.Tensor:
+    """``(K, 4)`` XYXY boxes -> ROIs whose width and height grow by ``factor`` about the centre.
+
+    ROIs are clipped to the image and kept at least ``min_side`` pixels on
+    each side, so a degenerate box still gives a crop.
+    """
+    h, w = image_hw
+    cx, cy = (boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2
+    bw = ((boxes[:, 2] - boxes[:, 0]) * (1 + factor)).clamp(min=min_side)
+    bh = ((boxes[:, 3] - boxes[:, 1]) * (1 + factor)).clamp(min=min_side)
+    x0 = (cx - bw / 2).clamp(0, w)
+    y0 = (cy - bh / 2).clamp(0, h)
+    x1 = (cx + bw / 2).clamp(0, w)
+    y1 = (cy + bh / 2).clamp(0, h)
+    # keep min_side after clipping by pushing the other edge inwards
+    x0 = torch.minimum(x0, (x1 - min_side).clamp(min=0))
+    y0 = torch.minimum(y0, (y1 - min_side).clamp(min=0))
+    x1 = torch.maximum(x1, (x0 + min_side).clamp(max=w))
+    y1 = torch.maximum(y1, (y0 + min_side).clamp(max=h))
+    return torch.stack([x0, y0, x1, y1], dim=1)
+
+
+def crop_scale(rois: torch.Tensor, size: int) -> torch.Tensor:
+    """``(K,)`` model pixels per original pixel of each crop (longest ROI side -> ``size``)."""
+    side = torch.maximum(rois[:, 2] - rois[:, 0], rois[:, 3] - rois[:, 1])
+    return size / side
+
+
+def _grid(rois: torch.Tensor, size: int, out: int, src_hw: tuple[int, int], src_scale: float | torch.Tensor = 1.0):
+    """Sampling grid: output pixel (i, j) of a crop's ``out x out`` grid over its model frame
+    (``size`` px) -> normalised coordinates in a source image whose pixels are
+    ``src_scale`` source pixels per original pixel."""
+    k = rois.shape[0]
+    s = crop_scale(rois, size)                              # model px per original px
+    cell = size / out                                       # model px per output pixel
+    t = (torch.arange(out, device=rois.device, dtype=torch.float32) + 0.5) * cell  # model-frame centres
+    # original coordinates of those centres
+    ox = rois[:, 0:1] + t[None] / s[:, None]                # (K, out)
+    oy = rois[:, 1:2] + t[None] / s[:, None]
+    sx = ox * src_scale
+    sy = oy * src_scale
+    hs, ws = src_hw
+    gx = 2 * sx / ws - 1
+    gy = 2 * sy / hs - 1
+    grid = torch.stack([gx[:, None, :].expand(k, out, out), gy[:, :, None].expand(k, out, out)], dim=-1)
+    # crop pixels beyond the ROI (the model-frame padding) sample outside the source -> 0
+    inside_x = (t[None] / s[:, None]) <= (rois[:, 2:3] - rois[:, 0:1])
+    inside_y = (t[None] / s[:, None]) <= (rois[:, 3:4] - rois[:, 1:2])
+    far = torch.tensor(4.0, device=rois.device)
+    grid = torch.where((inside_y[:, :, None] & inside_x[:, None, :])[..., None], grid, far)
+    return grid
+
+
+def crop_images(image: torch.Tensor, rois: torch.Tensor, size: int) -> torch.Tensor:
+    """Cut ``K`` crops out of a ``(1, 3, H, W)`` RGB 0..255 image -> ``(K, 3, size, size)``.
+
+    Each ROI is resized so its longest side is ``size`` and sits top-left;
+    the rest is 0 (callers pad with the model's mean colour by normalising
+    afterwards and masking, see :func:`crop_valid_mask`).
+    """
+    grid = _grid(rois, size, size, image.shape[-2:])
+    return F.grid_sample(image.expand(rois.shape[0], -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
+                         align_corners=False)
+
+
+def crop_valid_mask(rois: torch.Tensor, size: int, out: int | None = None) -> torch.Tensor:
+    """``(K, 1, out, out)`` 1 where the crop's grid lies inside its ROI, 0 in the padding."""
+    out = out or size
+    s = crop_scale(rois, size)
+    t = (torch.arange(out, device=rois.device, dtype=torch.float32) + 0.5) * (size / out)
+    ix = (t[None] / s[:, None]) <= (rois[:, 2:3] - rois[:, 0:1])
+    iy = (t[None] / s[:, None]) <= (rois[:, 3:4] - rois[:, 1:2])
+    return (iy[:, :, None] & ix[:, None, :]).float()[:, None]
+
+
+def boxes_to_crop_frame(boxes: torch.Tensor, rois: torch.Tensor, size: int) -> torch.Tensor:
+    """``(K, 4)`` original-pixel boxes -> each crop's model frame."""
+    s = crop_scale(rois, size)[:, None]
+    off = torch.cat([rois[:, :2], rois[:, :2]], dim=1)
+    return (boxes - off) * s
+
+
+def sample_into_crops(full: torch.Tensor, rois: torch.Tensor, size: int, out: int, src_scale: float,
+                      fill: float = 0.0, mode: str = "bilinear") -> torch.Tensor:
+    """Map a ``(1, C, h, w)`` map of the full image (or ``(K, C, h, w)``, one per crop) into every
+    crop's ``out x out`` grid.
+
+    ``src_scale``: map pixels per original pixel (e.g. ``256 / 1024 * s_full``
+    for the full image's low-res logits). Outside the map or the ROI the
+    result is ``fill`` (use a negative logit for masks).
+    """
+    grid = _grid(rois, size, out, full.shape[-2:], src_scale)
+    src = full if full.shape[0] == rois.shape[0] else full.expand(rois.shape[0], -1, -1, -1)
+    vals = F.grid_sample(src - fill, grid, mode=mode, padding_mode="zeros", align_corners=False)
+    return vals + fill
+
+
+def paste_from_crops(crop_maps: torch.Tensor, rois: torch.Tensor, size: int, image_hw: tuple[int, int],
+                     out_hw: tuple[int, int] | None = None) -> torch.Tensor:
+    """Inverse of :func:`sample_into_crops` for ``(K, 1, L, L)`` crop logits ->
+    ``(K, 1, H', W')`` logits in the original frame (``-inf``-like outside each ROI)."""
+    h, w = image_hw
+    oh, ow = out_hw or image_hw
+    k, _, low, _ = crop_maps.shape
+    s = crop_scale(rois, size)
+    ys = (torch.arange(oh, device=rois.device, dtype=torch.float32) + 0.5) * (h / oh)
+    xs = (torch.arange(ow, device=rois.device, dtype=torch.float32) + 0.5) * (w / ow)
+    # original -> crop model frame -> crop low-res normalised coords
+    mx = (xs[None] - rois[:, 0:1]) * s[:, None]
+    my = (ys[None] - rois[:, 1:2]) * s[:, None]
+    gx = 2 * mx / size - 1
+    gy = 2 * my / size - 1
+    grid = torch.stack([gx[:, None, :].expand(k, oh, ow), gy[:, :, None].expand(k, oh, ow)], dim=-1)
+    inside = ((xs[None] >= rois[:, 0:1]) & (xs[None] < rois[:, 2:3]))[:, None, :] & \
+             ((ys[None] >= rois[:, 1:2]) & (ys[None] < rois[:, 3:4]))[:, :, None]
+    vals = F.grid_sample(crop_maps, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return torch.where(inside[:, None], vals, torch.tensor(-20.0, device=rois.device))
+
+
+__all__ = ["ENLARGE", "enlarge_boxes", "crop_scale", "crop_images", "crop_valid_mask", "boxes_to_crop_frame",
+           "sample_into_crops", "paste_from_crops"]
