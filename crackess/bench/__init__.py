@@ -1,0 +1,13 @@
+"""Benchmarks behind ``crackess bench``: the tensor CMRM against the paper's
+reference, and binary elliptical erosion engines.
+
+Every benchmark follows one contract (``benchmarks/README.md``): inputs come
+from real crack masks with fixed seeds, every timed call is warmed up first,
+the device is synchronised before a clock is read, results are reported as
+medians with their inter-quartile range, and a JSON report records the
+machine, the library versions and the thread settings next to the numbers,
+including the cells where our code loses.
+
+The modules import torch, OpenCV and kornia; :mod:`crackess.bench.options`
+does not, so ``crackess --help`` stays fast.
+"""

@@ -1,0 +1,282 @@
+"""Shared pieces of the benchmarks: timing, machine metadata, real masks, JSON output."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from ..errors import DataError, InputError
+
+# ----------------------------------------------------------------------------- arguments
+
+
+def parse_device(text: str) -> torch.device:
+    """``cpu``, ``cuda`` or ``cuda:N``; an unavailable CUDA device is refused before any work starts."""
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, TypeError) as exc:
+        raise InputError(f"--device must be cpu, cuda or cuda:N, got {text!r}") from exc
+    if dev.type not in ("cpu", "cuda"):
+        raise InputError(f"--device must be cpu, cuda or cuda:N, got {text!r}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError("--device cuda was asked for, but this torch build sees no CUDA device")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise InputError(f"--device {text}: only {torch.cuda.device_count()} CUDA device(s) visible")
+    return dev
+
+
+def check_positive(name: str, value: int, low: int = 1, high: int | None = None) -> int:
+    """Integer CLI values in ``[low, high]``, with the option name in the error."""
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
+        raise InputError(f"{name} must be an integer, got {value!r}")
+    if value < low or (high is not None and value > high):
+        rng = f"{low}..{high}" if high is not None else f">= {low}"
+        raise InputError(f"{name} must be {rng}, got {value}")
+    return int(value)
+
+
+# ----------------------------------------------------------------------------- timing
+def synchronize(device: torch.device) -> None:
+    """Wait for queued device work, so the clock measures the work and not its launch."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+@dataclass
+class Timing:
+    """Wall-clock seconds of ``repeats`` calls after ``warmup`` untimed ones."""
+
+    samples: list[float]
+    warmup: int
+
+    def to_dict(self) -> dict:
+        s = np.asarray(self.samples, dtype=np.float64)
+        q1, med, q3 = (float(v) for v in np.percentile(s, [25, 50, 75]))
+        return {"median_s": med, "q1_s": q1, "q3_s": q3, "iqr_s": q3 - q1, "min_s": float(s.min()),
+                "max_s": float(s.max()), "repeats": len(self.samples), "warmup": self.warmup,
+                "samples_s": [float(v) for v in s]}
+
+    @property
+    def median(self) -> float:
+        return float(np.median(self.samples))
+
+
+def time_call(fn: Callable[[], object], device: torch.device, repeats: int, warmup: int = 1) -> Timing:
+    """Time ``fn()`` ``repeats`` times after ``warmup`` calls.
+
+    Warm-up calls pay for lazy initialisation (allocator growth, kernel
+    selection, CUDA context) that a steady-state pipeline does not; the
+    device is synchronised before the clock starts and before it stops.
+    """
+    for _ in range(warmup):
+        fn()
+    synchronize(device)
+    samples = []
+    for _ in range(repeats):
+        synchronize(device)
+        t0 = time.perf_counter()
+        fn()
+        synchronize(device)
+        samples.append(time.perf_counter() - t0)
+    return Timing(samples, warmup)
+
+
+def fmt_ms(t: dict) -> str:
+    """``median ± IQR/2`` in milliseconds, as the tables print it."""
+    return f"{t['median_s'] * 1e3:9.2f} ± {t['iqr_s'] * 500:7.2f}"
+
+
+# ----------------------------------------------------------------------------- metadata
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _git(*args: str) -> subprocess.CompletedProcess | None:
+    root = Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists():
+        return None
+    try:
+        return subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _git_commit() -> str | None:
+    out = _git("rev-parse", "--short", "HEAD")
+    return (out.stdout.strip() or None) if out is not None else None
+
+
+def _measured_code_modified() -> bool | None:
+    """Whether the measured code (``crackess/refine``) differs from the commit: such numbers are not reproducible
+    from the commit alone."""
+    out = _git("status", "--porcelain", "--untracked-files=no", "--", "crackess/refine")
+    return bool(out.stdout.strip()) if out is not None and out.returncode == 0 else None
+
+
+def describe_machine(device: torch.device) -> dict:
+    """What a reader needs to compare numbers across runs: hardware, load, versions, threads, date."""
+    from .. import __version__
+
+    meta = {
+        "date_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "cpu_model": _cpu_model(),
+        "cpu_cores_logical": os.cpu_count(),
+        "cpu_cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "load_average_1_5_15": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+        "crackess": __version__,
+        "git_commit": _git_commit(),
+        "refine_code_modified_since_commit": _measured_code_modified(),
+        "torch_num_threads": torch.get_num_threads(),
+        "torch_num_interop_threads": torch.get_num_interop_threads(),
+        "opencv_num_threads": cv2.getNumThreads(),
+        "device": str(device),
+    }
+    try:
+        import kornia
+
+        meta["kornia"] = kornia.__version__
+    except ImportError:  # pragma: no cover - kornia is a dependency
+        meta["kornia"] = None
+    if device.type == "cuda":
+        meta["cuda_device"] = torch.cuda.get_device_name(device)
+        meta["cuda_runtime"] = torch.version.cuda
+    return meta
+
+
+def set_threads(threads: int) -> None:
+    """Same thread count for torch and OpenCV, so neither side of a comparison gets more cores."""
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
+
+
+# ----------------------------------------------------------------------------- data
+def _mask_sets(data_root: str | os.PathLike | None) -> list[tuple[str, list[Path]]]:
+    """``(set name, sorted mask files)`` for every set under the root(s); a root may itself be a set."""
+    from ..data.datasets import default_data_roots
+
+    roots = [Path(data_root)] if data_root is not None else default_data_roots()
+    if data_root is not None and not Path(data_root).is_dir():
+        raise DataError(f"--data-root {data_root} is not a folder")
+    sets: list[tuple[str, list[Path]]] = []
+    for root in roots:
+        if not root.is_dir():
+            continue
+        candidates = [root] if (root / "masks").is_dir() else sorted(p for p in root.iterdir() if p.is_dir())
+        for d in candidates:
+            if (d / "masks").is_dir():
+                files = sorted(p for p in (d / "masks").iterdir() if p.suffix.lower() == ".png"
+                               and not p.name.startswith("."))
+                if files:
+                    sets.append((d.name, files))
+    if not sets:
+        where = data_root if data_root is not None else os.pathsep.join(str(r) for r in roots)
+        raise DataError(f"no <set>/masks/*.png found under {where}; pass --data-root or set CRACKESS_DATA")
+    return sets
+
+
+@dataclass
+class MaskCrop:
+    """One real ground-truth mask, resized to the benchmark size (``(S, S)`` bool)."""
+
+    mask: np.ndarray
+    source: str   # set name
+    stem: str     # file stem (no folder, so reports carry no machine paths)
+
+
+def load_crack_masks(count: int, size: int, seed: int = 0,
+                     data_root: str | os.PathLike | None = None) -> list[MaskCrop]:
+    """``count`` real crack masks at ``size x size``, picked with a fixed seed.
+
+    Sets take turns (round-robin in name order), so every set is in the
+    batch; within a set, files are drawn without replacement by
+    ``numpy.random.default_rng(seed)``. Masks that are empty after resizing
+    are skipped: CMRM only ever sees crops around a detected crack. Resizing
+    is ``cv2.INTER_LINEAR`` on 0/255 and ``> 127``, as in the CMRM tests.
+    When the sets hold fewer usable masks than ``count``, files are reused
+    (the JSON reports ``unique_masks``).
+    """
+    from ..data.io import read_mask
+
+    sets = _mask_sets(data_root)
+    rng = np.random.default_rng(seed)
+    queues = [(name, [files[i] for i in rng.permutation(len(files))]) for name, files in sets]
+    out: list[MaskCrop] = []
+    used: list[list[Path]] = [[] for _ in queues]
+    pos = [0] * len(queues)
+    tries = 0
+    while len(out) < count:
+        s = tries % len(queues)
+        tries += 1
+        name, files = queues[s]
+        if pos[s] < len(files):
+            f = files[pos[s]]
+            pos[s] += 1
+            m = read_mask(f)
+            r = cv2.resize(m.astype(np.uint8) * 255, (size, size), interpolation=cv2.INTER_LINEAR) > 127
+            if r.any():
+                out.append(MaskCrop(r, name, f.stem))
+                used[s].append(f)
+        elif all(p >= len(q[1]) for p, q in zip(pos, queues)):
+            pool = [c for c in out]
+            if not pool:
+                raise DataError("every mask found is empty after resizing; nothing to benchmark")
+            # Reuse in a seeded order; callers perturb each copy with its own seed.
+            while len(out) < count:
+                out.append(pool[int(rng.integers(len(pool)))])
+            break
+    return out
+
+
+# ----------------------------------------------------------------------------- output
+def check_json_path(path: str | os.PathLike | None) -> None:
+    """Refuse an unusable ``--json`` before minutes of measuring, not after."""
+    if path is None:
+        return
+    if not str(path).strip():
+        raise InputError("--json needs a file name")
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(f"--json {path} is a folder; give a file name")
+    if not p.parent.is_dir():
+        raise InputError(f"--json {path}: folder {p.parent} does not exist")
+
+
+def write_json(path: str | os.PathLike, report: dict) -> None:
+    """Write the report atomically (a half-written JSON is worse than none)."""
+    from ..weights import atomic_write_bytes
+
+    check_json_path(path)
+    atomic_write_bytes(Path(path), (json.dumps(report, indent=1) + "\n").encode())
+
+
+def format_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    """Plain left-aligned text table."""
+    cells = [[str(h) for h in header]] + [[str(c) for c in r] for r in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in cells]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)

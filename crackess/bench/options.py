@@ -1,0 +1,57 @@
+"""Command-line options and default settings of the benchmarks.
+
+Kept free of torch, OpenCV and kornia imports: the CLI builds every parser at
+start-up, and only the command that runs should pay for those imports.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+CMRM_FULL = {"batch": 16, "repeats": 7, "warmup": 2, "step_repeats": 5}
+CMRM_QUICK = {"batch": 8, "repeats": 3, "warmup": 1, "step_repeats": 2}
+
+ENGINES = ("kornia-unfold", "kornia-convolution", "kornia-shift", "conv2d-count", "crackess")
+MORPHOLOGY_FULL = {"batches": (4, 16), "size": 256, "kernels": (3, 15, 31), "repeats": 5, "warmup": 1}
+MORPHOLOGY_QUICK = {"batches": (2,), "size": 64, "kernels": (3, 15), "repeats": 3, "warmup": 1}
+
+
+def add_cmrm_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``crackess bench cmrm`` and ``benchmarks/bench_cmrm.py``."""
+    p.add_argument("--quick", action="store_true",
+                   help=f"fewer repeats and batch {CMRM_QUICK['batch']} (recorded in the JSON); "
+                        "under a minute on 2 cores")
+    p.add_argument("--json", metavar="FILE", help="write the full report here")
+    p.add_argument("--batch", type=int,
+                   help=f"crops per batch (default {CMRM_FULL['batch']}, quick {CMRM_QUICK['batch']})")
+    p.add_argument("--size", type=int, default=256, help="crop side in pixels (default 256)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (the reference always runs on the CPU)")
+    p.add_argument("--data-root", help="folder of <set>/masks/*.png (default: crackess.data default roots)")
+    p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (default 1)")
+    p.add_argument("--repeats", type=int, help="timed calls per measurement")
+    p.add_argument("--warmup", type=int, help="untimed calls before each measurement")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def add_morphology_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``crackess bench morphology`` and ``benchmarks/bench_morphology.py``."""
+    p.add_argument("--quick", action="store_true",
+                   help=f"batch {MORPHOLOGY_QUICK['batches']}, {MORPHOLOGY_QUICK['size']} px, "
+                        f"kernels {MORPHOLOGY_QUICK['kernels']}, fewer repeats")
+    p.add_argument("--json", metavar="FILE", help="write the full report here")
+    p.add_argument("--batches", type=int, nargs="+",
+                   help=f"batch sizes (default {' '.join(map(str, MORPHOLOGY_FULL['batches']))})")
+    p.add_argument("--size", type=int, help=f"mask side (default {MORPHOLOGY_FULL['size']})")
+    p.add_argument("--kernels", type=int, nargs="+",
+                   help=f"odd kernel sizes (default {' '.join(map(str, MORPHOLOGY_FULL['kernels']))})")
+    p.add_argument("--engines", nargs="+", metavar="ENGINE", help=f"subset of: {' '.join(ENGINES)}")
+    p.add_argument("--repeats", type=int)
+    p.add_argument("--warmup", type=int)
+    p.add_argument("--no-memory", action="store_true", help="skip the per-cell memory probes (subprocesses)")
+    p.add_argument("--no-onnx", action="store_true", help="skip the ONNX exports")
+    p.add_argument("--max-gib", type=float, default=3.0,
+                   help="skip cells whose predicted working set is larger (default 3 GiB)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (memory probes always run on the CPU)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data-root", help="folder of <set>/masks/*.png (default: crackess.data default roots)")

@@ -1,0 +1,40 @@
+"""``crackess bench <what>``: the benchmarks of :mod:`crackess.bench` (method in ``benchmarks/README.md``).
+
+Parsers come from :mod:`crackess.bench.options`, which imports no torch;
+the benchmark module itself is imported only when its command runs.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+
+def _runner(module: str):
+    def run(args) -> int:
+        return importlib.import_module(f"crackess.bench.{module}").run_from_args(args)
+
+    return run
+
+
+def register(sub) -> None:
+    from ..bench.options import add_cmrm_arguments, add_morphology_arguments
+
+    p = sub.add_parser("bench", help="benchmarks: tensor CMRM vs the reference, erosion engines",
+                       description="Timed, seeded benchmarks on real crack masks; each prints a table and "
+                                   "--json writes the full report with machine metadata.")
+    bsub = p.add_subparsers(dest="what", metavar="WHAT")
+
+    c = bsub.add_parser("cmrm", help="tensor CMRM (whole batch) against the NumPy/OpenCV reference (loop)",
+                        description="Time the batched tensor CMRM point extraction against the paper's "
+                                    "NumPy/OpenCV reference on real crack crops, and check that both give "
+                                    "the same points (deterministic mode).")
+    add_cmrm_arguments(c)
+    c.set_defaults(func=_runner("cmrm"))
+
+    m = bsub.add_parser("morphology", help="binary elliptical erosion: kornia engines, conv2d count, ours",
+                        description="Speed, peak memory, exactness against cv2.erode and ONNX size of binary "
+                                    "elliptical erosion engines on real crack masks.")
+    add_morphology_arguments(m)
+    m.set_defaults(func=_runner("morphology"))
+
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
