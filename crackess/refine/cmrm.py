@@ -120,6 +120,12 @@ def erode_ellipse(fg: torch.Tensor, size: torch.Tensor | int, max_size: int = ma
     bsz = fg.shape[0]
     rad = horizontal_radius(fg[:, 0] > 0.5)
     c_max = max_size // 2
+    if isinstance(size, int):
+        size = torch.full((bsz,), size, dtype=torch.long, device=fg.device)
+    if not (size.dim() == 1 and size.shape[0] == bsz):
+        raise InputError(f"size must be an int or a ({bsz},) tensor, got shape {tuple(size.shape)}")
+    if not torch.onnx.is_in_onnx_export() and ((size < 1) | (size > max_size) | (size % 2 == 0)).any():
+        raise InputError(f"kernel sizes must be odd and in 1..{max_size}, got {size.tolist()}")
     table = torch.from_numpy(_row_thresholds(max_size))
     thr = table.to(fg.device)[size.long().to(fg.device)]  # (B, 2c+1); -1 = no constraint at that row
     big = float(4 * fg.shape[-1])
@@ -136,7 +142,7 @@ def erode_bank(fg: torch.Tensor, sizes: tuple[int, ...] = KERNEL_SIZES) -> torch
     bsz, k = fg.shape[0], len(sizes)
     rep = fg[None].expand(k, *fg.shape).reshape(k * bsz, *fg.shape[1:])
     size = torch.tensor(sizes, device=fg.device)[:, None].expand(k, bsz).reshape(-1)
-    return erode_ellipse(rep, size).reshape(k, bsz, *fg.shape[-2:]).transpose(0, 1)
+    return erode_ellipse(rep, size, max_size=max(sizes)).reshape(k, bsz, *fg.shape[-2:]).transpose(0, 1)
 
 
 # ----------------------------------------------------------------------------- components
@@ -191,25 +197,31 @@ def connected_components(fg: torch.Tensor, iterations: int | None = None) -> tor
     big = float(n)
     runs = [(d, sgn, _run_masks(_run_lengths_dir(fg, d, sgn), fg.shape[d])) for d in (1, 2) for sgn in (1, -1)]
     lab = torch.where(fg, idx, big)
-    step = 0
-    while True:
+
+    def one_round(lab, fg, runs):
+        nb = lab.shape[0]
         m = lab
         for d, sgn, r in runs:
             m = _run_min(m, r, d, sgn, big)
         m = -F.max_pool2d(-m[:, None], 3, stride=1, padding=1)[:, 0]
         m = torch.where(fg, m, big)
-        ptr = torch.where(fg, m, idx).reshape(b, n).long()
-        jumped = torch.gather(m.reshape(b, n), 1, ptr).reshape(b, h, w)
-        new = torch.where(fg, torch.minimum(m, jumped), big)
-        step += 1
-        if iterations is not None:
-            lab = new
-            if step >= iterations:
-                break
-            continue
-        if torch.equal(new, lab):
-            break
-        lab = new
+        ptr = torch.where(fg, m, idx).reshape(nb, n).long()
+        jumped = torch.gather(m.reshape(nb, n), 1, ptr).reshape(nb, h, w)
+        return torch.where(fg, torch.minimum(m, jumped), big)
+
+    if iterations is not None:
+        for _ in range(iterations):
+            lab = one_round(lab, fg, runs)
+        return lab
+    # Eager: keep iterating only the maps that still change (most converge in a few rounds).
+    active = torch.arange(b, device=fg.device)
+    while active.numel():
+        sub_fg = fg[active]
+        sub_runs = [(d, sgn, [mk[active] for mk in masks]) for d, sgn, masks in runs]
+        old = lab[active]
+        new = one_round(old, sub_fg, sub_runs)
+        lab[active] = new
+        active = active[(new != old).flatten(1).any(1)]
     return lab
 
 
@@ -406,7 +418,7 @@ def select_candidates(cands: Candidates, count: int, width: int, generator: torc
     big = float(2 ** 23)
     if deterministic:
         key = torch.where(valid, lin, big)
-        first = _argmin_first(key, lin, big)
+        first = _argmin_first(key)
     else:
         u = torch.rand(bsz, q, generator=generator, device=xy.device) if generator is not None else \
             torch.rand(bsz, q, device=xy.device)
@@ -418,7 +430,7 @@ def select_candidates(cands: Candidates, count: int, width: int, generator: torc
         d = torch.where(valid, dmin, -1.0)
         dmax = d.amax(1, keepdim=True)
         tie = valid & (d == dmax)
-        nxt = _argmin_first(torch.where(tie, lin, big), lin, big)
+        nxt = _argmin_first(torch.where(tie, lin, big))
         chosen.append(nxt)
         p = _take(xy, nxt)
         pts.append(p)
@@ -431,8 +443,8 @@ def select_candidates(cands: Candidates, count: int, width: int, generator: torc
     return points, any_valid, soft
 
 
-def _argmin_first(key: torch.Tensor, lin: torch.Tensor, big: float) -> torch.Tensor:
-    # argmin picks one of the minimal keys; keys are linear indices, so equal keys are equal points.
+def _argmin_first(key: torch.Tensor) -> torch.Tensor:
+    # Keys are linear indices: equal keys are the same point, so whichever minimum argmin returns is fine.
     return key.argmin(1)
 
 
@@ -491,8 +503,12 @@ def extract_prompts(m: torch.Tensor, m2: torch.Tensor, kernel: torch.Tensor, poi
     if kernel.dim() == 1:
         if kernel.shape[0] != bsz:
             raise InputError(f"kernel has {kernel.shape[0]} entries for {bsz} crops")
+        if not torch.onnx.is_in_onnx_export() and ((kernel < 0) | (kernel >= len(sizes))).any():
+            raise InputError(f"kernel indices must lie in 0..{len(sizes) - 1}, got {kernel.tolist()}")
         size = sizes_t[kernel.long().clamp(0, len(sizes) - 1)]
-        eroded = erode_ellipse(maps, torch.cat([size, size]))[:, 0]      # (2B, H, W)
+        # Eager code only compares the rows the largest chosen kernel has; a graph keeps the whole bank.
+        top = max(sizes) if torch.onnx.is_in_onnx_export() else int(size.max())
+        eroded = erode_ellipse(maps, torch.cat([size, size]), max_size=top)[:, 0]      # (2B, H, W)
     elif kernel.dim() == 2 and kernel.shape == (bsz, len(sizes)):
         # Soft selection: the weighted mean of the whole bank; its 0.5 level set drives the hard steps.
         bank = erode_bank(maps, sizes).float()                            # (2B, K, H, W)

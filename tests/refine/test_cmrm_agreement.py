@@ -103,3 +103,10 @@ def test_bad_arguments():
         extract_prompts(m, m, torch.zeros(3, dtype=torch.long), 4)
     with pytest.raises(crackess.InputError, match="weights"):
         extract_prompts(m, m, torch.zeros(2, 3), 4)
+    with pytest.raises(crackess.InputError, match="0..14"):
+        extract_prompts(m, m, torch.tensor([0, 99]), 4)
+    from crackess.refine.cmrm import erode_ellipse
+
+    with pytest.raises(crackess.InputError, match="odd"):
+        erode_ellipse(m, 4)
+    assert erode_ellipse(m, 3).shape == m.shape  # a plain int size works
