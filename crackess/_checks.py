@@ -39,17 +39,9 @@ def check_rgb_image(image, name: str = "image") -> np.ndarray:
     if image.dtype == np.uint8:
         return np.ascontiguousarray(image)
     if np.issubdtype(image.dtype, np.floating):
-        if not np.isfinite(image).all():
-            raise ImageError(f"{name} contains NaN or Inf values")
-        lo, hi = float(image.min()), float(image.max())
-        if lo < 0.0 or hi > 255.0:
-            raise ImageError(f"float {name} must lie in [0, 255], got values in [{lo:.4g}, {hi:.4g}]")
-        if 0.0 < hi <= 1.0:
-            raise ImageError(
-                f"float {name} has values in [{lo:.4g}, {hi:.4g}]: it looks like a 0..1 image, but crackess "
-                "expects the 0..255 scale; multiply by 255 or pass uint8"
-            )
-        return np.ascontiguousarray(np.clip(np.rint(image), 0, 255).astype(np.uint8))
+        from .data.io import float_image_to_uint8
+
+        return np.ascontiguousarray(float_image_to_uint8(image, name))
     raise ImageError(
         f"{name} must be uint8 (or float on the 0..255 scale), got dtype {image.dtype}; "
         "convert 16-bit or integer images with crackess.data.io.as_rgb_uint8"

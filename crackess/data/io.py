@@ -29,10 +29,12 @@ Array rules (:func:`as_rgb_uint8`)
   Channel-first ``(3, H, W)`` is refused with a hint, never guessed.
 - ``uint8``: as is. ``bool``: False -> 0, True -> 255. ``uint16``: scaled as
   above. Other integer dtypes: accepted when every value lies in [0, 255].
-- Floating point: **must lie in [0, 1]** (the torch/kornia convention) and is
-  mapped by ``round(v * 255)``. Values outside by less than half an 8-bit step
-  (1/510) are clipped; anything further out, NaN or Inf is an error. A float
-  image in [0, 255] is refused rather than guessed: cast it to uint8 first.
+- Floating point: **on the 0..255 scale** (the scale of uint8 images and of
+  the exported graph's input), rounded to uint8; excursions below half a
+  step are clipped. Values outside [0, 255], NaN or Inf are errors. A float
+  image whose values all lie in [0, 1] (and are not all zero) is refused
+  rather than guessed: it is almost surely a 0..1 image and would turn
+  black; multiply it by 255.
 - Empty arrays and any other ndim or channel count are errors.
 
 Mask rules (:func:`read_mask`, :func:`as_bool_mask`)
@@ -152,17 +154,31 @@ def _values_to_uint8(a: np.ndarray, name: str) -> np.ndarray:
             )
         return a.astype(np.uint8)
     if kind == "f":
-        if not np.isfinite(a).all():
-            n_nan = int(np.isnan(a).sum())
-            n_inf = int(np.isinf(a).sum())
-            raise ImageError(f"{name} contains non-finite values ({n_nan} NaN, {n_inf} Inf)")
-        lo, hi = float(a.min()), float(a.max())
-        tol = 1.0 / 510.0
-        if lo < -tol or hi > 1.0 + tol:
-            hint = " (it looks like [0, 255]: cast it to uint8 first)" if hi <= 255.0 and lo >= 0 else ""
-            raise ImageError(f"float {name} must lie in [0, 1], got values in [{lo:.4g}, {hi:.4g}]{hint}")
-        return np.rint(np.clip(a.astype(np.float32), 0.0, 1.0) * 255.0).astype(np.uint8)
+        return float_image_to_uint8(a, name)
     raise ImageError(f"{name} has unsupported dtype {a.dtype}")
+
+
+def float_image_to_uint8(a: np.ndarray, name: str = "image") -> np.ndarray:
+    """Float pixels on the **0..255** scale -> uint8 (``round``), the one float rule of crackess.
+
+    0..255 is the scale of uint8 images and of the exported graph's input.
+    Excursions below half an 8-bit step are clipped. A float image whose
+    values all lie in [0, 1] (and are not all zero) is refused: it is almost
+    surely on the 0..1 scale and would otherwise turn black.
+    """
+    if not np.isfinite(a).all():
+        n_nan = int(np.isnan(a).sum())
+        n_inf = int(np.isinf(a).sum())
+        raise ImageError(f"{name} contains non-finite values ({n_nan} NaN, {n_inf} Inf)")
+    lo, hi = float(a.min()), float(a.max())
+    if lo < -0.5 or hi > 255.5:
+        raise ImageError(f"float {name} must lie in [0, 255], got values in [{lo:.4g}, {hi:.4g}]")
+    if 0.0 < hi <= 1.0:
+        raise ImageError(
+            f"float {name} has values in [{lo:.4g}, {hi:.4g}]: it looks like a 0..1 image, but crackess reads "
+            "float images on the 0..255 scale; multiply by 255 or pass uint8"
+        )
+    return np.rint(np.clip(a.astype(np.float32), 0.0, 255.0)).astype(np.uint8)
 
 
 def as_bool_mask(mask: Any, *, name: str = "mask") -> np.ndarray:
@@ -422,6 +438,7 @@ def image_size(path: str | os.PathLike) -> tuple[int, int]:
 __all__ = [
     "MAX_PIXELS",
     "as_rgb_uint8",
+    "float_image_to_uint8",
     "as_bool_mask",
     "read_image",
     "read_mask",

@@ -194,7 +194,7 @@ def test_as_rgb_uint8_shapes_and_dtypes():
     assert as_rgb_uint8(np.array([[True, False]]))[0].tolist() == [[255] * 3, [0] * 3]
     assert as_rgb_uint8(np.array([[0, 65535]], np.uint16))[0, :, 0].tolist() == [0, 255]
     assert as_rgb_uint8(np.array([[0, 200]], np.int64))[0, :, 0].tolist() == [0, 200]
-    f = np.array([[0.0, 0.5, 1.0, 1.001]], np.float32)
+    f = np.array([[0.0, 127.6, 255.0, 255.3]], np.float32)
     assert as_rgb_uint8(f)[0, :, 0].tolist() == [0, 128, 255, 255]
     assert as_rgb_uint8(torch.zeros(3, 4, 3, dtype=torch.uint8)).shape == (3, 4, 3)
     assert as_rgb_uint8(rgb[:, ::-1]).flags.c_contiguous
@@ -211,8 +211,9 @@ def test_as_rgb_uint8_shapes_and_dtypes():
         (np.zeros((8, 8, 2), np.uint8), "1, 3 or 4 channels"),
         (np.array([[0.0, np.nan]]), "1 NaN"),
         (np.array([[0.0, np.inf]]), "1 Inf"),
-        (np.array([[0.0, 200.0]]), "cast it to uint8"),
-        (np.array([[-0.5, 0.5]]), r"\[0, 1\]"),
+        (np.array([[0.0, 0.7]]), "0..1 image"),
+        (np.array([[-3.0, 100.0]]), r"\[0, 255\]"),
+        (np.array([[0.0, 300.0]]), r"\[0, 255\]"),
         (np.array([[-1, 5]], np.int16), r"\[0, 255\]"),
         (np.array([[1 + 2j]]), "unsupported dtype"),
         ([[1, 2, 3]], "numpy array"),
