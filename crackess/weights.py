@@ -3,9 +3,9 @@
 Every checkpoint in crackess is read here: ``torch.load`` with
 ``weights_only=True`` and ``map_location="cpu"``, so a file can never run
 code when it is opened. Files written by the YOLOv8 trainer pickle whole
-Python objects and need a restricted unpickler; that lives in
-:mod:`crackess.detect.checkpoint` and is reached through
-:func:`read_checkpoint` as well.
+Python objects and need a restricted unpickler of their own; that lives in
+:mod:`crackess.detect.checkpoint` (``YOLOv8.from_checkpoint`` picks the
+right reader), and it too never imports or calls what a file names.
 
 Our own files are plain dicts::
 
@@ -83,7 +83,9 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
                 global_name=refused,
             ) from None
         raise CheckpointError(f"cannot unpickle checkpoint {p.name}: {_first_line(msg)}") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, KeyError, AttributeError) as exc:
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, KeyError, AttributeError, IndexError,
+            TypeError, MemoryError, OverflowError) as exc:
+        # A garbage file can fail anywhere inside the unpickler; every such failure means "not a checkpoint".
         raise CheckpointError(
             f"checkpoint {p.name} is corrupt or not a torch checkpoint ({size} bytes): "
             f"{type(exc).__name__}: {_first_line(str(exc))}"

@@ -188,7 +188,8 @@ def summary_lines(cfg: SegmenterTrainConfig, counts: dict[str, int], n_train: in
     lines = [
         f"segmenter fine-tuning: mode={cfg.mode} rank={cfg.rank if cfg.mode == 'lora' else '-'} "
         f"train_bn={cfg.train_bn} img_size={cfg.img_size} device={dist.device} world={dist.world_size}",
-        f"  encoder parameters (frozen base): {counts['encoder_params']:,}",
+        f"  encoder parameters:               {counts['encoder_params']:,}"
+        + (" (frozen base)" if cfg.mode != "full" else ""),
         f"  ConvLoRA parameters:              {counts['lora_params']:,}",
         f"  trainable in the encoder:         {counts['trainable_encoder']:,}",
         f"  trainable in total:               {counts['trainable_total']:,}",

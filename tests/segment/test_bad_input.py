@@ -173,3 +173,10 @@ def test_a_name_only_pickle_is_refused(tmp_path):
     (tmp_path / "name.pth").write_bytes(buf.getvalue())
     with pytest.raises(crackess.CheckpointError):
         EdgeSAM.from_checkpoint(tmp_path / "name.pth")
+
+
+@pytest.mark.parametrize("payload", [b"\x80\x02.", b"\x80\x02]q\x00.", b"garbage" * 10, b"PK\x03\x04" + b"\x00" * 40])
+def test_garbage_files_give_checkpoint_errors(tmp_path, payload):
+    (tmp_path / "g.pt").write_bytes(payload)
+    with pytest.raises(crackess.CheckpointError):
+        EdgeSAM.from_checkpoint(tmp_path / "g.pt")
