@@ -20,8 +20,21 @@ from .errors import (
 
 __version__ = "0.1.0"
 
+
+def __getattr__(name: str):
+    # Lazy, so `import crackess` (and the CLI's start-up) does not pay for torch until needed.
+    if name in ("Pipeline", "CrackResult", "Crack"):
+        from . import pipeline
+
+        return getattr(pipeline, name)
+    raise AttributeError(f"module 'crackess' has no attribute {name!r}")
+
+
 __all__ = [
     "__version__",
+    "Pipeline",
+    "CrackResult",
+    "Crack",
     "CrackessError",
     "InputError",
     "ImageError",

@@ -1,0 +1,264 @@
+"""``crackess.Pipeline``: detector -> segmenter -> CMRM -> full-resolution mask and measurements.
+
+The chain for one image (paper Section III-A):
+
+1. letterbox the full image for the detector and keep the top-K boxes
+   (or take the caller's ``boxes``: the paper's ground-truth-box protocol);
+2. segment every box on the image scaled to the segmenter's input, in one
+   decoder call: the initial masks ``M``;
+3. enlarge every box by 20 %, cut those ROIs out of the full-resolution
+   image and re-segment them in one encoder and one decoder call: ``M'``;
+4. CMRM turns ``M`` and ``M'`` into point prompts and decodes each crop
+   again (``points=0`` skips this);
+5. paste the crop masks back into the full-resolution mask;
+6. measure every crack; ``result.overlay(image)`` blends the mask in.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from .._checks import check_boxes
+from ..data.boxes import label_cracks
+from ..data.io import as_rgb_uint8
+from ..errors import CheckpointError, ImageError, InputError
+from ..metrics.measure import measure_labels
+from ..refine.crops import (
+    boxes_to_crop_frame,
+    crop_images,
+    crop_scale,
+    crop_valid_mask,
+    enlarge_boxes,
+    paste_from_crops,
+    sample_into_crops,
+)
+from ..refine.kernel_head import KernelHead
+from ..refine.refiner import CrackMaskRefiner
+from ..segment.edge_sam import EdgeSAM
+from ..segment.transforms import get_preprocess_shape, postprocess_masks, resize_longest_side
+from .result import Crack, CrackResult
+
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+SHIPPED = {"detector": "detector.pt", "segmenter": "segmenter.pt", "kernel_head": "kernel_head.pt"}
+
+
+class Pipeline:
+    """The whole CrackESS chain.
+
+    Args:
+        segmenter: an :class:`EdgeSAM` (its ``img_size`` sets the working resolution).
+        detector: a :class:`crackess.detect.YOLOv8`; optional when every call passes ``boxes``.
+        kernel_head: CMRM's kernel head; without it CMRM uses ``fixed_kernel``.
+        points: 0 (no refinement), 2, 4 or 6.
+        max_boxes: detector boxes kept per image (top scores).
+        conf, iou: detector thresholds.
+        paste_chunk: crops pasted back per step (bounds memory on large images:
+            one step holds ``paste_chunk x H x W`` floats).
+        min_crack_area: instances smaller than this many pixels are not measured.
+    """
+
+    def __init__(self, segmenter: EdgeSAM, detector=None, kernel_head: KernelHead | None = None, points: int = 4, *,
+                 max_boxes: int = 32, conf: float = 0.25, iou: float = 0.7, det_imgsz: int | None = None,
+                 fixed_kernel: int = 5, device: str | torch.device = "cpu", paste_chunk: int = 8,
+                 min_crack_area: int = 16, merge_gap: int = 0):
+        if not isinstance(segmenter, EdgeSAM):
+            raise InputError(f"segmenter must be an EdgeSAM, got {type(segmenter).__name__}")
+        if points not in (0, 2, 4, 6):
+            raise InputError(f"points must be 0, 2, 4 or 6, got {points!r}")
+        if max_boxes < 1:
+            raise InputError(f"max_boxes must be >= 1, got {max_boxes}")
+        self.device = torch.device(device)
+        self.segmenter = segmenter.to(self.device).eval()
+        self.detector = detector.to(self.device).eval() if detector is not None else None
+        self.kernel_head = kernel_head.to(self.device).eval() if kernel_head is not None else None
+        self.points = points
+        self.refiner = CrackMaskRefiner(self.segmenter, points=points, kernel_head=self.kernel_head,
+                                        fixed_kernel=fixed_kernel)
+        self.max_boxes, self.conf, self.iou, self.det_imgsz = max_boxes, conf, iou, det_imgsz
+        self.paste_chunk, self.min_crack_area, self.merge_gap = max(1, paste_chunk), min_crack_area, merge_gap
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_checkpoints(cls, segmenter: str | os.PathLike, detector: str | os.PathLike | None = None,
+                         kernel_head: str | os.PathLike | None = None, lora: str | os.PathLike | None = None,
+                         points: int = 4, img_size: int | None = None, **kw) -> "Pipeline":
+        """Build from files: official ``edge_sam.pth`` or crackess segmenter files, a YOLOv8
+        ``best.pt`` (or state dict), an optional kernel head and ConvLoRA adapters."""
+        seg = EdgeSAM.from_checkpoint(segmenter, img_size=img_size)
+        if lora is not None:
+            from ..layers.lora import load_lora_adapters, merge_conv_lora
+
+            load_lora_adapters(seg.image_encoder, lora)
+            merge_conv_lora(seg.image_encoder)
+        det = None
+        if detector is not None:
+            from ..detect import YOLOv8
+
+            det = YOLOv8.from_checkpoint(detector)
+        head = KernelHead.from_checkpoint(kernel_head) if kernel_head is not None else None
+        return cls(seg, det, head, points, **kw)
+
+    @classmethod
+    def from_pretrained(cls, points: int = 4, weights_dir: str | os.PathLike | None = None, **kw) -> "Pipeline":
+        """The weights shipped in ``crackess/weights/`` (see its model card)."""
+        folder = Path(weights_dir) if weights_dir else WEIGHTS_DIR
+        paths = {k: folder / v for k, v in SHIPPED.items()}
+        missing = [str(p.name) for k, p in paths.items() if k != "kernel_head" and not p.exists()]
+        if missing:
+            raise CheckpointError(f"shipped weights not found in {folder}: {', '.join(missing)}. Train your own "
+                                  "(docs/finetuning.md, docs/detector.md) and use Pipeline.from_checkpoints")
+        head = paths["kernel_head"] if paths["kernel_head"].exists() else None
+        return cls.from_checkpoints(paths["segmenter"], paths["detector"], head, points=points, **kw)
+
+    # ------------------------------------------------------------------ calling
+    def __call__(self, image, boxes=None, mm_per_px: float | None = None):
+        """Run on one image or a batch.
+
+        ``image``: ``(H, W, 3)`` uint8 RGB numpy (float on the 0..255 scale is
+        accepted too), a ``(B, 3, H, W)`` tensor (uint8, or float 0..255), or a
+        list of either. ``boxes``: optional ``(K, 4)`` XYXY original pixels for
+        a single image (a list of them for a batch); they replace the
+        detector. Returns a :class:`CrackResult`, or a list for batch input.
+        """
+        images, single = self._split(image)
+        if boxes is not None and not single:
+            if not isinstance(boxes, (list, tuple)) or len(boxes) != len(images):
+                raise InputError(f"for {len(images)} images, boxes must be a list of {len(images)} (K, 4) arrays")
+            box_list = list(boxes)
+        else:
+            box_list = [boxes] * len(images)
+        results = [self._run_one(img, b, mm_per_px) for img, b in zip(images, box_list)]
+        return results[0] if single else results
+
+    @staticmethod
+    def _split(image) -> tuple[list[np.ndarray], bool]:
+        if isinstance(image, (list, tuple)):
+            if not image:
+                raise ImageError("empty image list")
+            out = []
+            for i, im in enumerate(image):
+                parts, _ = Pipeline._split(im)
+                out += parts
+            return out, False
+        if isinstance(image, torch.Tensor):
+            t = image.detach().cpu()
+            if t.dim() == 3:
+                t = t[None]
+            if t.dim() != 4 or t.shape[1] != 3:
+                raise ImageError(f"tensor images must be (B, 3, H, W) RGB, got {tuple(image.shape)}")
+            return [as_rgb_uint8(x.permute(1, 2, 0).numpy(), name=f"image[{i}]") for i, x in enumerate(t)], t.shape[0] == 1 and image.dim() == 3
+        return [as_rgb_uint8(image)], True
+
+    @torch.inference_mode()
+    def _run_one(self, img: np.ndarray, boxes, mm_per_px) -> CrackResult:
+        h, w = img.shape[:2]
+        timings: dict[str, float] = {}
+        t = time.perf_counter()
+        if boxes is None:
+            if self.detector is None:
+                raise InputError("this pipeline has no detector: pass boxes=(K, 4) or build it with one")
+            from ..detect import YOLOv8Postprocess
+            from ..detect.predict import detect_image
+
+            det = detect_image(self.detector, img, YOLOv8Postprocess(self.conf, self.iou, self.max_boxes),
+                               imgsz=self.det_imgsz)
+            n = int(det.num[0])
+            b = det.boxes[0, :n].float()
+            scores = det.scores[0, :n].float()
+        else:
+            arr = np.asarray(boxes, dtype=np.float64) if not isinstance(boxes, torch.Tensor) else boxes.double().numpy()
+            if arr.size == 0:
+                b, scores = torch.zeros(0, 4), torch.zeros(0)
+            else:
+                b = torch.from_numpy(check_boxes(arr, (h, w))).float()
+                scores = torch.ones(len(b))
+        # degenerate boxes (zero width or height) cannot be segmented
+        keep = ((b[:, 2] - b[:, 0]) >= 1) & ((b[:, 3] - b[:, 1]) >= 1)
+        b, scores = b[keep][: self.max_boxes], scores[keep][: self.max_boxes]
+        timings["detect"] = time.perf_counter() - t
+        k = len(b)
+        p = max(self.points, 0)
+        if k == 0:
+            empty = np.zeros((h, w), bool)
+            return CrackResult(empty, empty.copy(), np.zeros((0, 4), np.float32), np.zeros(0, np.float32),
+                               np.zeros((0, p, 2), np.float32), np.zeros((0, p), np.int64), [], timings, mm_per_px)
+        dev = self.device
+        seg = self.segmenter
+        s, low = seg.img_size, seg.img_size // 4
+
+        t = time.perf_counter()
+        nh, nw = get_preprocess_shape(h, w, s)
+        full = torch.from_numpy(np.array(resize_longest_side(img, s))).permute(2, 0, 1)[None].float().to(dev)
+        emb_full = seg.image_encoder(seg.preprocess(full))
+        sx, sy = nw / w, nh / h
+        scale = torch.tensor([sx, sy, sx, sy], device=dev)
+        bd = b.to(dev)
+        low_full, _ = seg.decode(emb_full, boxes=bd * scale, multimask_output=False)      # (K, 1, L, L)
+        initial = self._paste_full(low_full, (nh, nw), (h, w))
+        timings["segment"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        pts = np.zeros((k, p, 2), np.float32)
+        labs = np.full((k, p), -1, np.int64)
+        if self.points:
+            img_t = torch.from_numpy(np.array(img)).permute(2, 0, 1)[None].float().to(dev)
+            rois = enlarge_boxes(bd, (h, w))
+            crops = crop_images(img_t, rois, s)
+            x = (crops - seg.pixel_mean) / seg.pixel_std * crop_valid_mask(rois, s)
+            emb = seg.image_encoder(x)                                                      # one call, K crops
+            cboxes = boxes_to_crop_frame(bd, rois, s)
+            m2, _ = seg.decode(emb, boxes=cboxes, multimask_output=False)
+            m = sample_into_crops(low_full, rois, s, low, src_scale=sx * low / s, fill=-20.0)
+            out = self.refiner(emb, cboxes, m, m2)
+            timings["refine"] = time.perf_counter() - t
+            t = time.perf_counter()
+            mask = self._paste_crops(out.low_res, rois, (h, w))
+            cs = crop_scale(rois, s)[:, None, None]
+            orig_pts = out.points_model / cs + rois[:, None, :2]
+            pts = orig_pts.cpu().numpy().astype(np.float32)
+            labs = out.prompts.labels.cpu().numpy().astype(np.int64)
+            pts[labs < 0] = 0.0
+        else:
+            mask = initial.copy()
+        timings["paste"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        cracks = self._measure(mask, mm_per_px)
+        timings["measure"] = time.perf_counter() - t
+        return CrackResult(mask, initial, b.numpy().astype(np.float32), scores.numpy().astype(np.float32), pts, labs,
+                           cracks, timings, mm_per_px)
+
+    def _paste_full(self, low_full: torch.Tensor, input_hw, hw) -> np.ndarray:
+        out = np.zeros(hw, bool)
+        for i in range(0, low_full.shape[0], self.paste_chunk):
+            m = postprocess_masks(low_full[i:i + self.paste_chunk], input_hw, hw, self.segmenter.img_size)
+            out |= (m.amax(0)[0] > 0).cpu().numpy()
+        return out
+
+    def _paste_crops(self, crop_low: torch.Tensor, rois: torch.Tensor, hw) -> np.ndarray:
+        out = np.zeros(hw, bool)
+        for i in range(0, crop_low.shape[0], self.paste_chunk):
+            m = paste_from_crops(crop_low[i:i + self.paste_chunk], rois[i:i + self.paste_chunk],
+                                 self.segmenter.img_size, hw)
+            out |= (m.amax(0)[0] > 0).cpu().numpy()
+        return out
+
+    def _measure(self, mask: np.ndarray, mm_per_px) -> list[Crack]:
+        labels, n = label_cracks(mask, merge_gap=self.merge_gap, min_area=self.min_crack_area)
+        out = []
+        for meas in measure_labels(labels, n, mm_per_px=mm_per_px):
+            x0, y0, x1, y1 = (int(round(v)) for v in meas.bbox_xyxy)
+            inst = labels[y0:y1, x0:x1] == meas.index
+            out.append(Crack(meas.index, meas.bbox_xyxy, inst, meas.area_px, meas.length_px, meas.max_width_px,
+                             meas.mean_width_px, meas.orientation_deg, meas.length_mm, meas.max_width_mm,
+                             meas.mean_width_mm))
+        return out
+
+
+__all__ = ["Pipeline", "SHIPPED", "WEIGHTS_DIR"]

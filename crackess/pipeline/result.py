@@ -1,0 +1,118 @@
+"""What the pipeline returns: a typed result per image, with per-crack measurements."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..errors import ImageError
+
+
+@dataclass
+class Crack:
+    """One crack instance of the final mask (original-image pixels).
+
+    ``mask`` is the instance's pixels inside ``bbox_xyxy`` (exclusive right and
+    bottom edges), as a bool array of the box's size. Lengths and widths are
+    in pixels; the ``*_mm`` fields are set when ``mm_per_px`` was given.
+    Definitions: ``docs/metrics.md``.
+    """
+
+    index: int
+    bbox_xyxy: tuple[float, float, float, float]
+    mask: np.ndarray
+    area_px: int
+    length_px: float
+    max_width_px: float
+    mean_width_px: float
+    orientation_deg: float
+    length_mm: float | None = None
+    max_width_mm: float | None = None
+    mean_width_mm: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {k: v for k, v in asdict(self).items() if k != "mask"}
+        d["bbox_xyxy"] = [float(v) for v in self.bbox_xyxy]
+        return d
+
+
+@dataclass
+class CrackResult:
+    """The pipeline's output for one image. Every coordinate is in original-image pixels.
+
+    Attributes:
+        mask: ``(H, W)`` bool, the final (refined) crack mask.
+        initial_mask: ``(H, W)`` bool, the segmentation before CMRM.
+        boxes: ``(K, 4)`` float32 XYXY box prompts (detector or given).
+        scores: ``(K,)`` detector scores (1.0 for given boxes).
+        points: ``(K, P, 2)`` CMRM point prompts ``(x, y)``; ``point_labels``
+            ``(K, P)``: 1 positive, 0 negative, -1 unused slot.
+        cracks: measured crack instances.
+        timings: seconds per stage.
+    """
+
+    mask: np.ndarray
+    initial_mask: np.ndarray
+    boxes: np.ndarray
+    scores: np.ndarray
+    points: np.ndarray
+    point_labels: np.ndarray
+    cracks: list[Crack] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    mm_per_px: float | None = None
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return tuple(self.mask.shape)
+
+    @property
+    def num_cracks(self) -> int:
+        return len(self.cracks)
+
+    def overlay(self, image: np.ndarray, alpha: float = 0.5, color: tuple[int, int, int] = (255, 40, 40),
+                boxes: bool = True) -> np.ndarray:
+        """``(H, W, 3)`` uint8: the image blended with the mask (weighted combination), boxes drawn."""
+        import cv2
+
+        img = np.asarray(image)
+        if img.shape[:2] != self.mask.shape or img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            raise ImageError(f"overlay needs the ({self.mask.shape[0]}, {self.mask.shape[1]}, 3) uint8 image the "
+                             f"result came from, got {img.shape} {img.dtype}")
+        if not 0.0 <= alpha <= 1.0:
+            raise ImageError(f"alpha must be in [0, 1], got {alpha}")
+        out = img.astype(np.float32)
+        col = np.asarray(color, np.float32)
+        out[self.mask] = (1 - alpha) * out[self.mask] + alpha * col
+        out = np.clip(np.rint(out), 0, 255).astype(np.uint8)
+        if boxes:
+            t = max(1, round(max(self.mask.shape) / 800))
+            for b in self.boxes:
+                x0, y0, x1, y1 = (int(round(v)) for v in b)
+                cv2.rectangle(out, (x0, y0), (x1, y1), (255, 210, 0), t)
+            for pts, labs in zip(self.points, self.point_labels):
+                for (x, y), lab in zip(pts, labs):
+                    if lab >= 0:
+                        cv2.circle(out, (int(round(x)), int(round(y))), 3 * t, (0, 220, 0) if lab == 1 else (220, 0, 0), -1)
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "image_size": list(self.image_size),
+            "crack_pixels": int(self.mask.sum()),
+            "mm_per_px": self.mm_per_px,
+            "boxes": self.boxes.round(2).tolist(),
+            "scores": [round(float(s), 4) for s in self.scores],
+            "points": self.points.round(2).tolist(),
+            "point_labels": self.point_labels.tolist(),
+            "cracks": [c.to_dict() for c in self.cracks],
+            "timings": {k: round(v, 4) for k, v in self.timings.items()},
+        }
+
+    def to_json(self, indent: int | None = 1) -> str:
+        return json.dumps(self.to_dict(), indent=indent)
+
+
+__all__ = ["Crack", "CrackResult"]
