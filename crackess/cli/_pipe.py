@@ -1,0 +1,27 @@
+"""Options shared by the commands that build a Pipeline."""
+
+from __future__ import annotations
+
+
+def add_pipeline_args(p) -> None:
+    p.add_argument("--points", type=int, default=4, choices=[0, 2, 4, 6], help="CMRM points (0: no refinement)")
+    p.add_argument("--segmenter", help="EdgeSAM checkpoint (default: the shipped weights)")
+    p.add_argument("--detector", help="YOLOv8 best.pt or state dict (default: the shipped weights)")
+    p.add_argument("--kernel-head", help="CMRM kernel head checkpoint")
+    p.add_argument("--lora", help="ConvLoRA adapters to merge into --segmenter")
+    p.add_argument("--img-size", type=int, help="segmenter input side")
+    p.add_argument("--max-boxes", type=int, default=32)
+    p.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold")
+    p.add_argument("--mm-per-px", type=float, help="ground sampling distance, for lengths and widths in mm")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def build_pipeline(args):
+    from ..pipeline import Pipeline
+
+    kw = dict(max_boxes=args.max_boxes, conf=args.conf, device=args.device)
+    if args.segmenter:
+        return Pipeline.from_checkpoints(args.segmenter, args.detector, args.kernel_head, lora=args.lora,
+                                         points=args.points, img_size=args.img_size, **kw)
+    return Pipeline.from_pretrained(points=args.points, **kw)

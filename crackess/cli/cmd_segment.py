@@ -1,0 +1,40 @@
+"""``crackess segment IMAGE... --out DIR``: mask, overlay and measurements per image."""
+
+from __future__ import annotations
+
+from ._pipe import add_pipeline_args, build_pipeline
+
+
+def register(sub) -> None:
+    p = sub.add_parser("segment", help="find and segment cracks in images; write mask, overlay and JSON",
+                       description="Runs detector -> segmenter -> CMRM on each image and writes <name>_mask.png, "
+                                   "<name>_overlay.png and <name>.json (boxes, points, per-crack length/width).")
+    p.add_argument("images", nargs="+", help="image files")
+    p.add_argument("--out", required=True, help="output folder")
+    add_pipeline_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from ..data.io import read_image
+    from ..errors import CrackessError, OutputError
+    from ..pipeline.outputs import write_result
+
+    pipe = build_pipeline(args)
+    failed = 0
+    for path in tqdm(args.images, desc="segment", disable=args.no_progress or len(args.images) < 2):
+        try:
+            img = read_image(path)
+            res = pipe(img, mm_per_px=args.mm_per_px)
+            files = write_result(res, img, args.out, Path(path).stem)
+            print(f"{path}: {res.num_cracks} crack(s), {int(res.mask.sum())} crack pixels -> {files.overlay}")
+        except OutputError:
+            raise
+        except CrackessError as exc:
+            failed += 1
+            print(f"{path}: error: {exc}")
+    return 1 if failed else 0

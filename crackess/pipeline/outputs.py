@@ -1,0 +1,191 @@
+"""Writing pipeline results to disk, and resumable batch inspection.
+
+Every file is written atomically (temporary file, fsync, rename), so a
+crash or ``kill -9`` leaves either the previous state or the complete new
+file. The inspection manifest is JSON Lines, one line per image, appended
+only after that image's files are in place; on resume, a torn last line is
+dropped and images already listed are skipped.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+from tqdm import tqdm
+
+from ..data.io import read_image, write_png_atomic
+from ..errors import CrackessError, OutputError
+from ..weights import atomic_write_bytes
+from .result import CrackResult
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+
+
+@dataclass
+class WrittenFiles:
+    mask: Path
+    overlay: Path
+    json: Path
+
+
+def write_result(result: CrackResult, image: np.ndarray, out_dir: str | os.PathLike, stem: str) -> WrittenFiles:
+    """``<stem>_mask.png`` (0/255), ``<stem>_overlay.png`` and ``<stem>.json`` in ``out_dir``."""
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create output folder {out}: {exc.strerror or exc}") from None
+    files = WrittenFiles(out / f"{stem}_mask.png", out / f"{stem}_overlay.png", out / f"{stem}.json")
+    try:
+        write_png_atomic(files.mask, result.mask)
+        write_png_atomic(files.overlay, result.overlay(image))
+        atomic_write_bytes(files.json, result.to_json().encode())
+    except OSError as exc:
+        raise OutputError(f"cannot write results for {stem} in {out}: {exc.strerror or exc}") from None
+    return files
+
+
+def list_images(folder: str | os.PathLike) -> list[Path]:
+    """Image files under ``folder`` (recursive), in a stable sorted order."""
+    root = Path(folder)
+    if not root.is_dir():
+        raise CrackessError(f"not a folder: {root}")
+    return sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def _key(path: Path, root: Path) -> str:
+    return path.relative_to(root).as_posix()
+
+
+def _stem_for(key: str) -> str:
+    # Nested folders flatten into one output folder without collisions.
+    return key.rsplit(".", 1)[0].replace("/", "__")
+
+
+def read_manifest(path: Path) -> dict[str, dict]:
+    """Entries by image key; lines that do not parse (a torn final line) are ignored."""
+    entries: dict[str, dict] = {}
+    if not path.exists():
+        return entries
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(row, dict) and "image" in row:
+            entries[row["image"]] = row
+    return entries
+
+
+def _rewrite_manifest(path: Path, entries: Iterable[dict]) -> None:
+    atomic_write_bytes(path, "".join(json.dumps(e) + "\n" for e in entries).encode())
+
+
+def _append(path: Path, row: dict) -> None:
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def inspect_folder(pipe, folder: str | os.PathLike, out_dir: str | os.PathLike, *, mm_per_px: float | None = None,
+                   keys: list[str] | None = None, manifest_name: str = "manifest.jsonl", progress: bool = True,
+                   summarise: bool = True) -> dict:
+    """Run ``pipe`` on every image of ``folder``; resumable.
+
+    ``keys`` restricts the run to these image keys (paths relative to
+    ``folder``), e.g. one rank's share. Returns counts of this call.
+    """
+    root = Path(folder)
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise OutputError(f"cannot write to output folder {out}: {exc.strerror or exc}") from None
+    images = list_images(root)
+    todo_keys = [_key(p, root) for p in images]
+    if keys is not None:
+        wanted = set(keys)
+        todo_keys = [k for k in todo_keys if k in wanted]
+    manifest = out / manifest_name
+    done = read_manifest(manifest)
+    # Compact once: drops a torn line and duplicates from earlier crashes.
+    _rewrite_manifest(manifest, done.values())
+    todo = [k for k in todo_keys if k not in done]
+    counts = {"total": len(todo_keys), "skipped": len(todo_keys) - len(todo), "ok": 0, "error": 0}
+    for key in tqdm(todo, desc="inspect", disable=not progress, dynamic_ncols=True):
+        t0 = time.perf_counter()
+        row = {"image": key}
+        try:
+            img = read_image(root / key)
+            res = pipe(img, mm_per_px=mm_per_px)
+            files = write_result(res, img, out / "results", _stem_for(key))
+            row.update(status="ok", cracks=res.num_cracks, crack_pixels=int(res.mask.sum()),
+                       total_length_px=round(float(sum(c.length_px for c in res.cracks)), 2),
+                       max_width_px=round(float(max((c.max_width_px for c in res.cracks), default=0.0)), 2),
+                       mask=files.mask.relative_to(out).as_posix(), json=files.json.relative_to(out).as_posix())
+            counts["ok"] += 1
+        except OutputError:
+            raise  # a full or read-only disk stops the run: nothing later could be written either
+        except CrackessError as exc:
+            row.update(status="error", error=f"{type(exc).__name__}: {exc}")
+            counts["error"] += 1
+        row["seconds"] = round(time.perf_counter() - t0, 3)
+        try:
+            _append(manifest, row)
+        except OSError as exc:
+            raise OutputError(f"cannot append to {manifest}: {exc.strerror or exc}") from None
+    if summarise:
+        write_summary(out, read_manifest(manifest).values())
+    return counts
+
+
+def write_summary(out: Path, rows: Iterable[dict]) -> None:
+    """``summary.csv`` and ``summary.png`` (crack counts and sizes) from manifest rows."""
+    rows = sorted(rows, key=lambda r: r["image"])
+    cols = ["image", "status", "cracks", "crack_pixels", "total_length_px", "max_width_px", "error"]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_bytes(out / "summary.csv", buf.getvalue().encode())
+    write_png_atomic(out / "summary.png", _summary_plot(rows))
+
+
+def _summary_plot(rows: list[dict]) -> np.ndarray:
+    """Histograms of cracks per image and of total crack length, drawn with OpenCV (no matplotlib needed)."""
+    import cv2
+
+    ok = [r for r in rows if r.get("status") == "ok"]
+    img = np.full((360, 900, 3), 255, np.uint8)
+    cv2.putText(img, f"{len(ok)} images inspected, {len(rows) - len(ok)} failed", (20, 30),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.7, (0, 0, 0), 2)
+    panels = [("cracks per image", [r.get("cracks", 0) for r in ok], 20),
+              ("total crack length (px)", [r.get("total_length_px", 0.0) for r in ok], 470)]
+    for title, vals, x0 in panels:
+        cv2.putText(img, title, (x0, 70), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1)
+        if not vals:
+            continue
+        hist, edges = np.histogram(np.asarray(vals, float), bins=10)
+        top = max(int(hist.max()), 1)
+        for i, c in enumerate(hist):
+            bh = int(240 * c / top)
+            cv2.rectangle(img, (x0 + i * 40, 330 - bh), (x0 + i * 40 + 34, 330), (200, 60, 40), -1)
+        cv2.putText(img, f"{edges[0]:.0f}", (x0, 352), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+        cv2.putText(img, f"{edges[-1]:.0f}", (x0 + 360, 352), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+        cv2.putText(img, f"max {top}", (x0 + 320, 90), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    return img
+
+
+__all__ = ["write_result", "inspect_folder", "list_images", "read_manifest", "write_summary", "IMAGE_SUFFIXES"]
