@@ -12,8 +12,12 @@ def register(sub) -> None:
     p.add_argument("--segmenter", help="EdgeSAM checkpoint (official or crackess); random weights if absent")
     p.add_argument("--lora", help="ConvLoRA adapter file to apply on top of --segmenter")
     p.add_argument("--data", nargs="+", required=True, help="e.g. uav_crack_kaggle:val")
-    p.add_argument("--prompts", choices=["gt"], default="gt",
-                   help="gt: bounding boxes of the ground-truth cracks (detector boxes come with the pipeline)")
+    p.add_argument("--prompts", choices=["gt", "detector"], default="gt",
+                   help="gt: bounding boxes of the ground-truth cracks (the paper's protocol); "
+                        "detector: boxes from --detector")
+    p.add_argument("--detector", help="YOLOv8 weights for --prompts detector")
+    p.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold")
+    p.add_argument("--max-boxes", type=int, default=32)
     p.add_argument("--img-size", type=int, help="model input side (default: the checkpoint's, else 1024)")
     p.add_argument("--max-images", type=int)
     p.add_argument("--json", help="write the full report here")
@@ -39,7 +43,18 @@ def run(args) -> int:
         load_lora_adapters(model.image_encoder, args.lora)
     model.to(args.device).eval()
     ds = open_dataset(args.data)
-    rep = evaluate_segmenter(model, ds, prompts=args.prompts, max_images=args.max_images,
+    prompt_fn = None
+    if args.prompts == "detector":
+        from ..errors import InputError
+        from ..train.evaluate import detector_prompts
+
+        if not args.detector:
+            raise InputError("--prompts detector needs --detector WEIGHTS")
+        from ..detect import YOLOv8
+
+        prompt_fn = detector_prompts(YOLOv8.from_checkpoint(args.detector).to(args.device), conf=args.conf,
+                                     max_boxes=args.max_boxes)
+    rep = evaluate_segmenter(model, ds, prompt_fn=prompt_fn, prompts=args.prompts, max_images=args.max_images,
                              progress=not args.no_progress)
     print(rep.table())
     if args.json:

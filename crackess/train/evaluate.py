@@ -72,6 +72,21 @@ def gt_prompts(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return gt_box_prompts(mask)
 
 
+def detector_prompts(detector, conf: float = 0.25, iou: float = 0.7, max_boxes: int = 32) -> PromptFn:
+    """Prompts from a YOLOv8 detector: its boxes in image pixels (the self-prompting protocol)."""
+    from ..detect import YOLOv8Postprocess
+    from ..detect.predict import detect_image
+
+    post = YOLOv8Postprocess(conf=conf, iou=iou, max_det=max_boxes)
+
+    def fn(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        det = detect_image(detector, image, post)
+        n = int(det.num[0])
+        return det.boxes[0, :n].double().numpy()
+
+    return fn
+
+
 @torch.no_grad()
 def evaluate_segmenter(model: EdgeSAM, dataset, *, prompt_fn: PromptFn | None = None, prompts: str = "gt",
                        max_images: int | None = None, progress: bool = True) -> EvalReport:
@@ -112,4 +127,4 @@ def evaluate_segmenter(model: EdgeSAM, dataset, *, prompt_fn: PromptFn | None = 
     )
 
 
-__all__ = ["EvalReport", "evaluate_segmenter", "gt_prompts"]
+__all__ = ["EvalReport", "evaluate_segmenter", "gt_prompts", "detector_prompts"]
