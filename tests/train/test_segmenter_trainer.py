@@ -108,23 +108,20 @@ def test_ddp_two_gloo_processes_match_one_process(tmp_path, data_dir):
     assert worst <= 1e-5
 
 
-def test_eval_with_gt_and_detector_prompts(tmp_path, data_dir, one_thread, capsys):
+def test_eval_with_gt_and_detector_prompts(tmp_path, data_dir, one_thread, capsys, monkeypatch):
     from crackess.cli.main import main
     from crackess.detect import YOLOv8
 
     EdgeSAM(img_size=128).save(tmp_path / "seg.pt", half=True)
     torch.save(YOLOv8(scale="n", nc=1).state_dict(), tmp_path / "det.pt")
-    os.environ["CRACKESS_DATA"] = str(data_dir)
-    try:
-        for prompts in ("gt", "detector"):
-            out = tmp_path / f"{prompts}.json"
-            assert main(["eval", "--segmenter", str(tmp_path / "seg.pt"), "--data", "uav_crack_kaggle:val",
-                         "--max-images", "2", "--prompts", prompts, "--detector", str(tmp_path / "det.pt"),
-                         "--json", str(out), "--no-progress"]) == 0
-            rep = json.loads(out.read_text())
-            assert rep["prompts"] == prompts and rep["n_images"] == 2 and rep["img_size"] == 128
-            assert {"per_image", "pooled"} <= set(rep["metrics"])
-        assert "pooled" in capsys.readouterr().out
-        assert main(["eval", "--data", "uav_crack_kaggle:val", "--prompts", "detector"]) == 1
-    finally:
-        del os.environ["CRACKESS_DATA"]
+    monkeypatch.setenv("CRACKESS_DATA", str(data_dir))
+    for prompts in ("gt", "detector"):
+        out = tmp_path / f"{prompts}.json"
+        assert main(["eval", "--segmenter", str(tmp_path / "seg.pt"), "--data", "uav_crack_kaggle:val",
+                     "--max-images", "2", "--prompts", prompts, "--detector", str(tmp_path / "det.pt"),
+                     "--json", str(out), "--no-progress"]) == 0
+        rep = json.loads(out.read_text())
+        assert rep["prompts"] == prompts and rep["n_images"] == 2 and rep["img_size"] == 128
+        assert {"per_image", "pooled"} <= set(rep["metrics"])
+    assert "pooled" in capsys.readouterr().out
+    assert main(["eval", "--data", "uav_crack_kaggle:val", "--prompts", "detector"]) == 1
