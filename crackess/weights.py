@@ -27,7 +27,7 @@ from typing import Any, Iterable, Mapping
 import torch
 from torch import nn
 
-from .errors import CheckpointError, CheckpointMismatchError, UnsafeCheckpointError
+from .errors import CheckpointError, CheckpointMismatchError, OutputError, UnsafeCheckpointError
 
 CRACKESS_FORMAT = "crackess"
 FORMAT_VERSION = 1
@@ -258,6 +258,19 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     return p
 
 
+def ensure_writable_dir(path: str | os.PathLike, what: str = "output folder") -> Path:
+    """Create ``path`` and prove it writable now, so a run fails before its work, not after."""
+    p = _as_path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        probe = p / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise OutputError(f"cannot write to {what} {p}: {exc.strerror or exc}") from None
+    return p
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -273,5 +286,6 @@ __all__ = [
     "make_checkpoint",
     "atomic_save",
     "atomic_write_bytes",
+    "ensure_writable_dir",
     "is_crackess_checkpoint",
 ]

@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from ..data.io import read_image, write_png_atomic
 from ..errors import CrackessError, OutputError
-from ..weights import atomic_write_bytes
+from ..weights import atomic_write_bytes, ensure_writable_dir
 from .result import CrackResult
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
@@ -105,14 +105,7 @@ def inspect_folder(pipe, folder: str | os.PathLike, out_dir: str | os.PathLike, 
     ``folder``), e.g. one rank's share. Returns counts of this call.
     """
     root = Path(folder)
-    out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise OutputError(f"cannot write to output folder {out}: {exc.strerror or exc}") from None
+    out = ensure_writable_dir(out_dir)
     images = list_images(root)
     todo_keys = [_key(p, root) for p in images]
     if keys is not None:

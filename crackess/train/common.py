@@ -15,8 +15,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from ..errors import InputError, OutputError
-from ..weights import atomic_save, atomic_write_bytes
+from ..errors import InputError
+from ..weights import atomic_save, atomic_write_bytes, ensure_writable_dir
 
 
 @dataclass
@@ -75,15 +75,7 @@ def seed_everything(seed: int) -> None:
 
 def prepare_run_dir(out: str | os.PathLike) -> Path:
     """Create the run folder, failing early with a clear error if it is not writable."""
-    p = Path(out)
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-        probe = p / ".write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise OutputError(f"cannot write to run folder {p}: {exc.strerror or exc}") from None
-    return p
+    return ensure_writable_dir(out, "run folder")
 
 
 class MetricsLog:
