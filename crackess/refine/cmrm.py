@@ -243,6 +243,50 @@ class Components:
     overflow: torch.Tensor
 
 
+def _component_stats_dense(lab, qlab, qval, root_id, valid):
+    """Area and x0/x1/y1 per component slot by comparisons: static shapes, for exported graphs.
+
+    Costs ``B x C x H x W``; eager code uses :func:`_component_stats_sparse`.
+    """
+    b, h, w = lab.shape
+    eq_q = (qlab.reshape(b, 1, -1) == root_id[:, :, None]).float()                  # (B, C, (H-1)(W-1))
+    area = (eq_q @ qval.reshape(b, -1, 1))[..., 0]
+    eq = (lab[:, None] == root_id[:, :, None, None]) & valid[:, :, None, None]      # (B, C, H, W)
+    rows = eq.any(3).float()                                                         # (B, C, H)
+    cols = eq.any(2).float()                                                         # (B, C, W)
+    ys = torch.arange(h, device=lab.device, dtype=torch.float32)
+    xs = torch.arange(w, device=lab.device, dtype=torch.float32)
+    y1 = (rows * ys).amax(2)
+    x0 = w - (cols * (w - xs)).amax(2)
+    x1 = (cols * xs).amax(2)
+    return area, x0, x1, y1
+
+
+def _component_stats_sparse(lab, qlab, qval, root_id, valid):
+    """The same statistics in O(H x W): each pixel finds its slot by binary search, then scatter-reduces."""
+    b, h, w = lab.shape
+    k = root_id.shape[1]
+    dev = lab.device
+
+    def slot_of(labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        flat = labels.reshape(b, -1).contiguous()
+        pos = torch.searchsorted(root_id.contiguous(), flat).clamp(max=k - 1)
+        hit = (torch.gather(root_id, 1, pos) == flat) & torch.gather(valid, 1, pos)
+        offset = torch.arange(b, device=dev)[:, None] * k
+        return (pos + offset).reshape(-1), hit.reshape(-1)
+
+    qslot, qhit = slot_of(qlab)
+    area = torch.zeros(b * k, device=dev).index_add_(0, qslot[qhit], qval.reshape(-1)[qhit]).reshape(b, k)
+    pslot, phit = slot_of(lab)
+    xs = torch.arange(w, device=dev, dtype=torch.float32).expand(b, h, w).reshape(-1)
+    ys = torch.arange(h, device=dev, dtype=torch.float32)[:, None].expand(b, h, w).reshape(-1)
+    idx, px, py = pslot[phit], xs[phit], ys[phit]
+    x0 = torch.full((b * k,), float(w), device=dev).scatter_reduce_(0, idx, px, "amin").reshape(b, k)
+    x1 = torch.full((b * k,), -1.0, device=dev).scatter_reduce_(0, idx, px, "amax").reshape(b, k)
+    y1 = torch.full((b * k,), -1.0, device=dev).scatter_reduce_(0, idx, py, "amax").reshape(b, k)
+    return area, x0, x1, y1
+
+
 def component_table(fg: torch.Tensor, capacity: int = 32, min_area: float = DEFAULT_MIN_AREA,
                     iterations: int | None = None) -> Components:
     """Label ``(B, H, W)`` bool maps and measure up to ``capacity`` components each.
@@ -269,18 +313,11 @@ def component_table(fg: torch.Tensor, capacity: int = 32, min_area: float = DEFA
     quad = (F.avg_pool2d(fgf, 2, stride=1) * 4.0)[:, 0]                              # (B, H-1, W-1)
     qval = (quad > 3.5).float() + 0.5 * ((quad > 2.5) & (quad < 3.5)).float()
     qlab = -F.max_pool2d(-lab[:, None], 2, stride=1)[:, 0]
-    eq_q = (qlab.reshape(b, 1, -1) == root_id[:, :, None]).float()                  # (B, C, (H-1)(W-1))
-    area = (eq_q @ qval.reshape(b, -1, 1))[..., 0]
-    eq = (lab[:, None] == root_id[:, :, None, None]) & valid[:, :, None, None]      # (B, C, H, W)
-    rows = eq.any(3).float()                                                         # (B, C, H)
-    cols = eq.any(2).float()                                                         # (B, C, W)
-    ys = torch.arange(h, device=fg.device, dtype=torch.float32)
-    xs = torch.arange(w, device=fg.device, dtype=torch.float32)
+    if torch.onnx.is_in_onnx_export():
+        area, x0, x1, y1 = _component_stats_dense(lab, qlab, qval, root_id, valid)
+    else:
+        area, x0, x1, y1 = _component_stats_sparse(lab, qlab, qval, root_id, valid)
     y0 = torch.div(root_id, w, rounding_mode="floor")  # the root is the topmost pixel
-    y1 = (rows * ys).amax(2)
-    x0 = (cols * (w - xs)).amax(2)
-    x0 = w - x0
-    x1 = (cols * xs).amax(2)
     keep = valid & (area > min_area)
     zero = 0.0
     overflow = (root.reshape(b, n).sum(1) - valid.sum(1)).clamp(min=0)

@@ -107,3 +107,22 @@ def test_slice_candidates_match_extract_points(mask_pairs):
         ref = sorted(R.candidate_points(m, 50))
         mine = sorted(tuple(int(v) for v in p) for p, ok in zip(cands.xy[i], cands.valid[i]) if ok)
         assert mine == ref, i
+
+
+def test_dense_and_sparse_component_statistics_agree(mask_pairs):
+    import torch.nn.functional as F
+
+    maps = torch.from_numpy(np.stack([R.erode_ellipse(m.astype(np.uint8), 3) > 0 for m, _, _ in mask_pairs[:10]]))
+    b, h, w = maps.shape
+    lab = T.connected_components(maps)
+    idx = torch.arange(h * w, dtype=torch.float32).reshape(1, h, w)
+    root = maps & (lab == idx)
+    top, _ = torch.topk(torch.where(root, float(h * w) - idx, 0.0).reshape(b, -1), 16, dim=1)
+    valid, root_id = top > 0, float(h * w) - top
+    quad = (F.avg_pool2d(maps.float()[:, None], 2, stride=1) * 4.0)[:, 0]
+    qval = (quad > 3.5).float() + 0.5 * ((quad > 2.5) & (quad < 3.5)).float()
+    qlab = -F.max_pool2d(-lab[:, None], 2, stride=1)[:, 0]
+    dense = T._component_stats_dense(lab, qlab, qval, root_id, valid)
+    sparse = T._component_stats_sparse(lab, qlab, qval, root_id, valid)
+    for d, s in zip(dense, sparse):
+        assert torch.equal(torch.where(valid, d, 0.0), torch.where(valid, s, 0.0))
