@@ -21,6 +21,8 @@ def register(sub) -> None:
     p.add_argument("--max-images", type=int)
     p.add_argument("--max-val-images", type=int)
     p.add_argument("--fixed-kernel", type=int, default=5)
+    p.add_argument("--relaxation", choices=["mixture", "centroid"], default="mixture",
+                   help="soft selection: mix the refined masks of all kernels, or soft point coordinates")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -33,5 +35,6 @@ def run(args) -> int:
         segmenter=args.segmenter, data=args.data, val=args.val, out=args.out, mode=args.mode, points=args.points,
         epochs=args.epochs, lr=args.lr, batch=args.batch, img_size=args.img_size, max_images=args.max_images,
         max_val_images=args.max_val_images, fixed_kernel=args.fixed_kernel, seed=args.seed,
+        relaxation=args.relaxation,
         progress=not args.no_progress))
     return 0

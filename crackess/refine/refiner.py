@@ -45,8 +45,13 @@ class CrackMaskRefiner(nn.Module):
         points: 0 (no refinement), 2, 4 or 6.
         kernel_head: picks the erosion kernel per crop; without one every crop
             uses ``fixed_kernel``.
-        soft: train-time soft selection (kernel weights from the head's
-            softmax, differentiable point coordinates).
+        soft: train-time soft selection. ``True`` or ``"centroid"``: the
+            head's softmax weights the eroded maps and point coordinates are
+            soft-map centroids (differentiable, but the decoder is barely
+            sensitive to them). ``"mixture"``: every kernel of the bank
+            refines the crop (one batched decoder call) and the refined
+            probabilities are mixed with the softmax weights, so the loss
+            differences between kernels reach the head directly.
         temperature: softmax temperature of the soft selection.
         work_size: CMRM works on masks of this side. The decoder's masks
             (``img_size / 4``) are resized to it first: kernel sizes 3..31
@@ -55,7 +60,7 @@ class CrackMaskRefiner(nn.Module):
     """
 
     def __init__(self, segmenter: EdgeSAM, points: int = 4, kernel_head: KernelHead | None = None,
-                 fixed_kernel: int = DEFAULT_KERNEL, deterministic: bool = True, soft: bool = False,
+                 fixed_kernel: int = DEFAULT_KERNEL, deterministic: bool = True, soft: bool | str = False,
                  temperature: float = 1.0, capacity: int = 32, cc_iterations: int | None = None,
                  work_size: int = 256):
         super().__init__()
@@ -68,7 +73,9 @@ class CrackMaskRefiner(nn.Module):
         self.kernel_head = kernel_head
         self.fixed_index = KERNEL_SIZES.index(fixed_kernel)
         self.deterministic = deterministic
-        self.soft = soft
+        if soft not in (False, True, "centroid", "mixture"):
+            raise InputError(f"soft must be False, True, 'centroid' or 'mixture', got {soft!r}")
+        self.soft = "centroid" if soft is True else soft
         self.temperature = temperature
         self.capacity = capacity
         self.cc_iterations = cc_iterations
@@ -112,6 +119,8 @@ class CrackMaskRefiner(nn.Module):
                                 refine=torch.zeros(bsz, dtype=torch.bool, device=m_low.device), diff=m[:, 0] & ~m2[:, 0],
                                 inter=m[:, 0] & m2[:, 0])
             return RefineOutput(m_low, empty, m_low.new_zeros(bsz, 0, 2), kernel_index, logits)
+        if self.soft == "mixture" and logits is not None:
+            return self._mixture(crop_embeddings, crop_boxes, m_low, m, m2, logits, generator)
         kernel_arg = kernel_index
         if self.soft and logits is not None:
             kernel_arg = torch.softmax(logits / self.temperature, dim=-1)
@@ -127,6 +136,31 @@ class CrackMaskRefiner(nn.Module):
                                            multimask_output=False)
         out = torch.where(prompts.refine[:, None, None, None], refined, m_low)
         return RefineOutput(out, prompts, points_model, kernel_index, logits)
+
+
+    def _mixture(self, emb, boxes, m_low, m, m2, logits, generator) -> RefineOutput:
+        """Refine with every kernel of the bank and mix the probabilities by the head's softmax."""
+        bsz, nk = m.shape[0], logits.shape[-1]
+        rep = lambda t: t[:, None].expand(bsz, nk, *t.shape[1:]).reshape(bsz * nk, *t.shape[1:])  # noqa: E731
+        kidx = torch.arange(nk, device=m.device).repeat(bsz)
+        prompts = extract_prompts(rep(m), rep(m2), kidx, self.points, capacity=self.capacity,
+                                  deterministic=self.deterministic, generator=generator,
+                                  cc_iterations=self.cc_iterations)
+        scale = self.segmenter.img_size / m.shape[-1]
+        pts = (prompts.points.float() + 0.5) * scale - 0.5
+        pts = torch.where(prompts.labels[..., None] >= 0, pts, torch.zeros_like(pts))
+        refined, _ = self.segmenter.decode(rep(emb), points=(pts, prompts.labels), boxes=rep(boxes),
+                                           multimask_output=False)
+        per_kernel = torch.where(prompts.refine[:, None, None, None], refined, rep(m_low))
+        w = torch.softmax(logits / self.temperature, dim=-1)
+        prob = (torch.sigmoid(per_kernel).reshape(bsz, nk, *m_low.shape[1:]) * w[:, :, None, None, None]).sum(1)
+        prob = prob.clamp(1e-6, 1 - 1e-6)
+        low = torch.log(prob) - torch.log1p(-prob)
+        chosen = logits.argmax(-1)
+        pick = torch.arange(bsz, device=m.device) * nk + chosen
+        chosen_prompts = CMRMPrompts(points=prompts.points[pick], labels=prompts.labels[pick],
+                                     refine=prompts.refine[pick], diff=prompts.diff[pick], inter=prompts.inter[pick])
+        return RefineOutput(low, chosen_prompts, pts[pick], chosen, logits)
 
 
 __all__ = ["CrackMaskRefiner", "RefineOutput", "DEFAULT_KERNEL"]

@@ -8,9 +8,11 @@
    (re-segmentation with its points), the target is
    ``G = K[argmax IoU]`` and the head's softmax-expected kernel index
    is fitted with a Huber loss (``delta = 0.3``, in kernel-index units).
-3. **Soft (ours)**: the head's softmax weights the eroded maps, points are
-   read with soft coordinates, and the DiceFocal loss of the refined mask
-   trains the head end to end through the prompt encoder and decoder.
+3. **Soft (ours)**: the DiceFocal loss of the refined mask trains the head
+   end to end. ``relaxation="mixture"`` (default) refines each crop with
+   every kernel and mixes the refined probabilities with the head's
+   softmax; ``"centroid"`` weights the eroded maps and reads soft point
+   coordinates, a weaker signal (see ``docs/cmrm.md``).
 
 Both heads, a fixed kernel and the per-crop oracle are then scored on the
 validation crops (Dice of the refined crop masks).
@@ -152,6 +154,7 @@ class KernelHeadConfig:
     max_val_images: int | None = None
     fixed_kernel: int = DEFAULT_KERNEL
     temperature: float = 1.0
+    relaxation: str = "mixture"
     work_size: int = 256
     seed: int = 0
     progress: bool = True
@@ -169,7 +172,8 @@ def _train_head(mode: str, refiner: CrackMaskRefiner, crops: CropSet, targets, c
     if len(pool) == 0:
         raise DataError("no training crop where the kernel size changes the result")
     gen = torch.Generator().manual_seed(cfg.seed)
-    r = CrackMaskRefiner(refiner.segmenter, points=cfg.points, kernel_head=head, soft=True, work_size=cfg.work_size,
+    r = CrackMaskRefiner(refiner.segmenter, points=cfg.points, kernel_head=head, soft=cfg.relaxation,
+                         work_size=cfg.work_size,
                          temperature=cfg.temperature)
     for epoch in range(cfg.epochs):
         head.train()

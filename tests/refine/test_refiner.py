@@ -104,6 +104,8 @@ def test_bad_refiner_settings(seg):
         CrackMaskRefiner(seg, points=3)
     with pytest.raises(crackess.InputError, match="fixed_kernel"):
         CrackMaskRefiner(seg, fixed_kernel=4)
+    with pytest.raises(crackess.InputError, match="mixture"):
+        CrackMaskRefiner(seg, soft="blend")
     with pytest.raises(crackess.InputError, match=r"\(B, 1, L, L\)"):
         CrackMaskRefiner(seg)(torch.zeros(1, 256, 16, 16), torch.zeros(1, 4), torch.zeros(1, 1, 8, 8),
                               torch.zeros(1, 1, 8, 4))
@@ -116,3 +118,24 @@ def test_masks_are_resized_to_the_work_size(seg):
     assert out.prompts.diff.shape == (2, 128, 128) and out.low_res.shape == (2, 1, 64, 64)
     p = out.prompts.points[0, 0]
     assert torch.allclose(out.points_model[0, 0], (p + 0.5) * 2 - 0.5)  # 256-px model / 128-px work frame
+
+
+def test_mixture_selection_mixes_every_kernel_and_trains_the_head(seg):
+    m, m2 = _masks()
+    head = _head()
+    emb = torch.randn(2, 256, 16, 16)
+    boxes = torch.tensor([[20.0, 20.0, 160.0, 240.0]] * 2)
+    ref = CrackMaskRefiner(seg, points=4, kernel_head=head, soft="mixture", work_size=64)
+    out = ref(emb, boxes, m, m2)
+    assert out.low_res.shape == (2, 1, 64, 64) and out.kernel_logits.shape == (2, 15)
+    out.low_res[0].sum().backward()
+    assert sum(p.grad.abs().sum() for p in head.parameters() if p.grad is not None) > 0
+    # one-hot weights give exactly the hard refinement with that kernel (up to the logit round trip)
+    with torch.no_grad():
+        head.fc[-1].bias.fill_(0.0)
+        head.fc[-1].bias[2] = 1e4
+        head.fc[-1].weight.zero_()
+        mix = ref(emb, boxes, m, m2).low_res
+        hard = CrackMaskRefiner(seg, points=4, work_size=64)(emb, boxes, m, m2,
+                                                             kernel_index=torch.tensor([2, 2])).low_res
+    assert torch.equal(mix > 0, hard > 0)
