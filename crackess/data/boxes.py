@@ -185,7 +185,8 @@ def gt_box_prompts(
     return mask_to_boxes(mask, min_area=min_area, merge_gap=gap)
 
 
-def _as_boxes(boxes: Any, name: str = "boxes") -> np.ndarray:
+def as_boxes(boxes: Any, name: str = "boxes", dtype=np.float32) -> np.ndarray:
+    """Validate ``(K, 4)`` xyxy boxes (numpy or torch) and return them as ``dtype``; ``(0, 4)`` when empty."""
     try:
         import torch
 
@@ -197,10 +198,10 @@ def _as_boxes(boxes: Any, name: str = "boxes") -> np.ndarray:
     if b.dtype.kind not in "iuf":
         raise InputError(f"{name} must be numeric, got dtype {b.dtype}")
     if b.size == 0:
-        return np.zeros((0, 4), np.float32)
+        return np.zeros((0, 4), dtype)
     if b.ndim != 2 or b.shape[1] != 4:
         raise InputError(f"{name} must be (K, 4) xyxy, got shape {tuple(b.shape)}")
-    b = b.astype(np.float32)
+    b = b.astype(dtype)
     if not np.isfinite(b).all():
         raise InputError(f"{name} contain NaN or Inf")
     if (b[:, 2] < b[:, 0]).any() or (b[:, 3] < b[:, 1]).any():
@@ -236,7 +237,7 @@ def jitter_boxes(
         raise InputError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     if scale < 0 or max_shift < 0 or min_size <= 0:
         raise InputError("scale and max_shift must be >= 0 and min_size > 0")
-    b = _as_boxes(boxes).copy()
+    b = as_boxes(boxes).copy()
     if len(b) == 0:
         return b
     side = np.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]] * 2, axis=1)

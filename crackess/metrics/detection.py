@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from ..data.boxes import as_boxes
 from ..errors import InputError
 
 
@@ -60,19 +61,8 @@ def _np(a: Any) -> np.ndarray:
 
 
 def _boxes(a: Any, name: str) -> np.ndarray:
-    b = _np(a)
-    if b.dtype.kind not in "iuf":
-        raise InputError(f"{name} must be numeric, got dtype {b.dtype}")
-    if b.size == 0:
-        return np.zeros((0, 4), np.float64)
-    if b.ndim != 2 or b.shape[1] != 4:
-        raise InputError(f"{name} must be (K, 4) xyxy, got shape {tuple(b.shape)}")
-    b = b.astype(np.float64)
-    if not np.isfinite(b).all():
-        raise InputError(f"{name} contain NaN or Inf")
-    if (b[:, 2] < b[:, 0]).any() or (b[:, 3] < b[:, 1]).any():
-        raise InputError(f"{name} must be xyxy with x1 >= x0 and y1 >= y0")
-    return b
+    # float64: IoUs near the 0.5 threshold must not flip on rounding.
+    return as_boxes(a, name, np.float64)
 
 
 def _vector(a: Any, n: int, name: str, default: float | None = None, kind: str = "f") -> np.ndarray:
