@@ -29,19 +29,10 @@ from ..data.boxes import label_cracks
 from ..data.io import as_rgb_uint8
 from ..errors import CheckpointError, ImageError, InputError
 from ..metrics.measure import measure_labels
-from ..refine.crops import (
-    boxes_to_crop_frame,
-    crop_images,
-    crop_scale,
-    crop_valid_mask,
-    enlarge_boxes,
-    paste_from_crops,
-    sample_into_crops,
-)
 from ..refine.kernel_head import KernelHead
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
-from ..segment.transforms import get_preprocess_shape, postprocess_masks, resize_longest_side
+from .core import PipelineCore
 from .result import Crack, CrackResult
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
@@ -78,8 +69,16 @@ class Pipeline:
         self.detector = detector.to(self.device).eval() if detector is not None else None
         self.kernel_head = kernel_head.to(self.device).eval() if kernel_head is not None else None
         self.points = points
+        self.fixed_kernel = fixed_kernel
         self.refiner = CrackMaskRefiner(self.segmenter, points=points, kernel_head=self.kernel_head,
                                         fixed_kernel=fixed_kernel)
+        post = None
+        if self.detector is not None:
+            from ..detect import YOLOv8Postprocess
+
+            post = YOLOv8Postprocess(conf, iou, max_boxes)
+        imgsz = det_imgsz or (getattr(self.detector, "imgsz", None) or 640)
+        self.core = PipelineCore(self.segmenter, self.refiner, self.detector, post, imgsz)
         self.max_boxes, self.conf, self.iou, self.det_imgsz = max_boxes, conf, iou, det_imgsz
         self.paste_chunk, self.min_crack_area, self.merge_gap = max(1, paste_chunk), min_crack_area, merge_gap
 
@@ -159,28 +158,24 @@ class Pipeline:
     def _run_one(self, img: np.ndarray, boxes, mm_per_px) -> CrackResult:
         h, w = img.shape[:2]
         timings: dict[str, float] = {}
+        dev = self.device
+        image = torch.from_numpy(np.array(img, dtype=np.float32)).permute(2, 0, 1)[None].to(dev)
         t = time.perf_counter()
         if boxes is None:
             if self.detector is None:
                 raise InputError("this pipeline has no detector: pass boxes=(K, 4) or build it with one")
-            from ..detect import YOLOv8Postprocess
-            from ..detect.predict import detect_image
-
-            det = detect_image(self.detector, img, YOLOv8Postprocess(self.conf, self.iou, self.max_boxes),
-                               imgsz=self.det_imgsz)
-            n = int(det.num[0])
-            b = det.boxes[0, :n].float()
-            scores = det.scores[0, :n].float()
+            b, scores, valid = self.core.detect(image)
+            b, scores = b[valid], scores[valid]
         else:
             arr = np.asarray(boxes, dtype=np.float64) if not isinstance(boxes, torch.Tensor) else boxes.double().numpy()
             if arr.size == 0:
-                b, scores = torch.zeros(0, 4), torch.zeros(0)
+                b, scores = torch.zeros(0, 4, device=dev), torch.zeros(0, device=dev)
             else:
-                b = torch.from_numpy(check_boxes(arr, (h, w))).float()
-                scores = torch.ones(len(b))
-        # degenerate boxes (zero width or height) cannot be segmented
-        keep = ((b[:, 2] - b[:, 0]) >= 1) & ((b[:, 3] - b[:, 1]) >= 1)
-        b, scores = b[keep][: self.max_boxes], scores[keep][: self.max_boxes]
+                b = torch.from_numpy(check_boxes(arr, (h, w))).float().to(dev)
+                scores = torch.ones(len(b), device=dev)
+            # degenerate boxes (zero width or height) cannot be segmented
+            keep = ((b[:, 2] - b[:, 0]) >= 1) & ((b[:, 3] - b[:, 1]) >= 1)
+            b, scores = b[keep][: self.max_boxes], scores[keep][: self.max_boxes]
         timings["detect"] = time.perf_counter() - t
         k = len(b)
         p = max(self.points, 0)
@@ -188,66 +183,24 @@ class Pipeline:
             empty = np.zeros((h, w), bool)
             return CrackResult(empty, empty.copy(), np.zeros((0, 4), np.float32), np.zeros(0, np.float32),
                                np.zeros((0, p, 2), np.float32), np.zeros((0, p), np.int64), [], timings, mm_per_px)
-        dev = self.device
-        seg = self.segmenter
-        s, low = seg.img_size, seg.img_size // 4
 
         t = time.perf_counter()
-        nh, nw = get_preprocess_shape(h, w, s)
-        full = torch.from_numpy(np.array(resize_longest_side(img, s))).permute(2, 0, 1)[None].float().to(dev)
-        emb_full = seg.image_encoder(seg.preprocess(full))
-        sx, sy = nw / w, nh / h
-        scale = torch.tensor([sx, sy, sx, sy], device=dev)
-        bd = b.to(dev)
-        low_full, _ = seg.decode(emb_full, boxes=bd * scale, multimask_output=False)      # (K, 1, L, L)
-        initial = self._paste_full(low_full, (nh, nw), (h, w))
+        segd = self.core.segment(image, b)
         timings["segment"] = time.perf_counter() - t
-
         t = time.perf_counter()
-        pts = np.zeros((k, p, 2), np.float32)
-        labs = np.full((k, p), -1, np.int64)
+        initial = (self.core.paste(segd, (h, w), refined=False, chunk=self.paste_chunk) > 0).cpu().numpy()
+        mask = initial.copy()
         if self.points:
-            img_t = torch.from_numpy(np.array(img)).permute(2, 0, 1)[None].float().to(dev)
-            rois = enlarge_boxes(bd, (h, w))
-            crops = crop_images(img_t, rois, s)
-            x = (crops - seg.pixel_mean) / seg.pixel_std * crop_valid_mask(rois, s)
-            emb = seg.image_encoder(x)                                                      # one call, K crops
-            cboxes = boxes_to_crop_frame(bd, rois, s)
-            m2, _ = seg.decode(emb, boxes=cboxes, multimask_output=False)
-            m = sample_into_crops(low_full, rois, s, low, src_scale=sx * low / s, fill=-20.0)
-            out = self.refiner(emb, cboxes, m, m2)
-            timings["refine"] = time.perf_counter() - t
-            t = time.perf_counter()
-            mask = self._paste_crops(out.low_res, rois, (h, w))
-            cs = crop_scale(rois, s)[:, None, None]
-            orig_pts = out.points_model / cs + rois[:, None, :2]
-            pts = orig_pts.cpu().numpy().astype(np.float32)
-            labs = out.prompts.labels.cpu().numpy().astype(np.int64)
-            pts[labs < 0] = 0.0
-        else:
-            mask = initial.copy()
+            mask = (self.core.paste(segd, (h, w)) > 0).cpu().numpy()
         timings["paste"] = time.perf_counter() - t
+        pts = segd.points.cpu().numpy().astype(np.float32)
+        labs = segd.labels.cpu().numpy().astype(np.int64)
 
         t = time.perf_counter()
         cracks = self._measure(mask, mm_per_px)
         timings["measure"] = time.perf_counter() - t
-        return CrackResult(mask, initial, b.numpy().astype(np.float32), scores.numpy().astype(np.float32), pts, labs,
-                           cracks, timings, mm_per_px)
-
-    def _paste_full(self, low_full: torch.Tensor, input_hw, hw) -> np.ndarray:
-        out = np.zeros(hw, bool)
-        for i in range(0, low_full.shape[0], self.paste_chunk):
-            m = postprocess_masks(low_full[i:i + self.paste_chunk], input_hw, hw, self.segmenter.img_size)
-            out |= (m.amax(0)[0] > 0).cpu().numpy()
-        return out
-
-    def _paste_crops(self, crop_low: torch.Tensor, rois: torch.Tensor, hw) -> np.ndarray:
-        out = np.zeros(hw, bool)
-        for i in range(0, crop_low.shape[0], self.paste_chunk):
-            m = paste_from_crops(crop_low[i:i + self.paste_chunk], rois[i:i + self.paste_chunk],
-                                 self.segmenter.img_size, hw)
-            out |= (m.amax(0)[0] > 0).cpu().numpy()
-        return out
+        return CrackResult(mask, initial, b.cpu().numpy().astype(np.float32), scores.cpu().numpy().astype(np.float32),
+                           pts, labs, cracks, timings, mm_per_px)
 
     def _measure(self, mask: np.ndarray, mm_per_px) -> list[Crack]:
         labels, n = label_cracks(mask, merge_gap=self.merge_gap, min_area=self.min_crack_area)

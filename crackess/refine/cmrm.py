@@ -193,7 +193,7 @@ def connected_components(fg: torch.Tensor, iterations: int | None = None) -> tor
     b, h, w = fg.shape
     n = h * w
     # Broadcast constants only: a full-size constant would be stored in exported graphs once per use.
-    idx = torch.arange(n, device=fg.device, dtype=torch.float32).reshape(1, h, w)
+    idx = torch.arange(n, device=fg.device).float().reshape(1, h, w)
     big = float(n)
     runs = [(d, sgn, _run_masks(_run_lengths_dir(fg, d, sgn), fg.shape[d])) for d in (1, 2) for sgn in (1, -1)]
     lab = torch.where(fg, idx, big)
@@ -254,8 +254,8 @@ def _component_stats_dense(lab, qlab, qval, root_id, valid):
     eq = (lab[:, None] == root_id[:, :, None, None]) & valid[:, :, None, None]      # (B, C, H, W)
     rows = eq.any(3).float()                                                         # (B, C, H)
     cols = eq.any(2).float()                                                         # (B, C, W)
-    ys = torch.arange(h, device=lab.device, dtype=torch.float32)
-    xs = torch.arange(w, device=lab.device, dtype=torch.float32)
+    ys = torch.arange(h, device=lab.device).float()
+    xs = torch.arange(w, device=lab.device).float()
     y1 = (rows * ys).amax(2)
     x0 = w - (cols * (w - xs)).amax(2)
     x1 = (cols * xs).amax(2)
@@ -278,8 +278,8 @@ def _component_stats_sparse(lab, qlab, qval, root_id, valid):
     qslot, qhit = slot_of(qlab)
     area = torch.zeros(b * k, device=dev).index_add_(0, qslot[qhit], qval.reshape(-1)[qhit]).reshape(b, k)
     pslot, phit = slot_of(lab)
-    xs = torch.arange(w, device=dev, dtype=torch.float32).expand(b, h, w).reshape(-1)
-    ys = torch.arange(h, device=dev, dtype=torch.float32)[:, None].expand(b, h, w).reshape(-1)
+    xs = torch.arange(w, device=dev).float().expand(b, h, w).reshape(-1)
+    ys = torch.arange(h, device=dev).float()[:, None].expand(b, h, w).reshape(-1)
     idx, px, py = pslot[phit], xs[phit], ys[phit]
     x0 = torch.full((b * k,), float(w), device=dev).scatter_reduce_(0, idx, px, "amin").reshape(b, k)
     x1 = torch.full((b * k,), -1.0, device=dev).scatter_reduce_(0, idx, px, "amax").reshape(b, k)
@@ -301,7 +301,7 @@ def component_table(fg: torch.Tensor, capacity: int = 32, min_area: float = DEFA
     b, h, w = fg.shape
     n = h * w
     lab = connected_components(fg, iterations)
-    idx = torch.arange(n, device=fg.device, dtype=torch.float32).reshape(1, h, w)
+    idx = torch.arange(n, device=fg.device).float().reshape(1, h, w)
     root = fg & (lab == idx)
     score = torch.where(root, float(n) - idx, 0.0).reshape(b, n)
     k = min(capacity, n)
@@ -363,7 +363,7 @@ def middle_run_centre(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torc
     before = cf @ tri  # number of centres strictly before each position
     total = cf.sum(-1, keepdim=True)
     pick = centre & (before == torch.div(total, 2, rounding_mode="floor"))
-    pos = torch.arange(length, device=v.device, dtype=torch.float32)
+    pos = torch.arange(length, device=v.device).float()
     pf = pick.float()
     return (pf * pos).sum(-1), total[..., 0] > 0, pf
 
@@ -388,15 +388,15 @@ def slice_candidates(eroded: torch.Tensor, comps: Components, n: int = DEFAULT_S
     """
     bsz, h, w = eroded.shape
     c = comps.valid.shape[1]
-    i = torch.arange(1, n, device=eroded.device, dtype=torch.float32).reshape(1, 1, n - 1)
+    i = torch.arange(1, n, device=eroded.device).float().reshape(1, 1, n - 1)
     horiz = (comps.w > comps.h)[:, :, None]
     step_c = torch.div(comps.w, n, rounding_mode="floor")[:, :, None]
     step_r = torch.div(comps.h, n, rounding_mode="floor")[:, :, None]
     col = comps.x[:, :, None] + i * step_c  # (B, C, n-1) column of a vertical slice
     row = comps.y[:, :, None] + i * step_r  # row of a horizontal slice
     q = c * (n - 1)
-    xs = torch.arange(w, device=eroded.device, dtype=torch.float32)
-    ys = torch.arange(h, device=eroded.device, dtype=torch.float32)
+    xs = torch.arange(w, device=eroded.device).float()
+    ys = torch.arange(h, device=eroded.device).float()
     # Gather columns / rows by one-hot matmuls (static shapes, no data-dependent indexing).
     col_oh = (xs.reshape(1, 1, w) == col.reshape(bsz, q, 1)).float()          # (B, Q, W)
     row_oh = (ys.reshape(1, 1, h) == row.reshape(bsz, q, 1)).float()          # (B, Q, H)

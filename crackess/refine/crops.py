@@ -51,7 +51,7 @@ def _grid(rois: torch.Tensor, size: int, out: int, src_hw: tuple[int, int], src_
     k = rois.shape[0]
     s = crop_scale(rois, size)                              # model px per original px
     cell = size / out                                       # model px per output pixel
-    t = (torch.arange(out, device=rois.device, dtype=torch.float32) + 0.5) * cell  # model-frame centres
+    t = (torch.arange(out, device=rois.device).float() + 0.5) * cell  # model-frame centres
     # original coordinates of those centres
     ox = rois[:, 0:1] + t[None] / s[:, None]                # (K, out)
     oy = rois[:, 1:2] + t[None] / s[:, None]
@@ -76,16 +76,26 @@ def crop_images(image: torch.Tensor, rois: torch.Tensor, size: int) -> torch.Ten
     the rest is 0 (callers pad with the model's mean colour by normalising
     afterwards and masking, see :func:`crop_valid_mask`).
     """
-    grid = _grid(rois, size, size, image.shape[-2:])
-    return F.grid_sample(image.expand(rois.shape[0], -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
-                         align_corners=False)
+    return _sample_stacked(image, _grid(rois, size, size, image.shape[-2:]), "bilinear")
+
+
+def _sample_stacked(image: torch.Tensor, grid: torch.Tensor, mode: str) -> torch.Tensor:
+    """Sample ``K`` grids ``(K, h, w, 2)`` from one ``(1, C, H, W)`` image -> ``(K, C, h, w)``.
+
+    The grids are stacked into one tall grid of batch 1 instead of expanding
+    the image to ``K`` copies: an exported graph would materialise those
+    copies (``K x C x H x W`` floats, hundreds of MB for a 3500 x 2000 frame).
+    """
+    k, h, w, _ = grid.shape
+    out = F.grid_sample(image, grid.reshape(1, k * h, w, 2), mode=mode, padding_mode="zeros", align_corners=False)
+    return out.reshape(image.shape[1], k, h, w).transpose(0, 1)
 
 
 def crop_valid_mask(rois: torch.Tensor, size: int, out: int | None = None) -> torch.Tensor:
     """``(K, 1, out, out)`` 1 where the crop's grid lies inside its ROI, 0 in the padding."""
     out = out or size
     s = crop_scale(rois, size)
-    t = (torch.arange(out, device=rois.device, dtype=torch.float32) + 0.5) * (size / out)
+    t = (torch.arange(out, device=rois.device).float() + 0.5) * (size / out)
     ix = (t[None] / s[:, None]) <= (rois[:, 2:3] - rois[:, 0:1])
     iy = (t[None] / s[:, None]) <= (rois[:, 3:4] - rois[:, 1:2])
     return (iy[:, :, None] & ix[:, None, :]).float()[:, None]
@@ -108,8 +118,9 @@ def sample_into_crops(full: torch.Tensor, rois: torch.Tensor, size: int, out: in
     result is ``fill`` (use a negative logit for masks).
     """
     grid = _grid(rois, size, out, full.shape[-2:], src_scale)
-    src = full if full.shape[0] == rois.shape[0] else full.expand(rois.shape[0], -1, -1, -1)
-    vals = F.grid_sample(src - fill, grid, mode=mode, padding_mode="zeros", align_corners=False)
+    if full.shape[0] == 1 and rois.shape[0] != 1:
+        return _sample_stacked(full - fill, grid, mode) + fill
+    vals = F.grid_sample(full - fill, grid, mode=mode, padding_mode="zeros", align_corners=False)
     return vals + fill
 
 
@@ -121,8 +132,8 @@ def paste_from_crops(crop_maps: torch.Tensor, rois: torch.Tensor, size: int, ima
     oh, ow = out_hw or image_hw
     k, _, low, _ = crop_maps.shape
     s = crop_scale(rois, size)
-    ys = (torch.arange(oh, device=rois.device, dtype=torch.float32) + 0.5) * (h / oh)
-    xs = (torch.arange(ow, device=rois.device, dtype=torch.float32) + 0.5) * (w / ow)
+    ys = (torch.arange(oh, device=rois.device).float() + 0.5) * (h / oh)
+    xs = (torch.arange(ow, device=rois.device).float() + 0.5) * (w / ow)
     # original -> crop model frame -> crop low-res normalised coords
     mx = (xs[None] - rois[:, 0:1]) * s[:, None]
     my = (ys[None] - rois[:, 1:2]) * s[:, None]
@@ -135,5 +146,47 @@ def paste_from_crops(crop_maps: torch.Tensor, rois: torch.Tensor, size: int, ima
     return torch.where(inside[:, None], vals, torch.tensor(-20.0, device=rois.device))
 
 
-__all__ = ["ENLARGE", "enlarge_boxes", "crop_scale", "crop_images", "crop_valid_mask", "boxes_to_crop_frame",
+def _bilinear_taps(centres: torch.Tensor, length: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Bilinear taps (``align_corners=False``, border clamp) of sample positions ``centres`` given in
+    source pixels (pixel ``j`` covers ``[j, j + 1)``): ``(lo, hi, frac)`` with ``lo, hi`` int64."""
+    u = (centres - 0.5).clamp(0, length - 1)
+    lo = u.floor().clamp(max=length - 1)
+    frac = u - lo
+    lo = lo.long()
+    hi = (lo + 1).clamp(max=length - 1)
+    return lo, hi, frac
+
+
+def paste_crops_max(crop_maps: torch.Tensor, rois: torch.Tensor, size: int, image_hw: tuple[int, int],
+                    valid: torch.Tensor | None = None, fill: float = -20.0) -> torch.Tensor:
+    """Paste ``(K, 1, L, L)`` crop logits into the original frame and take their maximum -> ``(H, W)``.
+
+    Equal to ``paste_from_crops(...).amax(0)[0]`` but O(H x W) per crop and
+    without a sampling grid: the crop frames are axis-aligned, so bilinear
+    interpolation is separable into two 1-D gathers (rows, then columns).
+    ``valid (K,)`` bool leaves out unused rows (fixed-K exported graphs).
+    Pixels outside every ROI get ``fill``.
+    """
+    h, w = image_hw
+    k, _, low, _ = crop_maps.shape
+    s = crop_scale(rois, size) * (low / size)               # low-res px per original px
+    ys = torch.arange(h, device=rois.device).float() + 0.5
+    xs = torch.arange(w, device=rois.device).float() + 0.5
+    out = torch.full((h, w), fill, device=crop_maps.device, dtype=crop_maps.dtype)
+    for i in range(k):
+        y0, y1, fy = _bilinear_taps((ys - rois[i, 1]) * s[i], low)
+        x0, x1, fx = _bilinear_taps((xs - rois[i, 0]) * s[i], low)
+        c = crop_maps[i, 0]
+        rows = c.index_select(0, y0) * (1 - fy)[:, None] + c.index_select(0, y1) * fy[:, None]     # (H, L)
+        vals = rows.index_select(1, x0) * (1 - fx)[None] + rows.index_select(1, x1) * fx[None]   # (H, W)
+        inside_y = (ys >= rois[i, 1]) & (ys < rois[i, 3])
+        inside_x = (xs >= rois[i, 0]) & (xs < rois[i, 2])
+        inside = inside_y[:, None] & inside_x[None, :]
+        if valid is not None:
+            inside = inside & valid[i]
+        out = torch.maximum(out, torch.where(inside, vals, torch.full_like(vals, fill)))
+    return out
+
+
+__all__ = ["ENLARGE", "paste_crops_max", "enlarge_boxes", "crop_scale", "crop_images", "crop_valid_mask", "boxes_to_crop_frame",
            "sample_into_crops", "paste_from_crops"]

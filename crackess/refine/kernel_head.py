@@ -45,6 +45,23 @@ class StarBlock(nn.Module):
         return x + self.dw2(self.g(y))
 
 
+def _adaptive_avg_pool(x: torch.Tensor, out: int) -> torch.Tensor:
+    """``nn.AdaptiveAvgPool2d(out)`` with the bins computed from the (static) input size, so it
+    exports as plain pooling or slices; the ONNX exporter cannot export uneven adaptive bins."""
+    h, w = int(x.shape[-2]), int(x.shape[-1])
+    if h % out == 0 and w % out == 0:
+        return F.avg_pool2d(x, (h // out, w // out))
+    rows = []
+    for i in range(out):
+        y0, y1 = (i * h) // out, -((-(i + 1) * h) // out)
+        cols = []
+        for j in range(out):
+            x0, x1 = (j * w) // out, -((-(j + 1) * w) // out)
+            cols.append(x[..., y0:y1, x0:x1].mean(dim=(-2, -1)))
+        rows.append(torch.stack(cols, dim=-1))
+    return torch.stack(rows, dim=-2)
+
+
 class KernelHead(nn.Module):
     """``(B, in_channels, S, S)`` maps -> ``(B, 15)`` logits over :data:`KERNEL_SIZES`.
 
@@ -66,7 +83,6 @@ class KernelHead(nn.Module):
             stages.append(nn.Sequential(ConvBN(cin, cout, 3, 2), *[StarBlock(cout) for _ in range(d)]))
             cin = cout
         self.stages = nn.Sequential(*stages)
-        self.pool = nn.AdaptiveAvgPool2d(3)
         self.fc = nn.Sequential(nn.Linear(cin * 9, hidden[0]), nn.ReLU(), nn.Linear(hidden[0], hidden[1]), nn.ReLU(),
                                 nn.Linear(hidden[1], len(sizes)))
 
@@ -75,9 +91,14 @@ class KernelHead(nn.Module):
             raise InputError(f"KernelHead expects (B, {self.config['in_channels']}, H, W), got {tuple(maps.shape)}")
         x = maps.float()
         if x.shape[-2:] != (self.input_size, self.input_size):
-            x = F.interpolate(x, (self.input_size, self.input_size), mode="area")
+            h, w = int(x.shape[-2]), int(x.shape[-1])
+            if h % self.input_size == 0 and w % self.input_size == 0:
+                # plain average pooling: the same numbers as "area", and it exports with static sizes
+                x = F.avg_pool2d(x, (h // self.input_size, w // self.input_size))
+            else:
+                x = F.interpolate(x, (self.input_size, self.input_size), mode="area")
         x = self.stages(self.stem(x))
-        return self.fc(self.pool(x).flatten(1))
+        return self.fc(_adaptive_avg_pool(x, 3).flatten(1))
 
     @staticmethod
     def maps(m: torch.Tensor, m2: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,232 @@
+"""The whole chain, detector -> segmenter -> CMRM -> paste-back, as one static ONNX graph.
+
+Input ``image``: float32 ``(1, 3, H, W)``, RGB on the 0..255 scale, for one
+fixed ``H x W`` chosen at export. Outputs (``K`` = ``max_boxes``, ``P`` =
+``points``):
+
+========================  ======================  ==========================================
+name                      shape, dtype            meaning
+========================  ======================  ==========================================
+``mask``                  (1, 1, H, W) float32    crack probability; ``> 0.5`` is crack
+``boxes``                 (K, 4) float32          XYXY original pixels, zeros in unused rows
+``scores``                (K,) float32            detector confidence, descending, 0 unused
+``num_boxes``             (1,) int32              valid rows (they come first)
+``points``                (K, P, 2) float32       CMRM prompts, original pixels
+``point_labels``          (K, P) int32            1 positive, 0 negative, -1 unused
+========================  ======================  ==========================================
+
+Inside: letterbox, YOLOv8, fixed top-K NMS, the full image through the
+encoder and all K boxes through the decoder, K ROI crops (GridSample) through
+the encoder in one batch, the decoder, CMRM with a fixed number of
+connected-component rounds, the second decoder pass and the paste-back at
+static size. The graph is traced from :class:`~crackess.pipeline.core.PipelineCore`,
+the same code the eager :class:`~crackess.Pipeline` runs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from ..errors import ExportError, InputError
+from ..weights import ensure_writable_dir
+from .cmrm_graph import EXPORT_CC_ROUNDS
+from .graphs import export_onnx, graph_op_types
+
+PIPELINE_IO = (["image"], ["mask", "boxes", "scores", "num_boxes", "points", "point_labels"])
+MAX_SIDE = 16384  # larger frames would need int64 pixel indices everywhere; split them instead
+
+
+class PipelineGraph(nn.Module):
+    """Fixed-size graph of a :class:`~crackess.Pipeline` (which must have a detector).
+
+    Outputs as in the module docstring, in :data:`PIPELINE_IO` order.
+    """
+
+    def __init__(self, pipeline, height: int, width: int):
+        super().__init__()
+        if pipeline.detector is None:
+            raise InputError("the exported graph contains the detector: build the pipeline with one")
+        self.core = pipeline.core
+        self.hw = (int(height), int(width))
+
+    def forward(self, image: torch.Tensor):
+        core = self.core
+        boxes, scores, valid = core.detect(image)
+        segd = core.segment(image, boxes)
+        logits = core.paste(segd, self.hw, valid=valid)
+        mask = torch.sigmoid(logits)[None, None]
+        num = valid.to(torch.int32).sum().reshape(1)
+        labels = torch.where(valid[:, None], segd.labels, torch.full_like(segd.labels, -1)).to(torch.int32)
+        points = segd.points * valid[:, None, None].to(segd.points.dtype)
+        return mask, boxes, scores * valid.to(scores.dtype), num, points, labels
+
+
+@dataclass
+class ExportReport:
+    """What :func:`export_pipeline` wrote: file, size, time, graph shape and op counts."""
+
+    path: str
+    bytes: int
+    seconds: float
+    height: int
+    width: int
+    points: int
+    max_boxes: int
+    fp16: bool
+    nodes: int
+    op_counts: dict[str, int] = field(default_factory=dict)
+
+    def summary(self) -> str:
+        return (f"{self.path}: {self.bytes / 1e6:.1f} MB, {self.nodes} nodes, {len(self.op_counts)} op types, "
+                f"{self.height}x{self.width}, points={self.points}, max_boxes={self.max_boxes}, "
+                f"fp16 weights={self.fp16}, exported in {self.seconds:.1f} s")
+
+
+@contextlib.contextmanager
+def _export_mode(pipeline, upsample: str):
+    """Fixed connected-component rounds while tracing (the eager loop runs to convergence), and
+    the encoder's fusion upsampling in a mode TensorRT has."""
+    ref, enc = pipeline.refiner, pipeline.segmenter.image_encoder
+    old_cc, old_up = ref.cc_iterations, enc.upsample_mode
+    ref.cc_iterations = EXPORT_CC_ROUNDS
+    enc.upsample_mode = upsample
+    try:
+        yield
+    finally:
+        ref.cc_iterations = old_cc
+        enc.upsample_mode = old_up
+
+
+def _merge_adapters(pipeline) -> int:
+    from ..layers.lora import lora_layers, merge_conv_lora
+
+    enc = pipeline.segmenter.image_encoder
+    if any(not m.merged for _, m in lora_layers(enc)):
+        return merge_conv_lora(enc)
+    return 0
+
+
+def weights_to_fp16(path: str | os.PathLike, min_elements: int = 64) -> int:
+    """Store the float32 weights of an ONNX file as float16 with a Cast back to float32.
+
+    Halves the file; the arithmetic stays float32, so onnxruntime on a CPU runs
+    it, and TensorRT (``--fp16``) chooses the precision of the engine itself.
+    Returns the number of converted initializers.
+    """
+    import numpy as np
+    import onnx
+    from onnx import helper, numpy_helper
+
+    model = onnx.load(os.fspath(path))
+    graph = model.graph
+    casts, keep = [], []
+    n = 0
+    for init in graph.initializer:
+        if init.data_type == onnx.TensorProto.FLOAT and int(np.prod(init.dims)) >= min_elements:
+            arr = numpy_helper.to_array(init)
+            if np.abs(arr).max(initial=0) > 65000:  # would overflow fp16: keep as is
+                keep.append(init)
+                continue
+            half = numpy_helper.from_array(arr.astype(np.float16), name=init.name + "__fp16")
+            keep.append(half)
+            casts.append(helper.make_node("Cast", [half.name], [init.name], to=onnx.TensorProto.FLOAT,
+                                          name=init.name + "__cast"))
+            n += 1
+        else:
+            keep.append(init)
+    del graph.initializer[:]
+    graph.initializer.extend(keep)
+    nodes = list(graph.node)
+    del graph.node[:]
+    graph.node.extend(casts + nodes)
+    onnx.save(model, os.fspath(path))
+    return n
+
+
+def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, *, points: int | None = None,
+                    max_boxes: int | None = None, fp16: bool = False, opset: int = 16,
+                    upsample: str = "bilinear", check: bool = True) -> ExportReport:
+    """Export ``pipeline`` as one ONNX graph for ``height x width`` images.
+
+    Args:
+        pipeline: a :class:`~crackess.Pipeline` with a detector. ConvLoRA
+            adapters still unmerged are merged into the encoder first.
+        points: the CMRM variant (0, 2, 4, 6); default: the pipeline's.
+        max_boxes: ``K``, the fixed number of detector rows; default: the pipeline's.
+        fp16: store weights as float16 (see :func:`weights_to_fp16`).
+        opset: 16 by default: GridSample needs 16, and at 17 LayerNorm becomes
+            a LayerNormalization op that TensorRT 8.5 cannot import.
+        upsample: the encoder's fusion upsampling inside the graph. TensorRT's
+            Resize has no cubic mode, so the default is ``"bilinear"``; a
+            segmenter configured ``"bicubic"`` (the official predictor's mode)
+            gives slightly different numbers in the graph than in eager code.
+            The shipped weights are configured bilinear, so the two agree.
+        check: run ``onnx.checker`` with ``full_check=True``.
+
+    The file is written next to its final name and renamed into place, so a
+    crash never leaves a half-written graph at ``path``.
+    """
+    from ..pipeline.pipeline import Pipeline
+
+    if not isinstance(pipeline, Pipeline):
+        raise InputError(f"pipeline must be a crackess.Pipeline, got {type(pipeline).__name__}")
+    for name, v in (("height", height), ("width", width)):
+        if not isinstance(v, int) or isinstance(v, bool) or not 32 <= v <= MAX_SIDE:
+            raise InputError(f"{name} must be an int in [32, {MAX_SIDE}], got {v!r}")
+    points = pipeline.points if points is None else points
+    max_boxes = pipeline.max_boxes if max_boxes is None else max_boxes
+    if points not in (0, 2, 4, 6):
+        raise InputError(f"points must be 0, 2, 4 or 6, got {points!r}")
+    if upsample not in ("bilinear", "bicubic"):
+        raise InputError(f"upsample must be 'bilinear' or 'bicubic', got {upsample!r}")
+    if not isinstance(max_boxes, int) or not 1 <= max_boxes <= 256:
+        raise InputError(f"max_boxes must be an int in [1, 256], got {max_boxes!r}")
+    path = Path(path)
+    if path.suffix != ".onnx":
+        raise InputError(f"the output file must end in .onnx, got {path.name!r}")
+    ensure_writable_dir(path.parent if str(path.parent) else Path("."))
+
+    _merge_adapters(pipeline)
+    pipe = Pipeline(pipeline.segmenter, pipeline.detector, pipeline.kernel_head, points, max_boxes=max_boxes,
+                    conf=pipeline.conf, iou=pipeline.iou, det_imgsz=pipeline.core.det_imgsz,
+                    fixed_kernel=pipeline.fixed_kernel, device="cpu")
+    graph = PipelineGraph(pipe, height, width).eval()
+    example = torch.full((1, 3, height, width), 114.0)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    t0 = time.perf_counter()
+    try:
+        with _export_mode(pipe, upsample), torch.no_grad():
+            export_onnx(graph, (example,), tmp, *PIPELINE_IO, opset=opset)
+        if fp16:
+            weights_to_fp16(tmp)
+        if check:
+            import onnx
+
+            try:
+                onnx.checker.check_model(os.fspath(tmp), full_check=True)
+            except Exception as e:  # noqa: BLE001 - report as our error
+                raise ExportError(f"the exported graph fails onnx.checker: {e}") from e
+        os.replace(tmp, path)
+    except ExportError:
+        raise
+    except InputError:
+        raise
+    except Exception as e:  # noqa: BLE001
+        raise ExportError(f"exporting the pipeline failed: {type(e).__name__}: {e}") from e
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    seconds = time.perf_counter() - t0
+    ops = graph_op_types(path)
+    return ExportReport(os.fspath(path), path.stat().st_size, seconds, height, width, points, max_boxes, fp16,
+                        sum(ops.values()), dict(sorted(ops.items())))
+
+
+__all__ = ["PipelineGraph", "export_pipeline", "weights_to_fp16", "ExportReport", "PIPELINE_IO"]
