@@ -18,7 +18,6 @@ from __future__ import annotations
 import io
 import os
 import pickle
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +26,8 @@ from typing import Any, Iterable, Mapping
 import torch
 from torch import nn
 
-from .errors import CheckpointError, CheckpointMismatchError, OutputError, UnsafeCheckpointError
+from ._files import atomic_write_bytes, ensure_writable_dir
+from .errors import CheckpointError, CheckpointMismatchError, UnsafeCheckpointError
 
 CRACKESS_FORMAT = "crackess"
 FORMAT_VERSION = 1
@@ -228,53 +228,6 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
     torch.save(obj, buf)
     atomic_write_bytes(p, buf.getvalue())
     return p
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    p = _as_path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        # mkstemp creates 0600; give the file the permissions a plain open() would.
-        os.chmod(tmp, 0o666 & ~_umask())
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    try:
-        dfd = os.open(p.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
-    return p
-
-
-def ensure_writable_dir(path: str | os.PathLike, what: str = "output folder") -> Path:
-    """Create ``path`` and prove it writable now, so a run fails before its work, not after."""
-    p = _as_path(path)
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-        probe = p / ".write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise OutputError(f"cannot write to {what} {p}: {exc.strerror or exc}") from None
-    return p
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 __all__ = [

@@ -63,7 +63,7 @@ import numpy as np
 from PIL import Image
 
 from ..errors import ImageError, ImageReadError, InputError, OutputError
-from ..weights import atomic_write_bytes
+from .._files import atomic_write_bytes
 
 #: Largest image, in pixels (width x height from the file header), that
 #: :func:`read_image` and :func:`read_mask` will decode.

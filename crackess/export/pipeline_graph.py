@@ -35,11 +35,12 @@ import torch
 from torch import nn
 
 from ..errors import ExportError, InputError
-from ..weights import ensure_writable_dir
+from .._files import ensure_writable_dir
 from .cmrm_graph import EXPORT_CC_ROUNDS
 from .graphs import export_onnx, graph_op_types
+from .ort import PIPELINE_INPUT, PIPELINE_OUTPUTS
 
-PIPELINE_IO = (["image"], ["mask", "boxes", "scores", "num_boxes", "points", "point_labels"])
+PIPELINE_IO = ([PIPELINE_INPUT], list(PIPELINE_OUTPUTS))
 MAX_SIDE = 16384  # larger frames would need int64 pixel indices everywhere; split them instead
 
 

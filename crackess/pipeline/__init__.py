@@ -1,6 +1,15 @@
-"""The end-to-end chain: :class:`Pipeline` and its :class:`CrackResult`."""
+"""crackess.Pipeline: the whole chain on full-resolution images, and its typed results."""
 
-from .pipeline import Pipeline
-from .result import Crack, CrackResult
+from .result import Crack, CrackResult, measure_mask
 
-__all__ = ["Pipeline", "CrackResult", "Crack"]
+
+def __getattr__(name):
+    # Pipeline needs torch; the result types do not (the ONNX Runtime runner uses them without torch)
+    if name in ("Pipeline", "SHIPPED", "WEIGHTS_DIR"):
+        from . import pipeline
+
+        return getattr(pipeline, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = ["Pipeline", "CrackResult", "Crack", "measure_mask"]

@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from ..data.io import read_image, write_png_atomic
 from ..errors import CrackessError, OutputError
-from ..weights import atomic_write_bytes, ensure_writable_dir
+from .._files import atomic_write_bytes, ensure_writable_dir
 from .result import CrackResult
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")

@@ -25,15 +25,13 @@ import numpy as np
 import torch
 
 from .._checks import check_boxes
-from ..data.boxes import label_cracks
 from ..data.io import as_rgb_uint8
 from ..errors import CheckpointError, ImageError, InputError
-from ..metrics.measure import measure_labels
 from ..refine.kernel_head import KernelHead
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from .core import PipelineCore
-from .result import Crack, CrackResult
+from .result import Crack, CrackResult, measure_mask
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 SHIPPED = {"detector": "detector.pt", "segmenter": "segmenter.pt", "kernel_head": "kernel_head.pt"}
@@ -203,15 +201,7 @@ class Pipeline:
                            pts, labs, cracks, timings, mm_per_px)
 
     def _measure(self, mask: np.ndarray, mm_per_px) -> list[Crack]:
-        labels, n = label_cracks(mask, merge_gap=self.merge_gap, min_area=self.min_crack_area)
-        out = []
-        for meas in measure_labels(labels, n, mm_per_px=mm_per_px):
-            x0, y0, x1, y1 = (int(round(v)) for v in meas.bbox_xyxy)
-            inst = labels[y0:y1, x0:x1] == meas.index
-            out.append(Crack(meas.index, meas.bbox_xyxy, inst, meas.area_px, meas.length_px, meas.max_width_px,
-                             meas.mean_width_px, meas.orientation_deg, meas.length_mm, meas.max_width_mm,
-                             meas.mean_width_mm))
-        return out
+        return measure_mask(mask, mm_per_px, min_area=self.min_crack_area, merge_gap=self.merge_gap)
 
 
 __all__ = ["Pipeline", "SHIPPED", "WEIGHTS_DIR"]

@@ -115,4 +115,21 @@ class CrackResult:
         return json.dumps(self.to_dict(), indent=indent)
 
 
-__all__ = ["Crack", "CrackResult"]
+def measure_mask(mask: np.ndarray, mm_per_px: float | None = None, min_area: int = 16,
+                 merge_gap: int = 0) -> list[Crack]:
+    """Split an ``(H, W)`` bool crack mask into instances and measure each (``docs/metrics.md``)."""
+    from ..data.boxes import label_cracks
+    from ..metrics.measure import measure_labels
+
+    labels, n = label_cracks(mask, merge_gap=merge_gap, min_area=min_area)
+    out = []
+    for meas in measure_labels(labels, n, mm_per_px=mm_per_px):
+        x0, y0, x1, y1 = (int(round(v)) for v in meas.bbox_xyxy)
+        inst = labels[y0:y1, x0:x1] == meas.index
+        out.append(Crack(meas.index, meas.bbox_xyxy, inst, meas.area_px, meas.length_px, meas.max_width_px,
+                         meas.mean_width_px, meas.orientation_deg, meas.length_mm, meas.max_width_mm,
+                         meas.mean_width_mm))
+    return out
+
+
+__all__ = ["Crack", "CrackResult", "measure_mask"]

@@ -1,0 +1,64 @@
+"""``crackess export onnx``: the whole chain as one ONNX graph; ``crackess export check``: TensorRT op check."""
+
+from __future__ import annotations
+
+from ._pipe import add_pipeline_args, build_pipeline
+
+
+def register(sub) -> None:
+    p = sub.add_parser("export", help="export the pipeline as one ONNX graph (TensorRT-ready)",
+                       description="Export detector -> segmenter -> CMRM -> paste-back as a single static ONNX graph.")
+    kinds = p.add_subparsers(dest="export_kind", metavar="{onnx,check}")
+    kinds.required = True
+    o = kinds.add_parser("onnx", help="write the single-graph pipeline",
+                         description="Input 'image' float32 (1, 3, H, W) RGB 0..255; outputs mask (> 0.5 is crack), "
+                                     "boxes, scores, num_boxes, points, point_labels. See docs/export.md.")
+    o.add_argument("--out", required=True, help="output .onnx file")
+    o.add_argument("--height", type=int, required=True, help="image height H the graph is built for")
+    o.add_argument("--width", type=int, required=True, help="image width W the graph is built for")
+    o.add_argument("--fp16", action="store_true", help="store weights as float16 (half the file; math stays fp32)")
+    o.add_argument("--opset", type=int, default=16)
+    o.add_argument("--upsample", default="bilinear", choices=["bilinear", "bicubic"],
+                   help="encoder fusion upsampling in the graph (TensorRT has no cubic resize)")
+    o.add_argument("--no-check", action="store_true", help="skip onnx.checker and the TensorRT op check")
+    add_pipeline_args(o)
+    o.set_defaults(func=run_onnx)
+    c = kinds.add_parser("check", help="list what would stop TensorRT 8.6 / 10.x from building a graph")
+    c.add_argument("graph", help=".onnx file")
+    c.set_defaults(func=run_check)
+
+
+def run_onnx(args) -> int:
+    from ..export.pipeline_graph import export_pipeline
+    from ..export.trt_ops import check_trt_compatible
+
+    pipe = build_pipeline(args)
+    print(f"exporting {args.height}x{args.width}, points={args.points}, max_boxes={args.max_boxes} "
+          "(tracing takes a minute or two) ...", flush=True)
+    rep = export_pipeline(pipe, args.out, args.height, args.width, points=args.points, max_boxes=args.max_boxes,
+                          fp16=args.fp16, opset=args.opset, upsample=args.upsample, check=not args.no_check)
+    print(rep.summary())
+    if not args.no_check:
+        problems = check_trt_compatible(rep.path)
+        if problems:
+            print(f"TensorRT op check: {len(problems)} problem(s):")
+            for line in problems[:50]:
+                print("  " + line)
+            return 1
+        print("onnx.checker (full): ok; TensorRT op check: ok")
+    return 0
+
+
+def run_check(args) -> int:
+    from pathlib import Path
+
+    from ..errors import InputError
+    from ..export.trt_ops import check_trt_compatible
+
+    if not Path(args.graph).is_file():
+        raise InputError(f"no such file: {args.graph}")
+    problems = check_trt_compatible(args.graph)
+    for line in problems:
+        print(line)
+    print(f"{args.graph}: {'ok' if not problems else f'{len(problems)} problem(s)'}")
+    return 1 if problems else 0

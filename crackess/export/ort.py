@@ -1,0 +1,122 @@
+"""Run an exported single-graph pipeline with ONNX Runtime, without torch.
+
+>>> from crackess.export.ort import OrtPipeline
+>>> pipe = OrtPipeline("crackess_3500x2000.onnx")
+>>> result = pipe(image_rgb_uint8)          # a CrackResult, as crackess.Pipeline returns
+
+Only numpy, OpenCV and onnxruntime are imported here.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..data.io import as_rgb_uint8
+from ..errors import CheckpointError, ImageError, InputError
+from ..pipeline.result import CrackResult, measure_mask
+
+PIPELINE_INPUT = "image"
+PIPELINE_OUTPUTS = ("mask", "boxes", "scores", "num_boxes", "points", "point_labels")
+
+
+class OrtPipeline:
+    """A graph written by ``crackess export onnx`` (or :func:`~crackess.export.export_pipeline`).
+
+    Args:
+        path: the ``.onnx`` file.
+        providers: ONNX Runtime execution providers (default: CPU).
+        threads: intra-op threads (default: ONNX Runtime's choice).
+        resize: the graph has one fixed input size. With ``resize=False``
+            (default) another size is an :class:`ImageError`; with ``True``
+            the image is resized to the graph's size (OpenCV, area filter)
+            and the mask and coordinates are mapped back.
+        min_crack_area, merge_gap: as in :class:`crackess.Pipeline`.
+    """
+
+    def __init__(self, path: str | os.PathLike, providers: list[str] | None = None, threads: int | None = None,
+                 resize: bool = False, min_crack_area: int = 16, merge_gap: int = 0):
+        import onnxruntime as ort
+
+        p = Path(path)
+        if not p.is_file():
+            raise CheckpointError(f"ONNX graph not found: {p}")
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = int(threads)
+        try:
+            self.session = ort.InferenceSession(os.fspath(p), opts, providers=providers or ["CPUExecutionProvider"])
+        except Exception as e:  # noqa: BLE001 - onnxruntime raises its own exception types
+            raise CheckpointError(f"{p} is not a loadable ONNX graph: {type(e).__name__}: {e}") from None
+        inputs = self.session.get_inputs()
+        outputs = [o.name for o in self.session.get_outputs()]
+        if len(inputs) != 1 or inputs[0].name != PIPELINE_INPUT or tuple(outputs) != PIPELINE_OUTPUTS:
+            raise CheckpointError(f"{p} is not a crackess pipeline graph: inputs {[i.name for i in inputs]}, "
+                                  f"outputs {outputs}; expected ['image'] and {list(PIPELINE_OUTPUTS)}")
+        shape = inputs[0].shape
+        if len(shape) != 4 or not all(isinstance(v, int) for v in shape[2:]):
+            raise CheckpointError(f"{p}: the image input must have a static (1, 3, H, W) shape, got {shape}")
+        self.height, self.width = int(shape[2]), int(shape[3])
+        self.resize, self.min_crack_area, self.merge_gap = bool(resize), min_crack_area, merge_gap
+        self.path = os.fspath(p)
+
+    @property
+    def input_hw(self) -> tuple[int, int]:
+        return self.height, self.width
+
+    def run_raw(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        """The graph's outputs by name for one ``(H, W, 3)`` uint8 RGB image of the graph's size."""
+        img = as_rgb_uint8(image)
+        if img.shape[:2] != self.input_hw:
+            raise ImageError(f"this graph was exported for {self.height}x{self.width} images (H x W), got "
+                             f"{img.shape[0]}x{img.shape[1]}; export another size or use resize=True")
+        x = np.ascontiguousarray(img.transpose(2, 0, 1)[None], dtype=np.float32)
+        return dict(zip(PIPELINE_OUTPUTS, self.session.run(list(PIPELINE_OUTPUTS), {PIPELINE_INPUT: x})))
+
+    def __call__(self, image, mm_per_px: float | None = None):
+        """One ``(H, W, 3)`` uint8 RGB image -> :class:`CrackResult`; a list -> a list of them.
+
+        ``initial_mask`` equals ``mask``: the graph returns only the final mask.
+        """
+        if isinstance(image, (list, tuple)):
+            if not image:
+                raise ImageError("empty image list")
+            return [self(im, mm_per_px) for im in image]
+        if mm_per_px is not None and not (isinstance(mm_per_px, (int, float)) and mm_per_px > 0):
+            raise InputError(f"mm_per_px must be a positive number, got {mm_per_px!r}")
+        img = as_rgb_uint8(image)
+        h0, w0 = img.shape[:2]
+        sx, sy = 1.0, 1.0
+        if (h0, w0) != self.input_hw:
+            if not self.resize:
+                raise ImageError(f"this graph was exported for {self.height}x{self.width} images (H x W), got "
+                                 f"{h0}x{w0}; export another size or pass resize=True")
+            import cv2
+
+            img = cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_AREA)
+            sx, sy = w0 / self.width, h0 / self.height
+        t = time.perf_counter()
+        out = self.run_raw(img)
+        timings = {"graph": time.perf_counter() - t}
+        mask = out["mask"][0, 0] > 0.5
+        if (h0, w0) != self.input_hw:
+            import cv2
+
+            mask = cv2.resize(mask.astype(np.uint8), (w0, h0), interpolation=cv2.INTER_NEAREST).astype(bool)
+        n = int(out["num_boxes"][0])
+        scale = np.array([sx, sy, sx, sy], np.float32)
+        boxes = out["boxes"][:n].astype(np.float32) * scale
+        labels = out["point_labels"][:n].astype(np.int64)
+        points = out["points"][:n].astype(np.float32) * scale[:2]
+        points[labels < 0] = 0.0
+        t = time.perf_counter()
+        cracks = measure_mask(mask, mm_per_px, min_area=self.min_crack_area, merge_gap=self.merge_gap)
+        timings["measure"] = time.perf_counter() - t
+        return CrackResult(mask, mask.copy(), boxes, out["scores"][:n].astype(np.float32), points, labels, cracks,
+                           timings, mm_per_px)
+
+
+__all__ = ["OrtPipeline", "PIPELINE_INPUT", "PIPELINE_OUTPUTS"]

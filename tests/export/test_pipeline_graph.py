@@ -1,0 +1,184 @@
+"""The single-graph export: checker, TensorRT op allow-list, ONNX Runtime parity, fp16, merged LoRA.
+
+One small export (random weights, 192 x 256 frames, K = 3) is shared by the
+module; the 3500 x 2000 export with the shipped weights is measured by
+``benchmarks`` and reported in docs/export.md.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from crackess.data.io import read_image
+from crackess.detect import YOLOv8
+from crackess.errors import CheckpointError, ImageError, InputError
+from crackess.export.graphs import FORBIDDEN_OPS, graph_op_types
+from crackess.export.ort import OrtPipeline
+from crackess.export.pipeline_graph import PIPELINE_IO, export_pipeline, weights_to_fp16
+from crackess.export.trt_ops import TRT_ALLOWED_OPS, check_trt_compatible
+from crackess.layers.lora import inject_conv_lora, lora_layers
+from crackess.pipeline import Pipeline
+from crackess.refine.kernel_head import KernelHead
+from crackess.segment import EdgeSAM
+
+H, W = 192, 256
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    u = (a | b).sum()
+    return 1.0 if u == 0 else float((a & b).sum() / u)
+
+
+@pytest.fixture(scope="module")
+def images(data_dir):
+    split = data_dir / "uav_crack_kaggle" / "splits" / "val.txt"
+    stems = split.read_text().split()[:2]
+    out = []
+    for s in stems:
+        img = read_image(data_dir / "uav_crack_kaggle" / "images" / f"{s}.jpg")
+        out.append(cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA))
+    return out
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory, images):
+    """A pipeline with unmerged ConvLoRA adapters (non-zero B), its eager results, then its export."""
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    seg = EdgeSAM(img_size=128, upsample_mode="bilinear").eval()
+    inject_conv_lora(seg.image_encoder, rank=4)
+    with torch.no_grad():
+        for _, m in lora_layers(seg.image_encoder):
+            m.lora_B.normal_(0, 0.02)
+    det = YOLOv8(scale="n", nc=1).eval()
+    with torch.no_grad():
+        # random heads score every anchor alike; spread the scores so the top-K order has no near-ties
+        for name, p in det.named_parameters():
+            if ".cv3." in name and name.endswith("2.weight"):
+                p.mul_(40)
+    pipe = Pipeline(seg, det, KernelHead().eval(), points=4, max_boxes=3, conf=0.01, det_imgsz=160)
+    eager = [pipe(img) for img in images]
+    path = tmp_path_factory.mktemp("graph") / "pipe.onnx"
+    report = export_pipeline(pipe, path, H, W)
+    return path, report, eager, pipe
+
+
+def test_report_and_io_names(exported):
+    path, report, _, _ = exported
+    assert report.path == str(path) and path.stat().st_size == report.bytes
+    m = onnx.load(str(path), load_external_data=False)
+    assert [i.name for i in m.graph.input] == PIPELINE_IO[0]
+    assert [o.name for o in m.graph.output] == PIPELINE_IO[1]
+    dims = [d.dim_value for d in m.graph.input[0].type.tensor_type.shape.dim]
+    assert dims == [1, 3, H, W]
+    onnx.checker.check_model(str(path), full_check=True)
+    print(report.summary())
+
+
+def test_ops_are_on_the_tensorrt_allow_list(exported):
+    path = exported[0]
+    ops = graph_op_types(path)
+    assert not set(ops) & FORBIDDEN_OPS
+    assert set(ops) <= TRT_ALLOWED_OPS, sorted(set(ops) - TRT_ALLOWED_OPS)
+    assert check_trt_compatible(path) == []
+    # the whole chain is inside: detector convs, two GridSample (crops, M into the crops), NMS TopK
+    assert ops["GridSample"] >= 2 and ops["TopK"] >= 2 and ops["Conv"] > 100
+
+
+def test_trt_check_flags_what_tensorrt_cannot_build(tmp_path):
+    from onnx import TensorProto, helper
+
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 1, 4, 4])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 1, 8, 8])
+    z = helper.make_tensor_value_info("z", TensorProto.INT64, [4, 2])
+    scales = helper.make_tensor("scales", TensorProto.FLOAT, [4], [1, 1, 2, 2])
+    nodes = [helper.make_node("Resize", ["x", "", "scales"], ["y"], mode="cubic"),
+             helper.make_node("NonZero", ["x"], ["z"])]
+    g = helper.make_graph(nodes, "bad", [x], [y, z], [scales])
+    p = tmp_path / "bad.onnx"
+    onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 16)]), str(p))
+    problems = check_trt_compatible(p)
+    assert any("cubic" in s for s in problems) and any("NonZero" in s for s in problems)
+
+
+def test_onnxruntime_matches_pytorch_with_merged_lora(exported, images):
+    """Eager results were taken with unmerged adapters; the graph has them merged."""
+    path, _, eager, _ = exported
+    ort_pipe = OrtPipeline(path)
+    for img, ref in zip(images, eager):
+        raw = ort_pipe.run_raw(img)
+        n = int(raw["num_boxes"][0])
+        assert n == len(ref.boxes)
+        assert np.abs(raw["boxes"][:n] - ref.boxes).max() < 1e-2
+        assert np.abs(raw["scores"][:n] - ref.scores).max() < 1e-4
+        assert np.array_equal(raw["point_labels"][:n], ref.point_labels)
+        assert np.abs(raw["points"][:n] - ref.points).max() < 0.5
+        m = raw["mask"][0, 0] > 0.5
+        iou = _iou(m, ref.mask)
+        print(f"ORT vs eager: {n} boxes, mask IoU {iou:.5f} over {int(ref.mask.sum())} px")
+        assert ref.mask.sum() > 0 and iou >= 0.99
+        res = ort_pipe(img)
+        assert np.array_equal(res.mask, m) and len(res.cracks) == len(
+            [c for c in res.cracks if c.area_px >= ort_pipe.min_crack_area])
+
+
+def test_fp16_weights_run_and_halve_the_file(exported, images, tmp_path):
+    path, report, eager, _ = exported
+    p16 = tmp_path / "pipe16.onnx"
+    shutil.copy(path, p16)
+    n = weights_to_fp16(p16)
+    assert n > 100
+    onnx.checker.check_model(str(p16), full_check=True)
+    assert p16.stat().st_size < 0.6 * report.bytes
+    assert check_trt_compatible(p16) == []
+    out16 = OrtPipeline(p16).run_raw(images[0])
+    out32 = OrtPipeline(path).run_raw(images[0])
+    iou = _iou(out16["mask"][0, 0] > 0.5, out32["mask"][0, 0] > 0.5)
+    print(f"fp16 weights vs fp32: mask IoU {iou:.4f}")
+    assert iou >= 0.9
+
+
+def test_ort_pipeline_rejects_wrong_sizes_and_other_graphs(exported, images, tmp_path):
+    path = exported[0]
+    pipe = OrtPipeline(path)
+    big = cv2.resize(images[0], (W * 2, H * 2))
+    with pytest.raises(ImageError, match="192x256"):
+        pipe(big)
+    res = OrtPipeline(path, resize=True)(big)
+    assert res.mask.shape == big.shape[:2]
+    with pytest.raises(CheckpointError):
+        OrtPipeline(tmp_path / "missing.onnx")
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not a graph")
+    with pytest.raises(CheckpointError):
+        OrtPipeline(junk)
+    with pytest.raises(ImageError):
+        pipe(np.zeros((H, W), np.float64) - 1)
+
+
+def test_export_argument_errors(exported, tmp_path):
+    pipe = exported[3]
+    with pytest.raises(InputError, match="height"):
+        export_pipeline(pipe, tmp_path / "a.onnx", 0, W)
+    with pytest.raises(InputError, match="points"):
+        export_pipeline(pipe, tmp_path / "a.onnx", H, W, points=3)
+    with pytest.raises(InputError, match=".onnx"):
+        export_pipeline(pipe, tmp_path / "a.txt", H, W)
+    with pytest.raises(InputError, match="detector"):
+        export_pipeline(Pipeline(pipe.segmenter, None), tmp_path / "a.onnx", H, W)
+    assert not list(tmp_path.iterdir())
+
+
+def test_ort_runner_needs_no_torch():
+    code = ("import sys; import crackess.export.ort as o; from crackess.pipeline import CrackResult; "
+            "assert 'torch' not in sys.modules, 'torch was imported'")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
