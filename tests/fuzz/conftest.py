@@ -1,0 +1,37 @@
+"""Tiny random-weight models shared by the fuzz tests (single-threaded, built once)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def tiny_pipes():
+    """Two pipelines (points 0 and 2) on a 64 px EdgeSAM and a YOLOv8n at 64 px, random weights."""
+    from crackess.detect import YOLOv8
+    from crackess.pipeline import Pipeline
+    from crackess.segment import EdgeSAM
+
+    torch.manual_seed(0)
+    seg, det = EdgeSAM(img_size=64).eval(), YOLOv8(scale="n", nc=1).eval()
+    return [Pipeline(seg, det, points=p, max_boxes=4, det_imgsz=64) for p in (0, 2)]
+
+
+@pytest.fixture(scope="module")
+def tiny_predictor():
+    from crackess.segment import EdgeSAM, SamPredictor
+
+    torch.manual_seed(0)
+    pred = SamPredictor(EdgeSAM(img_size=64).eval())
+    pred.set_image(np.random.default_rng(0).integers(0, 256, (32, 40, 3), dtype=np.uint8))
+    return pred

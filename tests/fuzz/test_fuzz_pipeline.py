@@ -1,0 +1,66 @@
+"""Pipeline(image, boxes=...) on generated images and boxes: a CrackResult of the image's size, or a typed error."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from crackess.errors import CrackessError
+
+from . import cases as C
+
+FAST = settings(max_examples=40, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+
+# Inputs that break the property in files this suite may not change; each is pinned by a strict xfail below.
+KNOWN_BAD_BOX_KINDS = ("text", "ragged")
+MAX_ASPECT = 100  # > 2 x segmenter img_size (64) divides by zero in core.resize_longest_tensor
+
+
+@FAST
+@given(C.images(max_aspect=MAX_ASPECT), C.boxes(exclude=KNOWN_BAD_BOX_KINDS), st.integers(0, 1))
+def test_pipeline_result_or_typed_error(tiny_pipes, image, bxs, which):
+    C.check_pipeline(tiny_pipes[which], image, bxs)
+
+
+@FAST
+@given(C.boxes(hw=(24, 30), exclude=KNOWN_BAD_BOX_KINDS))
+def test_valid_image_any_boxes(tiny_pipes, bxs):
+    img = np.random.default_rng(1).integers(0, 256, (24, 30, 3), dtype=np.uint8)
+    assert C.check_pipeline(tiny_pipes[1], img, bxs) in ("ok", "PromptError", "InputError")
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 3), (1, 120, 3), (120, 1, 3), (2, 60, 3)])
+@pytest.mark.parametrize("with_boxes", [False, True])
+def test_extreme_shapes_within_aspect_limit(tiny_pipes, shape, with_boxes):
+    img = np.full(shape, 128, np.uint8)
+    bxs = [[0, 0, shape[1], shape[0]]] if with_boxes else None
+    r = tiny_pipes[1](img, boxes=bxs)
+    assert r.mask.shape == shape[:2] and r.mask.dtype == bool
+
+
+def test_long_box_list_is_capped(tiny_pipes):
+    img = np.random.default_rng(2).integers(0, 256, (32, 32, 3), dtype=np.uint8)
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0, 20, (5000, 2))
+    r = tiny_pipes[0](img, boxes=np.hstack([xy, xy + 8]))
+    assert len(r.boxes) == 4 and r.mask.shape == (32, 32)
+
+
+# --------------------------------------------------------------- bugs in files this suite does not own
+
+@pytest.mark.xfail(strict=True, raises=(ValueError, TypeError),
+                   reason="pipeline.py converts boxes with np.asarray before check_boxes: untyped ValueError/TypeError")
+@pytest.mark.parametrize("bxs", ["0 0 5 5", [[0, 0, 5, 5], [1, 2, 3]], [["a", "b", "c", "d"]], object()])
+def test_known_bug_non_numeric_boxes(tiny_pipes, bxs):
+    img = np.zeros((16, 16, 3), np.uint8)
+    with pytest.raises(CrackessError):
+        tiny_pipes[0](img, boxes=bxs)
+
+
+@pytest.mark.xfail(strict=True, raises=ZeroDivisionError,
+                   reason="core.resize_longest_tensor divides by a zero side when aspect > 2 x img_size")
+def test_known_bug_extreme_aspect(tiny_pipes):
+    r = tiny_pipes[0](np.zeros((1, 300, 3), np.uint8), boxes=[[0, 0, 300, 1]])
+    assert r.mask.shape == (1, 300)
