@@ -13,6 +13,7 @@ import csv
 import io
 import json
 import os
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,8 +23,8 @@ import numpy as np
 from tqdm import tqdm
 
 from ..data.io import read_image, write_png_atomic
-from ..errors import CrackessError, OutputError
-from .._files import atomic_write_bytes, ensure_writable_dir
+from ..errors import CrackessError, DataError, OutputError
+from .._files import atomic_write_bytes
 from .result import CrackResult
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
@@ -53,12 +54,24 @@ def write_result(result: CrackResult, image: np.ndarray, out_dir: str | os.PathL
     return files
 
 
-def list_images(folder: str | os.PathLike) -> list[Path]:
-    """Image files under ``folder`` (recursive), in a stable sorted order."""
+def list_images(folder: str | os.PathLike, exclude: str | os.PathLike | None = None) -> list[Path]:
+    """Image files under ``folder`` (recursive), in a stable sorted order.
+
+    Files under ``exclude`` (the output folder, when it lies inside ``folder``)
+    are left out, so a rerun never inspects its own results.
+    """
     root = Path(folder)
     if not root.is_dir():
-        raise CrackessError(f"not a folder: {root}")
-    return sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        raise DataError(f"input folder not found or not a folder: {root}")
+    skip = Path(exclude).resolve() if exclude is not None else None
+    found = []
+    for p in root.rglob("*"):
+        if not (p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()):
+            continue
+        if skip is not None and skip in p.resolve().parents:
+            continue
+        found.append(p)
+    return sorted(found)
 
 
 def _key(path: Path, root: Path) -> str:
@@ -86,7 +99,53 @@ def read_manifest(path: Path) -> dict[str, dict]:
 
 
 def _rewrite_manifest(path: Path, entries: Iterable[dict]) -> None:
-    atomic_write_bytes(path, "".join(json.dumps(e) + "\n" for e in entries).encode())
+    try:
+        atomic_write_bytes(path, "".join(json.dumps(e) + "\n" for e in entries).encode())
+    except OSError as exc:
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+def _writable_out(out_dir: str | os.PathLike) -> Path:
+    """Create ``out_dir`` and prove it writable now, so a run fails before its work, not after.
+
+    The probe file has a unique name, so processes sharing one output folder
+    (ranks of a split run) cannot remove each other's probe.
+    """
+    if not isinstance(out_dir, (str, os.PathLike)):
+        raise OutputError(f"output folder must be a str or os.PathLike, got {type(out_dir).__name__}")
+    p = Path(out_dir)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-test.", dir=p)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(f"cannot write to output folder {p}: {exc.strerror or exc}") from None
+    return p
+
+
+def _remove_stale_temps(folder: Path, names: set[str]) -> int:
+    """Delete temporary files a killed run left behind for the files in ``names``.
+
+    ``atomic_write_bytes`` writes ``.<name>.<random>.tmp`` next to ``<name>``;
+    only temps of ``names`` (this run's own outputs) are touched, so a
+    process working on other images in the same folder is never disturbed.
+    """
+    n = 0
+    if not folder.is_dir():
+        return 0
+    for p in folder.iterdir():
+        nm = p.name
+        if not (nm.startswith(".") and nm.endswith(".tmp")):
+            continue
+        target = nm[1:-4].rsplit(".", 1)[0]
+        if target in names:
+            try:
+                p.unlink()
+                n += 1
+            except FileNotFoundError:
+                pass
+    return n
 
 
 def _append(path: Path, row: dict) -> None:
@@ -105,8 +164,8 @@ def inspect_folder(pipe, folder: str | os.PathLike, out_dir: str | os.PathLike, 
     ``folder``), e.g. one rank's share. Returns counts of this call.
     """
     root = Path(folder)
-    out = ensure_writable_dir(out_dir)
-    images = list_images(root)
+    images = list_images(root, exclude=out_dir)
+    out = _writable_out(out_dir)
     todo_keys = [_key(p, root) for p in images]
     if keys is not None:
         wanted = set(keys)
@@ -116,6 +175,10 @@ def inspect_folder(pipe, folder: str | os.PathLike, out_dir: str | os.PathLike, 
     # Compact once: drops a torn line and duplicates from earlier crashes.
     _rewrite_manifest(manifest, done.values())
     todo = [k for k in todo_keys if k not in done]
+    # A kill -9 inside an atomic write leaves its temporary file; clear ours.
+    _remove_stale_temps(out, {manifest_name})
+    _remove_stale_temps(out / "results", {f"{_stem_for(k)}{end}" for k in todo
+                                          for end in ("_mask.png", "_overlay.png", ".json")})
     counts = {"total": len(todo_keys), "skipped": len(todo_keys) - len(todo), "ok": 0, "error": 0}
     for key in tqdm(todo, desc="inspect", disable=not progress, dynamic_ncols=True):
         t0 = time.perf_counter()
@@ -134,6 +197,9 @@ def inspect_folder(pipe, folder: str | os.PathLike, out_dir: str | os.PathLike, 
         except CrackessError as exc:
             row.update(status="error", error=f"{type(exc).__name__}: {exc}")
             counts["error"] += 1
+        except Exception as exc:  # noqa: BLE001 - one frame hitting a bug must not end a long batch run
+            row.update(status="error", error=f"internal error {type(exc).__name__}: {str(exc)[:300]}")
+            counts["error"] += 1
         row["seconds"] = round(time.perf_counter() - t0, 3)
         try:
             _append(manifest, row)
@@ -146,13 +212,17 @@ def inspect_folder(pipe, folder: str | os.PathLike, out_dir: str | os.PathLike, 
 
 def write_summary(out: Path, rows: Iterable[dict]) -> None:
     """``summary.csv`` and ``summary.png`` (crack counts and sizes) from manifest rows."""
+    out = Path(out)
     rows = sorted(rows, key=lambda r: r["image"])
     cols = ["image", "status", "cracks", "crack_pixels", "total_length_px", "max_width_px", "error"]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
     w.writeheader()
     w.writerows(rows)
-    atomic_write_bytes(out / "summary.csv", buf.getvalue().encode())
+    try:
+        atomic_write_bytes(out / "summary.csv", buf.getvalue().encode())
+    except OSError as exc:
+        raise OutputError(f"cannot write {out / 'summary.csv'}: {exc.strerror or exc}") from None
     write_png_atomic(out / "summary.png", _summary_plot(rows))
 
 
