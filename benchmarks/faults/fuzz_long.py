@@ -47,6 +47,7 @@ class Tally:
         self.n = 0
         self.outcomes = collections.Counter()
         self.failures: list[dict] = []
+        self.signatures = collections.Counter()  # every violation, by the start of its message
 
     def record(self, fn, *inputs):
         self.n += 1
@@ -54,6 +55,7 @@ class Tally:
             self.outcomes[fn()] += 1
         except C.PropertyViolation as exc:
             self.outcomes["VIOLATION"] += 1
+            self.signatures[str(exc)[:90]] += 1
             if len(self.failures) < 50:
                 self.failures.append({"inputs": [_short(i) for i in inputs], "problem": str(exc)[:500]})
         except Exception as exc:  # noqa: BLE001 - a bug in the harness itself: keep it visible
@@ -63,7 +65,7 @@ class Tally:
 
     def report(self) -> dict:
         return {"cases": self.n, "outcomes": dict(self.outcomes), "violations": self.outcomes["VIOLATION"],
-                "failures": self.failures}
+                "violation_kinds": dict(self.signatures.most_common()), "failures": self.failures}
 
 
 def _settings(n):

@@ -49,3 +49,30 @@ def test_hostile_pickles_refused_without_running(work, payload, loader):
     assert not marker.exists()
     if payload in ("zip_reduce", "ultralytics_like"):
         assert isinstance(ei.value, UnsafeCheckpointError)
+
+
+# --------------------------------------------------------------- bugs in files this suite does not own
+
+def _resave(src, dst, edit):
+    import torch
+
+    obj = torch.load(src, weights_only=True)
+    edit(obj)
+    torch.save(obj, dst)
+    return dst
+
+
+@pytest.mark.xfail(strict=True, raises=ValueError,
+                   reason="EdgeSAM.from_state_dict calls int() on the file's config img_size unchecked")
+def test_known_bug_edgesam_config_not_int(good, work):
+    path = _resave(good[0]["edgesam"], work / "cfg.pt", lambda o: o["config"].update(img_size="big"))
+    with pytest.raises(CheckpointError):
+        C.loaders()["edgesam"](path)
+
+
+@pytest.mark.xfail(strict=True, raises=TypeError,
+                   reason="KernelHead.from_checkpoint passes the file's config to __init__ unchecked")
+def test_known_bug_kernel_head_foreign_config(good, work):
+    path = _resave(good[0]["edgesam"], work / "arch.pt", lambda o: o.update(arch="kernel-head"))
+    with pytest.raises(CheckpointError):
+        C.loaders()["kernel_head"](path)

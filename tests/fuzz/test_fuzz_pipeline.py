@@ -24,7 +24,7 @@ def test_pipeline_result_or_typed_error(tiny_pipes, image, bxs, which):
     C.check_pipeline(tiny_pipes[which], image, bxs)
 
 
-@FAST
+@settings(max_examples=20, deadline=None, database=None, suppress_health_check=list(HealthCheck))
 @given(C.boxes(hw=(24, 30), exclude=KNOWN_BAD_BOX_KINDS))
 def test_valid_image_any_boxes(tiny_pipes, bxs):
     img = np.random.default_rng(1).integers(0, 256, (24, 30, 3), dtype=np.uint8)
