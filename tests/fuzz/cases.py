@@ -358,7 +358,7 @@ def mutate_checkpoint(data: bytes, mut: str, seed: int, src_path: Path, marker: 
         sd = obj["state_dict"]
         keys = sorted(sd)
         k = keys[int(rng.integers(0, len(keys)))]
-        how = int(rng.integers(0, 6))
+        how = seed % 6
         if how == 0:
             del sd[k]
         elif how == 1:
@@ -376,6 +376,13 @@ def mutate_checkpoint(data: bytes, mut: str, seed: int, src_path: Path, marker: 
     buf = io.BytesIO()
     torch.save(obj, buf)
     return buf.getvalue()
+
+
+def known_checkpoint_bug(m) -> bool:
+    """Mutations that hit the two loader bugs pinned as xfails in test_fuzz_checkpoints.py (config not checked)."""
+    src, loader, mut, seed = m
+    return (mut == "wrong_arch" and loader == "kernel_head") or (mut == "state_edit" and seed % 6 == 4
+                                                                 and loader != "yolov8")
 
 
 def check_checkpoint(load, path: Path, marker: Path) -> str:

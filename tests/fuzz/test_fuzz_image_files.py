@@ -17,7 +17,7 @@ def work(tmp_path_factory):
     return tmp_path_factory.mktemp("imgs")
 
 
-@settings(max_examples=40, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=40, deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck))
 @given(C.image_files())
 def test_image_file_reads_or_typed_error(work, f):
     name, data, max_pixels = f

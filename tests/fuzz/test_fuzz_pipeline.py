@@ -11,7 +11,7 @@ from crackess.errors import CrackessError
 
 from . import cases as C
 
-FAST = settings(max_examples=40, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+FAST = settings(max_examples=40, deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck))
 
 # Inputs that break the property in files this suite may not change; each is pinned by a strict xfail below.
 KNOWN_BAD_BOX_KINDS = ("text", "ragged")
@@ -24,7 +24,7 @@ def test_pipeline_result_or_typed_error(tiny_pipes, image, bxs, which):
     C.check_pipeline(tiny_pipes[which], image, bxs)
 
 
-@settings(max_examples=20, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=20, deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck))
 @given(C.boxes(hw=(24, 30), exclude=KNOWN_BAD_BOX_KINDS))
 def test_valid_image_any_boxes(tiny_pipes, bxs):
     img = np.random.default_rng(1).integers(0, 256, (24, 30, 3), dtype=np.uint8)

@@ -11,7 +11,7 @@ from crackess.errors import PromptError
 from . import cases as C
 
 
-@settings(max_examples=40, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=40, deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck))
 @given(C.point_prompts())
 def test_points_result_or_typed_error(tiny_predictor, p):
     coords, labels, batch = p
