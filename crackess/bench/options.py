@@ -55,3 +55,46 @@ def add_morphology_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data-root", help="folder of <set>/masks/*.png (default: crackess.data default roots)")
+
+
+def _system_common(p: argparse.ArgumentParser, data: bool = True) -> None:
+    p.add_argument("--quick", action="store_true", help="a small, fast configuration (recorded in the JSON)")
+    p.add_argument("--json", metavar="FILE", help="write the full report here (and a PNG plot beside it)")
+    p.add_argument("--plot", metavar="PNG", help="where to write the plot (default: beside --json)")
+    p.add_argument("--threads", type=int, default=2, help="torch and OpenCV threads (default 2)")
+    p.add_argument("--random-weights", action="store_true",
+                   help="small random models instead of the shipped weights (cost only, not quality)")
+    if data:
+        p.add_argument("--data-root", help="folder of crack sets (default: crackess.data default roots)")
+
+
+def add_variants_arguments(p: argparse.ArgumentParser) -> None:
+    """``crackess bench variants`` / ``benchmarks/bench_variants.py``."""
+    _system_common(p)
+    p.add_argument("--data", default="uav_crack_kaggle:val", help="dataset split (default uav_crack_kaggle:val)")
+    p.add_argument("--points", type=int, nargs="+", choices=[0, 2, 4, 6], help="variants (default 0 2 4 6)")
+    p.add_argument("--prompts", nargs="+", choices=["gt", "detector"], default=["gt", "detector"])
+    p.add_argument("--max-images", type=int, help="first N images of the split (default all; quick 3)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def add_speed_arguments(p: argparse.ArgumentParser) -> None:
+    """``crackess bench speed`` / ``benchmarks/bench_speed.py``."""
+    _system_common(p)
+    p.add_argument("--data", default="uav_crack_kaggle:val")
+    p.add_argument("--no-sam-package", action="store_true",
+                   help="time crackess' own ViT-B even if the segment-anything package is installed")
+    p.add_argument("--keep-graph", metavar="FILE", help="keep the exported graph here")
+    p.add_argument("--skip", nargs="+", choices=["cmrm", "ort", "reference", "sam", "boxes"])
+
+
+def add_efficiency_arguments(p: argparse.ArgumentParser) -> None:
+    """``crackess bench efficiency`` / ``benchmarks/bench_efficiency.py``."""
+    _system_common(p, data=False)
+    p.add_argument("--img-size", type=int, help="encoder input side (default 1024, quick 256)")
+    p.add_argument("--unfused", action="store_true", help="time the encoder without conv+BN folding")
+
+
+def add_memory_arguments(p: argparse.ArgumentParser) -> None:
+    """``crackess bench memory`` / ``benchmarks/bench_memory.py``."""
+    _system_common(p, data=False)

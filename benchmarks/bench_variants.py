@@ -1,0 +1,15 @@
+"""Same as ``crackess bench variants``; run ``python benchmarks/bench_variants.py --help``.
+The logic lives in :mod:`crackess.bench.variants`.
+"""
+
+import sys
+from pathlib import Path
+
+try:
+    from crackess.bench.variants import main
+except ModuleNotFoundError:  # run from a checkout without `pip install -e .`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from crackess.bench.variants import main
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,88 @@
+"""``crackess bench memory``: peak resident memory for one 3500 x 2000 image end to end.
+
+Runs in a fresh subprocess so the figure is not inflated by anything the
+caller loaded: it reports the peak RSS after importing and loading the
+models, and after one pipeline call on a stitched inspection frame, for
+each requested variant (``ru_maxrss``, Linux, in MiB).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+from .common import check_json_path, write_json
+from .system import bar_chart_png, default_plot_path
+
+FULL = {"hw": (2000, 3500), "points": (0, 4)}
+QUICK = {"hw": (400, 700), "points": (4,)}
+
+_CHILD = r"""
+import json, resource, sys, time
+import torch
+torch.set_num_threads(int(sys.argv[4]))
+from crackess.bench.system import build_models, make_pipeline, stitched_frame
+h, w, points, random_w = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[5] == "1"
+rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+models = build_models(random_w)
+pipe = make_pipeline(models, points)
+frame, gt = stitched_frame(None, (h, w))
+after_load = rss()
+t = time.perf_counter()
+r = pipe(frame)
+print(json.dumps({"after_load_mib": after_load, "peak_mib": rss(), "seconds": time.perf_counter() - t,
+                  "boxes": int(len(r.boxes)), "frame_hw": [h, w], "points": points}))
+"""
+
+
+def run(quick: bool = False, random_weights: bool = False, threads: int = 2, hw=None, points=None) -> dict:
+    from .common import describe_machine
+    import torch
+
+    cfg = dict(QUICK if quick else FULL)
+    h, w = hw or cfg["hw"]
+    t0 = time.perf_counter()
+    rows = {}
+    for p in points or cfg["points"]:
+        out = subprocess.run([sys.executable, "-c", _CHILD, str(h), str(w), str(p), str(threads),
+                              "1" if random_weights else "0"], capture_output=True, text=True)
+        if out.returncode != 0:
+            raise RuntimeError(f"memory probe failed: {out.stderr.strip().splitlines()[-1:]}")
+        rows[str(p)] = json.loads(out.stdout.strip().splitlines()[-1])
+    return {"benchmark": "memory", "quick": bool(quick), "weights": "random" if random_weights else "shipped",
+            "threads": threads, "variants": rows, "machine": describe_machine(torch.device("cpu")),
+            "wall_s": time.perf_counter() - t0}
+
+
+def table(rep: dict) -> str:
+    lines = [f"peak RSS, one image end to end ({rep['weights']} weights):"]
+    for p, r in rep["variants"].items():
+        lines.append(f"  {r['frame_hw'][0]}x{r['frame_hw'][1]}, {p} points, {r['boxes']} boxes: peak "
+                     f"{r['peak_mib']:.0f} MiB (models loaded: {r['after_load_mib']:.0f} MiB), {r['seconds']:.1f} s")
+    return "\n".join(lines)
+
+
+def plot(rep: dict, path: str) -> str:
+    groups = {f"{p} pts": {"after load": r["after_load_mib"], "peak": r["peak_mib"]} for p, r in rep["variants"].items()}
+    return bar_chart_png(path, "peak RSS (MiB), one frame end to end", groups, "MiB")
+
+
+def run_from_args(args) -> int:
+    check_json_path(args.json)
+    rep = run(args.quick, args.random_weights, args.threads)
+    print(table(rep))
+    if args.json:
+        write_json(args.json, rep)
+        print(f"wrote {args.json} and {plot(rep, args.plot or default_plot_path(args.json, 'memory'))}")
+    return 0
+
+
+def main(argv=None) -> int:
+    from ..cli.main import main as cli_main
+
+    return cli_main(["bench", "memory", *(argv if argv is not None else __import__("sys").argv[1:])])
+
+
+__all__ = ["run", "table", "plot", "run_from_args", "main"]

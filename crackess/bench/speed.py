@@ -1,0 +1,213 @@
+"""``crackess bench speed``: throughput ratios, each pair measured side by side in one run.
+
+* ``cmrm4_over_none``: pipeline throughput with 4-point CMRM over no refinement
+  (the paper reports 0.43), ground-truth boxes, same images;
+* ``ort_over_eager``: the exported single graph in onnxruntime over the eager
+  PyTorch pipeline on the same frame (detector boxes);
+* ``tensor_cmrm_over_reference``: from ``crackess bench cmrm`` (point extraction only);
+* ``segmenter_over_sam_vit_b``: EdgeSAM (encoder + decoder, 1024 input) over
+  SAM ViT-B with the same box prompts, random weights;
+* ``boxes``: pipeline time with 1, 4 and 16 boxes on one frame.
+
+Each timing is the median of ``repeats`` calls after ``warmup`` calls.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+from ..data.boxes import gt_box_prompts
+from .common import check_json_path, describe_machine, fmt_ms, set_threads, time_call, write_json
+from .system import bar_chart_png, build_models, default_plot_path, make_pipeline, stitched_frame
+
+FULL = {"images": 8, "repeats": 3, "warmup": 1, "graph_hw": (2000, 3500), "box_counts": (1, 4, 16),
+        "sam_repeats": 2, "sam_size": 1024}
+QUICK = {"images": 2, "repeats": 1, "warmup": 1, "graph_hw": (192, 256), "box_counts": (1, 4), "sam_repeats": 1,
+         "sam_size": 256}
+
+
+def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
+    out = {}
+    for p in (0, 4):
+        pipe = make_pipeline(models, p)
+        boxes = [gt_box_prompts(s.mask) for s in samples]
+
+        def go(pipe=pipe, boxes=boxes):
+            for s, b in zip(samples, boxes):
+                pipe(s.image, boxes=b)
+
+        out[p] = time_call(go, dev, repeats, warmup).to_dict()
+    n = len(samples)
+    return {"images": n, "no_cmrm": out[0], "cmrm4": out[4],
+            "fps_no_cmrm": n / out[0]["median_s"], "fps_cmrm4": n / out[4]["median_s"],
+            "ratio": out[0]["median_s"] / out[4]["median_s"]}
+
+
+def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | None) -> dict:
+    from ..export.ort import OrtPipeline
+    from ..export.pipeline_graph import export_pipeline
+
+    pipe = make_pipeline(models, 4)
+    h, w = frame.shape[:2]
+    folder = tempfile.mkdtemp(prefix="crackess-bench-")
+    path = keep_graph or os.path.join(folder, "pipeline.onnx")
+    t0 = time.perf_counter()
+    rep = export_pipeline(pipe, path, h, w)
+    export_s = time.perf_counter() - t0
+    ort_pipe = OrtPipeline(path, threads=threads)
+    eager = time_call(lambda: pipe(frame), dev, repeats, warmup).to_dict()
+    ort = time_call(lambda: ort_pipe.run_raw(frame), dev, repeats, warmup).to_dict()
+    a, b = pipe(frame), ort_pipe(frame)
+    u = (a.mask | b.mask).sum()
+    iou = 1.0 if u == 0 else float((a.mask & b.mask).sum() / u)
+    if not keep_graph:
+        os.unlink(path)
+        os.rmdir(folder)
+    return {"frame_hw": [h, w], "export_s": export_s, "graph_mb": rep.bytes / 1e6, "graph_nodes": rep.nodes,
+            "max_boxes": rep.max_boxes, "boxes_found_eager": len(a.boxes), "boxes_found_ort": len(b.boxes),
+            "mask_iou_ort_vs_eager": iou, "eager": eager, "ort": ort, "ratio": eager["median_s"] / ort["median_s"]}
+
+
+def _sam_ratio(repeats, warmup, dev, use_package: bool, size: int = 1024) -> dict:
+    from ..segment import EdgeSAM
+    from .vit_b import SamViTB, sam_package_encoder
+
+    torch.manual_seed(0)
+    ours = EdgeSAM(img_size=size, upsample_mode="bilinear").eval()
+    vit = sam_package_encoder() if use_package and size == 1024 else None
+    source = "segment-anything package" if vit is not None else "crackess.bench.vit_b"
+    vit = (vit or SamViTB(img_size=size)).eval()
+    x = torch.randn(1, 3, size, size)
+    boxes = torch.tensor([[100.0, 120.0, 600.0, 500.0], [300.0, 50.0, 900.0, 400.0]]) * (size / 1024)
+
+    def seg_ours():
+        ours.decode(ours.image_encoder(x), boxes=boxes)
+
+    def seg_vit():
+        ours.decode(vit(x), boxes=boxes)   # the same prompt encoder and decoder: SAM's and EdgeSAM's match
+
+    with torch.inference_mode():
+        t_ours = time_call(seg_ours, dev, repeats, warmup).to_dict()
+        t_vit = time_call(seg_vit, dev, repeats, warmup).to_dict()
+    return {"vit_b_source": source, "prompts": "2 boxes", "img_size": size, "edgesam": t_ours, "sam_vit_b": t_vit,
+            "ratio": t_vit["median_s"] / t_ours["median_s"],
+            "params_edgesam_encoder": sum(p.numel() for p in ours.image_encoder.parameters()),
+            "params_vit_b_encoder": sum(p.numel() for p in vit.parameters())}
+
+
+def _box_counts(models, frame, gt, counts, repeats, warmup, dev) -> dict:
+    pipe = make_pipeline(models, 4, max_boxes=max(counts))
+    boxes = gt_box_prompts(gt)
+    rng = np.random.default_rng(0)
+    h, w = frame.shape[:2]
+    while len(boxes) < max(counts):   # too few cracks in the frame: add random boxes
+        side = min(h, w) / 4
+        x0, y0 = rng.uniform(0, w - side), rng.uniform(0, h - side)
+        bw, bh = rng.uniform(side / 4, side, size=2)
+        boxes = np.concatenate([np.reshape(boxes, (-1, 4)), [[x0, y0, x0 + bw, y0 + bh]]])
+    out = {}
+    for k in counts:
+        out[str(k)] = time_call(lambda k=k: pipe(frame, boxes=boxes[:k]), dev, repeats, warmup).to_dict()
+    return {"frame_hw": [h, w], "times": out,
+            "per_box_s": (out[str(counts[-1])]["median_s"] - out[str(counts[0])]["median_s"])
+            / max(counts[-1] - counts[0], 1)}
+
+
+def run(quick: bool = False, random_weights: bool = False, threads: int = 2, data: str = "uav_crack_kaggle:val",
+        data_root=None, sam_package: bool = True, keep_graph: str | None = None, skip=()) -> dict:
+    from ..data.datasets import open_dataset
+
+    cfg = dict(QUICK if quick else FULL)
+    set_threads(threads)
+    dev = torch.device("cpu")
+    t_start = time.perf_counter()
+    models = build_models(random_weights)
+    ds = open_dataset(data, data_root=data_root)
+    samples = [ds[i] for i in range(min(cfg["images"], len(ds)))]
+    hw = cfg["graph_hw"]
+    frame, gt = stitched_frame(data_root, hw) if hw[0] >= 1000 else (samples[0].image, samples[0].mask)
+    if frame.shape[:2] != tuple(hw):
+        import cv2
+
+        frame = cv2.resize(frame, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+        gt = cv2.resize(gt.astype(np.uint8), (hw[1], hw[0]), interpolation=cv2.INTER_NEAREST) > 0
+    rep: dict = {"benchmark": "speed", "quick": bool(quick), "weights": models[4], "img_size": models[0].img_size,
+                 "threads": threads, "repeats": cfg["repeats"], "warmup": cfg["warmup"]}
+    if "cmrm" not in skip:
+        rep["cmrm4_over_none"] = _cmrm_ratio(models, samples, cfg["repeats"], cfg["warmup"], dev)
+    if "ort" not in skip:
+        rep["ort_over_eager"] = _ort_ratio(models, frame, cfg["repeats"], cfg["warmup"], dev, threads, keep_graph)
+    if "reference" not in skip:
+        from .cmrm import run as cmrm_run
+
+        c = cmrm_run(quick=True, threads=threads, data_root=data_root, progress=False)
+        rep["tensor_cmrm_over_reference"] = {"ratio": c["speedup_vs_reference"], "batch": c["batch"],
+                                             "agreement_rate": c["agreement_rate"]}
+    if "sam" not in skip:
+        rep["segmenter_over_sam_vit_b"] = _sam_ratio(cfg["sam_repeats"], 1, dev, sam_package, cfg["sam_size"])
+    if "boxes" not in skip:
+        rep["boxes"] = _box_counts(models, frame, gt, cfg["box_counts"], cfg["repeats"], cfg["warmup"], dev)
+    rep["machine"] = describe_machine(dev)
+    rep["wall_s"] = time.perf_counter() - t_start
+    return rep
+
+
+def table(rep: dict) -> str:
+    lines = [f"speed ({rep['weights']} weights, segmenter {rep['img_size']} px, {rep['threads']} threads, "
+             f"median of {rep['repeats']})"]
+    if "cmrm4_over_none" in rep:
+        c = rep["cmrm4_over_none"]
+        lines.append(f"  CMRM-4 / no CMRM throughput: {c['ratio']:.3f}  ({c['fps_cmrm4']:.3f} vs "
+                     f"{c['fps_no_cmrm']:.3f} img/s, {c['images']} images, GT boxes; paper: 0.43)")
+    if "ort_over_eager" in rep:
+        o = rep["ort_over_eager"]
+        lines.append(f"  ORT single graph / eager: {o['ratio']:.3f}x  (eager {fmt_ms(o['eager'])} ms, ORT "
+                     f"{fmt_ms(o['ort'])} ms, {o['frame_hw'][0]}x{o['frame_hw'][1]}, export {o['export_s']:.0f} s, "
+                     f"{o['graph_mb']:.1f} MB, mask IoU {o['mask_iou_ort_vs_eager']:.4f})")
+    if "tensor_cmrm_over_reference" in rep:
+        t = rep["tensor_cmrm_over_reference"]
+        lines.append(f"  tensor CMRM / reference speed: {t['ratio']:.4f}x (batch {t['batch']}, "
+                     f"agreement {t['agreement_rate']:.3f})")
+    if "segmenter_over_sam_vit_b" in rep:
+        s = rep["segmenter_over_sam_vit_b"]
+        lines.append(f"  EdgeSAM / SAM ViT-B speed at {s['img_size']}: {s['ratio']:.2f}x (ViT-B {fmt_ms(s['sam_vit_b'])} ms, "
+                     f"EdgeSAM {fmt_ms(s['edgesam'])} ms; {s['vit_b_source']}; paper: 4.3x on a GPU)")
+    if "boxes" in rep:
+        b = rep["boxes"]
+        parts = ", ".join(f"{k} box(es) {v['median_s']:.2f} s" for k, v in b["times"].items())
+        lines.append(f"  pipeline time by boxes ({b['frame_hw'][0]}x{b['frame_hw'][1]}): {parts}")
+    return "\n".join(lines)
+
+
+def plot(rep: dict, path: str) -> str:
+    ratios = {}
+    for key, label in (("cmrm4_over_none", "CMRM4/none"), ("ort_over_eager", "ORT/eager"),
+                       ("segmenter_over_sam_vit_b", "EdgeSAM/ViT-B")):
+        if key in rep:
+            ratios[label] = {"ratio": rep[key]["ratio"]}
+    return bar_chart_png(path, "speed ratios (higher = first is faster)", ratios, "ratio")
+
+
+def run_from_args(args) -> int:
+    check_json_path(args.json)
+    rep = run(args.quick, args.random_weights, args.threads, args.data, args.data_root, not args.no_sam_package,
+              args.keep_graph, tuple(args.skip or ()))
+    print(table(rep))
+    if args.json:
+        write_json(args.json, rep)
+        print(f"wrote {args.json} and {plot(rep, args.plot or default_plot_path(args.json, 'speed'))}")
+    return 0
+
+
+def main(argv=None) -> int:
+    from ..cli.main import main as cli_main
+
+    return cli_main(["bench", "speed", *(argv if argv is not None else __import__("sys").argv[1:])])
+
+
+__all__ = ["run", "table", "plot", "run_from_args", "main"]

@@ -1,0 +1,115 @@
+"""``crackess bench variants``: fine-tuned only (0 points) against 2/4/6-point CMRM (paper Tables 2 and 3).
+
+For each prompt source (ground-truth boxes, the paper's protocol, and the
+detector's boxes) and each variant, the whole pipeline runs on every image of
+a dataset split; the report holds precision, recall, IoU and Dice (per-image
+means and pooled over all pixels, ``docs/metrics.md``) and FPS per variant.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..data.boxes import gt_box_prompts
+from ..metrics.segmentation import SegMetrics
+from .common import check_json_path, describe_machine, format_table, set_threads, write_json
+from .system import bar_chart_png, build_models, default_plot_path, make_pipeline
+
+FULL = {"max_images": None, "points": (0, 2, 4, 6)}
+QUICK = {"max_images": 3, "points": (0, 4)}
+
+
+def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detector"), max_images: int | None = None,
+        quick: bool = False, random_weights: bool = False, threads: int = 2, data_root=None,
+        progress: bool = True) -> dict:
+    from ..data.datasets import open_dataset
+
+    cfg = dict(QUICK if quick else FULL)
+    points = tuple(points or cfg["points"])
+    max_images = max_images if max_images is not None else cfg["max_images"]
+    set_threads(threads)
+    models = build_models(random_weights)
+    ds = open_dataset(data, data_root=data_root)
+    n = len(ds) if max_images is None else min(max_images, len(ds))
+    samples = [ds[i] for i in range(n)]
+    results: dict[str, dict] = {}
+    t_start = time.perf_counter()
+    for src in prompts:
+        for p in points:
+            pipe = make_pipeline(models, p)
+            met = SegMetrics()
+            elapsed = 0.0
+            boxes_used = 0
+            for s in tqdm(samples, desc=f"{src} {p} pts", disable=not progress, dynamic_ncols=True):
+                boxes = gt_box_prompts(s.mask) if src == "gt" else None
+                t0 = time.perf_counter()
+                r = pipe(s.image, boxes=boxes)
+                elapsed += time.perf_counter() - t0
+                boxes_used += len(r.boxes)
+                met.update(r.mask, s.mask)
+            scores = met.compute()
+            results[f"{src}/{p}"] = {"prompts": src, "points": p, "images": n, "boxes": boxes_used,
+                                     "fps": n / elapsed if elapsed > 0 else float("inf"),
+                                     **{k: float(v) for k, v in _flat(scores).items()}}
+    return {"benchmark": "variants", "data": data, "quick": bool(quick), "weights": models[4],
+            "img_size": models[0].img_size, "threads": threads, "variants": results,
+            "machine": describe_machine(torch.device("cpu")), "wall_s": time.perf_counter() - t_start}
+
+
+def _flat(scores) -> dict[str, float]:
+    d = scores.to_dict() if hasattr(scores, "to_dict") else dict(scores)
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            for kk, vv in v.items():
+                if isinstance(vv, (int, float, np.floating)):
+                    out[f"{kk}_{k}"] = float(vv)
+        elif isinstance(v, (int, float, np.floating)):
+            out[k] = float(v)
+    return out
+
+
+def table(report: dict) -> str:
+    rows = []
+    for v in report["variants"].values():
+        rows.append([v["prompts"], v["points"], v["images"], v["boxes"], f"{v.get('precision_per_image', float('nan')):.4f}",
+                     f"{v.get('recall_per_image', float('nan')):.4f}", f"{v.get('iou_per_image', float('nan')):.4f}",
+                     f"{v.get('dice_per_image', float('nan')):.4f}", f"{v.get('dice_pooled', float('nan')):.4f}",
+                     f"{v['fps']:.3f}"])
+    head = (f"variants on {report['data']} ({report['weights']} weights, segmenter {report['img_size']} px, "
+            f"{report['threads']} threads)")
+    return head + "\n" + format_table(["prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
+                                       "FPS"], rows)
+
+
+def plot(report: dict, path: str) -> str:
+    groups: dict[str, dict[str, float]] = {}
+    for v in report["variants"].values():
+        groups.setdefault(f"{v['prompts']} boxes", {})[f"{v['points']} pts"] = v.get("dice_per_image", float("nan"))
+    return bar_chart_png(path, f"Dice per variant, {report['data']}", groups, "Dice")
+
+
+def run_from_args(args) -> int:
+    check_json_path(args.json)
+    rep = run(args.data, args.points, args.prompts, args.max_images, args.quick, args.random_weights, args.threads,
+              args.data_root, progress=not args.no_progress)
+    print(table(rep))
+    if args.json:
+        write_json(args.json, rep)
+        print(f"wrote {args.json} and {plot(rep, args.plot or default_plot_path(args.json, 'variants'))}")
+    elif args.plot:
+        plot(rep, args.plot)
+    return 0
+
+
+def main(argv=None) -> int:
+    from ..cli.main import main as cli_main
+
+    return cli_main(["bench", "variants", *(argv if argv is not None else __import__("sys").argv[1:])])
+
+
+__all__ = ["run", "table", "plot", "run_from_args", "main"]
