@@ -69,6 +69,13 @@ def boxes_from_letterbox(boxes: torch.Tensor, lb: Letterbox) -> torch.Tensor:
     return torch.stack([x1, y1, x2, y2], dim=1)
 
 
+def model_input_hw(h: int, w: int, size: int) -> tuple[int, int]:
+    """The image's size in the segmenter's model frame, each side at least one pixel (a 1 x 300
+    strip would otherwise round its short side to 0)."""
+    nh, nw = get_preprocess_shape(h, w, size)
+    return max(nh, 1), max(nw, 1)
+
+
 def resize_longest_tensor(image: torch.Tensor, size: int) -> torch.Tensor:
     """``(1, 3, H, W)`` -> ``(1, 3, nh, nw)``, longest side ``size`` (the segmenter's model frame).
 
@@ -80,7 +87,7 @@ def resize_longest_tensor(image: torch.Tensor, size: int) -> torch.Tensor:
     far edge by less than one model pixel.
     """
     h, w = int(image.shape[-2]), int(image.shape[-1])
-    nh, nw = get_preprocess_shape(h, w, size)
+    nh, nw = model_input_hw(h, w, size)
     n = int(min(h / nh, w / nw))
     x = image
     if n >= 2:
@@ -181,7 +188,7 @@ class PipelineCore(nn.Module):
         seg = self.segmenter
         h, w = int(image.shape[-2]), int(image.shape[-1])
         s, low = seg.img_size, seg.img_size // 4
-        nh, nw = get_preprocess_shape(h, w, s)
+        nh, nw = model_input_hw(h, w, s)
         emb_full = seg.image_encoder(seg.preprocess(resize_longest_tensor(image, s)))
         sx, sy = nw / w, nh / h
         scale = torch.tensor([sx, sy, sx, sy], device=boxes.device, dtype=boxes.dtype)
@@ -215,4 +222,4 @@ class PipelineCore(nn.Module):
 
 
 __all__ = ["PipelineCore", "Segmented", "letterbox_tensor", "boxes_from_letterbox", "resize_longest_tensor",
-           "paste_full_max", "FILL_LOGIT"]
+           "paste_full_max", "model_input_hw", "FILL_LOGIT"]

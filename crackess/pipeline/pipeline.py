@@ -26,7 +26,7 @@ import torch
 
 from .._checks import check_boxes
 from ..data.io import as_rgb_uint8
-from ..errors import CheckpointError, ImageError, InputError
+from ..errors import CheckpointError, ImageError, InputError, PromptError
 from ..refine.kernel_head import KernelHead
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
@@ -165,7 +165,11 @@ class Pipeline:
             b, scores, valid = self.core.detect(image)
             b, scores = b[valid], scores[valid]
         else:
-            arr = np.asarray(boxes, dtype=np.float64) if not isinstance(boxes, torch.Tensor) else boxes.double().numpy()
+            try:
+                arr = (boxes.detach().double().cpu().numpy() if isinstance(boxes, torch.Tensor)
+                       else np.asarray(boxes, dtype=np.float64))
+            except (TypeError, ValueError) as e:
+                raise PromptError(f"boxes must be a numeric (K, 4) array of XYXY pixels: {e}") from None
             if arr.size == 0:
                 b, scores = torch.zeros(0, 4, device=dev), torch.zeros(0, device=dev)
             else:

@@ -128,7 +128,14 @@ class KernelHead(nn.Module):
         if is_crackess_checkpoint(obj) and obj.get("arch") != "kernel-head":
             raise CheckpointError(f"{os.fspath(path)} is a crackess {obj.get('arch')!r} checkpoint, not a kernel head")
         cfg = obj.get("config", {}) if is_crackess_checkpoint(obj) else {}
-        head = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+        known = {"in_channels", "width", "depths", "input_size", "hidden", "sizes"}
+        if not isinstance(cfg, dict) or set(cfg) - known:
+            extra = sorted(set(cfg) - known) if isinstance(cfg, dict) else type(cfg).__name__
+            raise CheckpointError(f"{os.fspath(path)}: not a kernel-head config (unexpected {extra})")
+        try:
+            head = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+        except (TypeError, ValueError, RuntimeError) as e:
+            raise CheckpointError(f"{os.fspath(path)}: bad kernel-head config {cfg!r}: {e}") from None
         load_state_dict_checked(head, extract_state_dict(obj, source=os.fspath(path)), model_name="KernelHead")
         return head.eval()
 

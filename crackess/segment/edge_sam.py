@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..errors import CheckpointError
+from ..errors import CheckpointError, InputError
 from ..weights import (
     extract_state_dict,
     is_crackess_checkpoint,
@@ -45,7 +45,7 @@ class EdgeSAM(nn.Module):
                  mask_decoder: MaskDecoder | None = None, upsample_mode: str = "bicubic", img_size: int = 1024):
         super().__init__()
         if img_size % 32:
-            raise ValueError(f"img_size must be a multiple of 32, got {img_size}")
+            raise InputError(f"img_size must be a multiple of 32, got {img_size}")
         self.img_size = img_size
         self.image_encoder = image_encoder if image_encoder is not None else RepViTImageEncoder(upsample_mode=upsample_mode)
         grid = img_size // 16
@@ -119,7 +119,13 @@ class EdgeSAM(nn.Module):
             cfg = obj.get("config", {})
             lora = cfg.get("lora")
             upsample_mode = cfg.get("upsample_mode", upsample_mode)
-            size = int(cfg.get("img_size", size))
+            size = cfg.get("img_size", size)
+            if not isinstance(size, int) or isinstance(size, bool) or not 32 <= size <= 4096 or size % 32:
+                raise CheckpointError(f"{source}: config img_size must be a multiple of 32 in [32, 4096], "
+                                      f"got {size!r}")
+            if upsample_mode not in ("bicubic", "bilinear"):
+                raise CheckpointError(f"{source}: config upsample_mode must be 'bicubic' or 'bilinear', "
+                                      f"got {upsample_mode!r}")
         img_size = int(img_size or size)
         sd = extract_state_dict(obj, source=source)
         model = cls(upsample_mode=upsample_mode, img_size=img_size)

@@ -378,13 +378,6 @@ def mutate_checkpoint(data: bytes, mut: str, seed: int, src_path: Path, marker: 
     return buf.getvalue()
 
 
-def known_checkpoint_bug(m) -> bool:
-    """Mutations that hit the two loader bugs pinned as xfails in test_fuzz_checkpoints.py (config not checked)."""
-    src, loader, mut, seed = m
-    return (mut == "wrong_arch" and loader == "kernel_head") or (mut == "state_edit" and seed % 6 == 4
-                                                                 and loader != "yolov8")
-
-
 def check_checkpoint(load, path: Path, marker: Path) -> str:
     try:
         model = load(path)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, given, settings
 
 from crackess.errors import CheckpointError, UnsafeCheckpointError
 
@@ -32,7 +32,6 @@ def test_valid_files_load(good):
 def test_mutated_checkpoint_loads_or_typed_error(good, work, m):
     paths, raw = good
     src, loader, mut, seed = m
-    assume(not C.known_checkpoint_bug(m))
     marker = work / f"marker-{seed}"
     path = work / "case.pt"
     path.write_bytes(C.mutate_checkpoint(raw[src], mut, seed, paths[src], marker))
@@ -52,7 +51,7 @@ def test_hostile_pickles_refused_without_running(work, payload, loader):
         assert isinstance(ei.value, UnsafeCheckpointError)
 
 
-# --------------------------------------------------------------- bugs in files this suite does not own
+# --------------------------------------------------------------- bugs the suite found (fixed; kept as regressions)
 
 def _resave(src, dst, edit):
     import torch
@@ -63,17 +62,13 @@ def _resave(src, dst, edit):
     return dst
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="EdgeSAM.from_state_dict calls int() on the file's config img_size unchecked")
-def test_known_bug_edgesam_config_not_int(good, work):
+def test_regression_edgesam_config_not_int(good, work):
     path = _resave(good[0]["edgesam"], work / "cfg.pt", lambda o: o["config"].update(img_size="big"))
     with pytest.raises(CheckpointError):
         C.loaders()["edgesam"](path)
 
 
-@pytest.mark.xfail(strict=True, raises=TypeError,
-                   reason="KernelHead.from_checkpoint passes the file's config to __init__ unchecked")
-def test_known_bug_kernel_head_foreign_config(good, work):
+def test_regression_kernel_head_foreign_config(good, work):
     path = _resave(good[0]["edgesam"], work / "arch.pt", lambda o: o.update(arch="kernel-head"))
     with pytest.raises(CheckpointError):
         C.loaders()["kernel_head"](path)

@@ -13,9 +13,9 @@ from . import cases as C
 
 FAST = settings(max_examples=40, deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck))
 
-# Inputs that break the property in files this suite may not change; each is pinned by a strict xfail below.
-KNOWN_BAD_BOX_KINDS = ("text", "ragged")
-MAX_ASPECT = 100  # > 2 x segmenter img_size (64) divides by zero in core.resize_longest_tensor
+# Box kinds and aspect ratios once excluded here for bugs now fixed (see the regressions below).
+KNOWN_BAD_BOX_KINDS: tuple[str, ...] = ()
+MAX_ASPECT = 400
 
 
 @FAST
@@ -48,19 +48,15 @@ def test_long_box_list_is_capped(tiny_pipes):
     assert len(r.boxes) == 4 and r.mask.shape == (32, 32)
 
 
-# --------------------------------------------------------------- bugs in files this suite does not own
+# --------------------------------------------------------------- bugs the suite found (fixed; kept as regressions)
 
-@pytest.mark.xfail(strict=True, raises=(ValueError, TypeError),
-                   reason="pipeline.py converts boxes with np.asarray before check_boxes: untyped ValueError/TypeError")
 @pytest.mark.parametrize("bxs", ["0 0 5 5", [[0, 0, 5, 5], [1, 2, 3]], [["a", "b", "c", "d"]], object()])
-def test_known_bug_non_numeric_boxes(tiny_pipes, bxs):
+def test_regression_non_numeric_boxes(tiny_pipes, bxs):
     img = np.zeros((16, 16, 3), np.uint8)
     with pytest.raises(CrackessError):
         tiny_pipes[0](img, boxes=bxs)
 
 
-@pytest.mark.xfail(strict=True, raises=ZeroDivisionError,
-                   reason="core.resize_longest_tensor divides by a zero side when aspect > 2 x img_size")
-def test_known_bug_extreme_aspect(tiny_pipes):
+def test_regression_extreme_aspect(tiny_pipes):
     r = tiny_pipes[0](np.zeros((1, 300, 3), np.uint8), boxes=[[0, 0, 300, 1]])
     assert r.mask.shape == (1, 300)
