@@ -1,0 +1,71 @@
+"""``crackess weights pack``: turn training outputs into the small files shipped in ``crackess/weights``."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("weights", help="package trained weights for shipping (fp16, no optimizer state)")
+    kinds = p.add_subparsers(dest="weights_cmd", metavar="{pack,info}")
+    kinds.required = True
+    k = kinds.add_parser("pack", help="write segmenter.pt / detector.pt / kernel_head.pt into a folder",
+                         description="Reads training checkpoints (best.pt of crackess train ...), keeps only the "
+                                     "weights and the model config, stores floats as fp16, and sets the "
+                                     "segmenter's fusion upsampling (bilinear: what the exported graph uses).")
+    k.add_argument("--segmenter", required=True)
+    k.add_argument("--detector", required=True)
+    k.add_argument("--kernel-head")
+    k.add_argument("--out", required=True, help="output folder (e.g. crackess/weights)")
+    k.add_argument("--upsample", default="bilinear", choices=["bilinear", "bicubic"])
+    k.add_argument("--fp32", action="store_true", help="keep float32")
+    k.set_defaults(func=run_pack)
+    i = kinds.add_parser("info", help="print what a weights folder holds")
+    i.add_argument("folder", nargs="?", help="default: the shipped crackess/weights")
+    i.set_defaults(func=run_info)
+
+
+def _meta(obj) -> dict:
+    meta = dict(obj.get("meta", {})) if isinstance(obj, dict) else {}
+    # keep figures, drop anything path-like from the training machine
+    return {k: v for k, v in meta.items() if isinstance(v, (int, float, str, bool)) and "/" not in str(v)}
+
+
+def run_pack(args) -> int:
+    from pathlib import Path
+
+    from ..detect import YOLOv8
+    from ..refine.kernel_head import KernelHead
+    from ..segment import EdgeSAM
+    from ..weights import atomic_save, ensure_writable_dir, make_checkpoint, read_checkpoint
+
+    out = ensure_writable_dir(args.out)
+    half = not args.fp32
+    seg = EdgeSAM.from_checkpoint(args.segmenter)
+    seg.image_encoder.upsample_mode = args.upsample
+    seg.save(out / "segmenter.pt", half=half, meta=_meta(read_checkpoint(args.segmenter)))
+    det = YOLOv8.from_checkpoint(args.detector)
+    atomic_save(make_checkpoint("yolov8", det.state_dict(), det.config, _meta(read_checkpoint(args.detector)),
+                                half=half), out / "detector.pt")
+    if args.kernel_head:
+        head = KernelHead.from_checkpoint(args.kernel_head)
+        head.save(out / "kernel_head.pt", meta=_meta(read_checkpoint(args.kernel_head)))
+    for f in sorted(Path(out).glob("*.pt")):
+        print(f"{f}: {f.stat().st_size / 1e6:.2f} MB")
+    return 0
+
+
+def run_info(args) -> int:
+    from pathlib import Path
+
+    from ..pipeline.pipeline import WEIGHTS_DIR
+    from ..weights import read_checkpoint
+
+    folder = Path(args.folder) if args.folder else WEIGHTS_DIR
+    files = sorted(folder.glob("*.pt"))
+    if not files:
+        print(f"{folder}: no weights")
+        return 1
+    for f in files:
+        obj = read_checkpoint(f)
+        print(f"{f.name}: {f.stat().st_size / 1e6:.2f} MB, arch {obj.get('arch')}, config {obj.get('config')}, "
+              f"meta {obj.get('meta')}")
+    return 0

@@ -1,0 +1,72 @@
+"""The system benchmarks (variants, speed, efficiency, memory) run in quick mode and write JSON + PNG.
+
+Random small weights: the numbers are costs, not quality, and none is asserted.
+The onnxruntime part of ``speed`` exports a graph; tests/export covers that
+path, so it is skipped here to keep the suite short.
+"""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import pytest
+import torch
+
+from crackess.cli.main import main
+
+
+@pytest.fixture
+def restore_threads():
+    n, m = torch.get_num_threads(), cv2.getNumThreads()
+    yield
+    torch.set_num_threads(n)
+    cv2.setNumThreads(m)
+
+
+def _report(path):
+    rep = json.loads(path.read_text())
+    assert rep["quick"] is True and "machine" in rep and rep["machine"]["cpu_cores_logical"] >= 1
+    png = path.with_suffix(".png")
+    assert png.exists() and cv2.imread(str(png)) is not None
+    return rep
+
+
+def test_variants_quick(tmp_path, data_dir, restore_threads):
+    out = tmp_path / "variants.json"
+    assert main(["bench", "variants", "--quick", "--random-weights", "--threads", "1", "--max-images", "2",
+                 "--data-root", str(data_dir), "--json", str(out), "--no-progress"]) == 0
+    rep = _report(out)
+    assert set(rep["variants"]) == {"gt/0", "gt/4", "detector/0", "detector/4"}
+    for v in rep["variants"].values():
+        assert v["images"] == 2 and 0 <= v["dice_per_image"] <= 1 and v["fps"] > 0
+
+
+def test_speed_quick(tmp_path, data_dir, restore_threads):
+    out = tmp_path / "speed.json"
+    assert main(["bench", "speed", "--quick", "--random-weights", "--threads", "1", "--skip", "ort", "reference",
+                 "--data-root", str(data_dir), "--json", str(out)]) == 0
+    rep = _report(out)
+    assert rep["cmrm4_over_none"]["ratio"] > 0 and rep["segmenter_over_sam_vit_b"]["ratio"] > 0
+    assert rep["segmenter_over_sam_vit_b"]["params_vit_b_encoder"] > 80e6
+    assert set(rep["boxes"]["times"]) == {"1", "4"}
+
+
+def test_efficiency_quick(tmp_path, restore_threads):
+    out = tmp_path / "eff.json"
+    assert main(["bench", "efficiency", "--quick", "--threads", "1", "--json", str(out)]) == 0
+    rep = _report(out)
+    assert rep["encoder_gflop"] > 1 and 0 < rep["fraction_of_peak"] < 5
+
+
+def test_memory_quick(tmp_path, restore_threads):
+    out = tmp_path / "mem.json"
+    assert main(["bench", "memory", "--quick", "--random-weights", "--threads", "1", "--json", str(out)]) == 0
+    rep = _report(out)
+    (v,) = rep["variants"].values()
+    assert v["peak_mib"] >= v["after_load_mib"] > 50
+
+
+def test_bad_json_folder_is_refused_before_work(tmp_path, capsys):
+    rc = main(["bench", "efficiency", "--quick", "--json", str(tmp_path / "missing" / "x.json")])
+    assert rc != 0
