@@ -18,7 +18,7 @@ from ..errors import InputError
 
 
 def build_models(random_weights: bool = False, img_size: int | None = None, seed: int = 0):
-    """``(segmenter, detector, kernel_head, det_imgsz, source)``: shipped weights or random ones."""
+    """``(segmenter, detector, kernel_head, det_imgsz, source, conf)``: shipped weights or random ones."""
     if random_weights:
         from ..detect import YOLOv8
         from ..refine.kernel_head import KernelHead
@@ -26,17 +26,18 @@ def build_models(random_weights: bool = False, img_size: int | None = None, seed
 
         torch.manual_seed(seed)
         seg = EdgeSAM(img_size=img_size or 256, upsample_mode="bilinear").eval()
-        return seg, YOLOv8(scale="n", nc=1).eval(), KernelHead().eval(), 320, "random"
+        return seg, YOLOv8(scale="n", nc=1).eval(), KernelHead().eval(), 320, "random", 0.25
     from ..pipeline.pipeline import Pipeline
 
     pipe = Pipeline.from_pretrained(points=4, img_size=img_size)
-    return pipe.segmenter, pipe.detector, pipe.kernel_head, pipe.core.det_imgsz, "shipped"
+    return pipe.segmenter, pipe.detector, pipe.kernel_head, pipe.core.det_imgsz, "shipped", pipe.conf
 
 
 def make_pipeline(models, points: int, **kw):
     from ..pipeline.pipeline import Pipeline
 
-    seg, det, head, det_imgsz, _ = models
+    seg, det, head, det_imgsz, _, conf = models
+    kw.setdefault("conf", conf)
     return Pipeline(seg, det, head, points, det_imgsz=det_imgsz, **kw)
 
 

@@ -11,7 +11,8 @@ def add_pipeline_args(p) -> None:
     p.add_argument("--lora", help="ConvLoRA adapters to merge into --segmenter")
     p.add_argument("--img-size", type=int, help="segmenter input side")
     p.add_argument("--max-boxes", type=int, default=32)
-    p.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold")
+    p.add_argument("--conf", type=float,
+                   help="detector confidence threshold (default: the shipped detector's, else 0.25)")
     p.add_argument("--mm-per-px", type=float, help="ground sampling distance, for lengths and widths in mm")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-progress", action="store_true")
@@ -20,7 +21,9 @@ def add_pipeline_args(p) -> None:
 def build_pipeline(args):
     from ..pipeline import Pipeline
 
-    kw = dict(max_boxes=args.max_boxes, conf=args.conf, device=args.device)
+    kw = dict(max_boxes=args.max_boxes, device=args.device)
+    if args.conf is not None:
+        kw["conf"] = args.conf
     if args.segmenter:
         return Pipeline.from_checkpoints(args.segmenter, args.detector, args.kernel_head, lora=args.lora,
                                          points=args.points, img_size=args.img_size, **kw)

@@ -17,6 +17,7 @@ def register(sub) -> None:
     k.add_argument("--out", required=True, help="output folder (e.g. crackess/weights)")
     k.add_argument("--upsample", default="bilinear", choices=["bilinear", "bicubic"])
     k.add_argument("--fp32", action="store_true", help="keep float32")
+    k.add_argument("--conf", type=float, help="detector confidence threshold Pipeline.from_pretrained should use")
     k.set_defaults(func=run_pack)
     i = kinds.add_parser("info", help="print what a weights folder holds")
     i.add_argument("folder", nargs="?", help="default: the shipped crackess/weights")
@@ -43,8 +44,10 @@ def run_pack(args) -> int:
     seg.image_encoder.upsample_mode = args.upsample
     seg.save(out / "segmenter.pt", half=half, meta=_meta(read_checkpoint(args.segmenter)))
     det = YOLOv8.from_checkpoint(args.detector)
-    atomic_save(make_checkpoint("yolov8", det.state_dict(), det.config, _meta(read_checkpoint(args.detector)),
-                                half=half), out / "detector.pt")
+    det_meta = _meta(read_checkpoint(args.detector))
+    if args.conf is not None:
+        det_meta["conf"] = float(args.conf)
+    atomic_save(make_checkpoint("yolov8", det.state_dict(), det.config, det_meta, half=half), out / "detector.pt")
     if args.kernel_head:
         head = KernelHead.from_checkpoint(args.kernel_head)
         head.save(out / "kernel_head.pt", meta=_meta(read_checkpoint(args.kernel_head)))

@@ -31,6 +31,9 @@ def register(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--log-seen", action="store_true", help="write the sample indices each rank trained on")
+    p.add_argument("--point-prompts", type=int, default=0, metavar="P",
+                   help="also prompt half the samples with 1..P points (positive on the crack, negative off it) "
+                        "besides the box, so the decoder learns the prompts CMRM gives it (default 0: boxes only)")
     p.set_defaults(func=run)
 
 
@@ -43,6 +46,7 @@ def run(args) -> int:
         lr=args.lr, img_size=args.img_size, amp=args.amp, device=args.device, seed=args.seed, workers=args.workers,
         augment=not args.no_augment, box_jitter=not args.no_box_jitter, max_steps=args.max_steps,
         max_val=args.max_val, resume=args.resume, progress=not args.no_progress, log_seen=args.log_seen,
+        point_prompts=args.point_prompts,
     )
     train_segmenter(cfg)
     return 0

@@ -111,6 +111,13 @@ class Pipeline:
             raise CheckpointError(f"shipped weights not found in {folder}: {', '.join(missing)}. Train your own "
                                   "(docs/finetuning.md, docs/detector.md) and use Pipeline.from_checkpoints")
         head = paths["kernel_head"] if paths["kernel_head"].exists() else None
+        if "conf" not in kw:
+            # the shipped detector carries the confidence threshold chosen for it on the val split
+            from ..weights import read_checkpoint
+
+            conf = read_checkpoint(paths["detector"]).get("meta", {}).get("conf")
+            if isinstance(conf, float) and 0 < conf < 1:
+                kw["conf"] = conf
         return cls.from_checkpoints(paths["segmenter"], paths["detector"], head, points=points, **kw)
 
     # ------------------------------------------------------------------ calling

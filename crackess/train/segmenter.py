@@ -70,6 +70,7 @@ class SegmenterTrainConfig:
     progress: bool = True
     data_root: str | None = None
     log_seen: bool = False
+    point_prompts: int = 0
     extra: dict = field(default_factory=dict)
 
 
@@ -99,12 +100,45 @@ class Batch:
     images: torch.Tensor
     boxes: torch.Tensor
     targets: torch.Tensor
+    points: torch.Tensor | None = None
+    point_labels: torch.Tensor | None = None
 
 
-def make_batch(items, model: EdgeSAM, seed: int, epoch: int, jitter: bool, device) -> Batch:
-    """Resize every sample to the model frame and pick one box prompt per sample."""
+def sample_points(target: np.ndarray, box: np.ndarray, count: int, rng: np.random.Generator
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Up to ``count`` point prompts inside ``box`` (model frame): positives on the crack
+    (``target > 0.5``), negatives off it, about half each; ``(count, 2)`` xy and ``(count,)``
+    labels, unused slots labelled -1. These teach the decoder the prompts CMRM gives it: a box
+    plus positive points on the crack and negative points where a first mask was wrong."""
+    pts = np.zeros((count, 2), np.float32)
+    labs = np.full(count, -1, np.int64)
+    h, w = target.shape
+    x0, y0 = max(int(box[0]), 0), max(int(box[1]), 0)
+    x1, y1 = min(int(np.ceil(box[2])), w), min(int(np.ceil(box[3])), h)
+    if x1 <= x0 or y1 <= y0:
+        return pts, labs
+    win = target[y0:y1, x0:x1] > 0.5
+    n = int(rng.integers(1, count + 1))
+    n_pos = int(rng.integers(0, n + 1))
+    k = 0
+    for want, label in ((n_pos, 1), (n - n_pos, 0)):
+        ys, xs = np.nonzero(win if label == 1 else ~win)
+        if want == 0 or len(ys) == 0:
+            continue
+        pick = rng.choice(len(ys), size=min(want, len(ys)), replace=False)
+        for j in pick:
+            pts[k] = (xs[j] + x0 + 0.5, ys[j] + y0 + 0.5)
+            labs[k] = label
+            k += 1
+    return pts, labs
+
+
+def make_batch(items, model: EdgeSAM, seed: int, epoch: int, jitter: bool, device,
+               point_prompts: int = 0) -> Batch:
+    """Resize every sample to the model frame and pick one box prompt per sample (and, with
+    ``point_prompts``, point prompts for half of the samples)."""
     s = model.img_size
-    imgs, boxes, targets = [], [], []
+    imgs, boxes, targets, points, labels = [], [], [], [], []
     for index, sample in items:
         h, w = sample.mask.shape
         nh, nw = get_preprocess_shape(h, w, s)
@@ -130,8 +164,17 @@ def make_batch(items, model: EdgeSAM, seed: int, epoch: int, jitter: bool, devic
         imgs.append(torch.from_numpy(np.array(img, copy=True)).permute(2, 0, 1).float())
         boxes.append(torch.from_numpy(bm))
         targets.append(torch.from_numpy(t))
+        if point_prompts:
+            pts, labs = np.zeros((point_prompts, 2), np.float32), np.full(point_prompts, -1, np.int64)
+            if rng.random() < 0.5:
+                pts, labs = sample_points(t, bm, point_prompts, rng)
+            points.append(torch.from_numpy(pts))
+            labels.append(torch.from_numpy(labs))
     x = torch.stack([model.preprocess(i[None].to(device))[0] for i in imgs])
-    return Batch(x, torch.stack(boxes).to(device), torch.stack(targets)[:, None].to(device))
+    batch = Batch(x, torch.stack(boxes).to(device), torch.stack(targets)[:, None].to(device))
+    if point_prompts:
+        batch.points, batch.point_labels = torch.stack(points).to(device), torch.stack(labels).to(device)
+    return batch
 
 
 def cv2_resize_area(a: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -149,9 +192,11 @@ class SegmenterForTraining(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, images: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    def forward(self, images: torch.Tensor, boxes: torch.Tensor, points: torch.Tensor | None = None,
+                point_labels: torch.Tensor | None = None) -> torch.Tensor:
         emb = self.model.image_encoder(images)
-        low, _ = self.model.decode(emb, boxes=boxes, multimask_output=False)
+        prompts = (points, point_labels) if points is not None else None
+        low, _ = self.model.decode(emb, points=prompts, boxes=boxes, multimask_output=False)
         return F.interpolate(low, images.shape[-2:], mode="bilinear", align_corners=False)
 
 
@@ -175,6 +220,10 @@ def build_model(cfg: SegmenterTrainConfig, log) -> tuple[EdgeSAM, dict[str, int]
     if cfg.mode == "decoder" or cfg.train_decoder:
         for p in model.mask_decoder.parameters():
             p.requires_grad_(True)
+        if cfg.point_prompts:
+            # point and box embeddings live in the prompt encoder: train them with the decoder
+            for p in model.prompt_encoder.parameters():
+                p.requires_grad_(True)
     counts = {
         "encoder_params": enc_total,
         "lora_params": lora_parameter_count(model.image_encoder),
@@ -265,7 +314,7 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
     if dinfo.distributed:
         net = nn.parallel.DistributedDataParallel(
             net, device_ids=[dinfo.device.index] if dinfo.device.type == "cuda" else None,
-            find_unused_parameters=cfg.mode == "full",
+            find_unused_parameters=cfg.mode == "full" or bool(cfg.point_prompts),
         )
     sampler = DistributedSampler(_Indexed(train_ds), num_replicas=dinfo.world_size, rank=dinfo.rank,
                                  shuffle=True, seed=cfg.seed, drop_last=True)
@@ -289,9 +338,9 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
             if steps >= n_steps:
                 break
             seen_idx += [int(i) for i, _ in items]
-            batch = make_batch(items, model, cfg.seed, epoch, cfg.box_jitter, dinfo.device)
+            batch = make_batch(items, model, cfg.seed, epoch, cfg.box_jitter, dinfo.device, cfg.point_prompts)
             with torch.autocast(dinfo.device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
-                logits = net(batch.images, batch.boxes)
+                logits = net(batch.images, batch.boxes, batch.points, batch.point_labels)
             loss = loss_fn(logits.float(), batch.targets)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"loss became {loss.item()} at epoch {epoch + 1} step {steps + 1}")

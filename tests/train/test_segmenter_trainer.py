@@ -125,3 +125,27 @@ def test_eval_with_gt_and_detector_prompts(tmp_path, data_dir, one_thread, capsy
         assert {"per_image", "pooled"} <= set(rep["metrics"])
     assert "pooled" in capsys.readouterr().out
     assert main(["eval", "--data", "uav_crack_kaggle:val", "--prompts", "detector"]) == 1
+
+
+def test_point_prompts_lie_on_and_off_the_crack_inside_the_box():
+    import numpy as np
+
+    from crackess.train.segmenter import sample_points
+
+    t = np.zeros((64, 64), np.float32)
+    t[30:34, 10:50] = 1.0
+    box = np.array([8.0, 20.0, 52.0, 44.0], np.float32)
+    seen = set()
+    for seed in range(40):
+        pts, labs = sample_points(t, box, 6, np.random.default_rng(seed))
+        assert pts.shape == (6, 2) and labs.shape == (6,)
+        used = labs >= 0
+        assert used.any() and (labs[~used] == -1).all()
+        for (x, y), lab in zip(pts[used], labs[used]):
+            assert box[0] <= x <= box[2] and box[1] <= y <= box[3]
+            assert (t[int(y), int(x)] > 0.5) == (lab == 1)
+            seen.add(int(lab))
+    assert seen == {0, 1}
+    # an empty box gives no points
+    _, labs = sample_points(t, np.array([5.0, 5.0, 5.0, 9.0]), 4, np.random.default_rng(0))
+    assert (labs == -1).all()
