@@ -58,7 +58,7 @@ class Tally:
             self.signatures[str(exc)[:90]] += 1
             if len(self.failures) < 50:
                 self.failures.append({"inputs": [_short(i) for i in inputs], "problem": str(exc)[:500]})
-        except Exception as exc:  # noqa: BLE001 - a bug in the harness itself: keep it visible
+        except Exception:  # noqa: BLE001 - a bug in the harness itself: keep it visible
             self.outcomes["HARNESS"] += 1
             if len(self.failures) < 50:
                 self.failures.append({"inputs": [_short(i) for i in inputs], "harness": traceback.format_exc()[-800:]})

@@ -12,8 +12,8 @@ import time
 
 import torch
 
-from .common import check_json_path, describe_machine, set_threads, time_call, write_json
-from .system import bar_chart_png, default_plot_path
+from .common import check_json_path, describe_machine, set_threads, time_call
+from .system import bar_chart_png, finish, script_main
 
 FULL = {"img_size": 1024, "repeats": 5, "warmup": 2, "matmul_n": (1024, 2048, 3072)}
 QUICK = {"img_size": 256, "repeats": 2, "warmup": 1, "matmul_n": (512, 1024)}
@@ -78,17 +78,11 @@ def plot(rep: dict, path: str) -> str:
 def run_from_args(args) -> int:
     check_json_path(args.json)
     rep = run(args.quick, args.threads, args.img_size, not args.unfused)
-    print(table(rep))
-    if args.json:
-        write_json(args.json, rep)
-        print(f"wrote {args.json} and {plot(rep, args.plot or default_plot_path(args.json, 'efficiency'))}")
-    return 0
+    return finish(args, rep, table, plot)
 
 
 def main(argv=None) -> int:
-    from ..cli.main import main as cli_main
-
-    return cli_main(["bench", "efficiency", *(argv if argv is not None else __import__("sys").argv[1:])])
+    return script_main("efficiency", argv)
 
 
 __all__ = ["run", "table", "plot", "count_flops", "matmul_peak", "run_from_args", "main"]

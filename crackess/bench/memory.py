@@ -13,8 +13,8 @@ import subprocess
 import sys
 import time
 
-from .common import check_json_path, write_json
-from .system import bar_chart_png, default_plot_path
+from .common import check_json_path
+from .system import bar_chart_png, finish, script_main
 
 FULL = {"hw": (2000, 3500), "points": (0, 4)}
 QUICK = {"hw": (400, 700), "points": (4,)}
@@ -72,17 +72,11 @@ def plot(rep: dict, path: str) -> str:
 def run_from_args(args) -> int:
     check_json_path(args.json)
     rep = run(args.quick, args.random_weights, args.threads)
-    print(table(rep))
-    if args.json:
-        write_json(args.json, rep)
-        print(f"wrote {args.json} and {plot(rep, args.plot or default_plot_path(args.json, 'memory'))}")
-    return 0
+    return finish(args, rep, table, plot)
 
 
 def main(argv=None) -> int:
-    from ..cli.main import main as cli_main
-
-    return cli_main(["bench", "memory", *(argv if argv is not None else __import__("sys").argv[1:])])
+    return script_main("memory", argv)
 
 
 __all__ = ["run", "table", "plot", "run_from_args", "main"]

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from ..data.boxes import gt_box_prompts
-from .common import check_json_path, describe_machine, fmt_ms, set_threads, time_call, write_json
-from .system import bar_chart_png, build_models, default_plot_path, make_pipeline, stitched_frame
+from .common import check_json_path, describe_machine, fmt_ms, set_threads, time_call
+from .system import bar_chart_png, build_models, finish, make_pipeline, script_main, stitched_frame
 
 FULL = {"images": 8, "repeats": 3, "warmup": 1, "graph_hw": (2000, 3500), "box_counts": (1, 4, 16),
         "sam_repeats": 2, "sam_size": 1024}
@@ -197,17 +197,11 @@ def run_from_args(args) -> int:
     check_json_path(args.json)
     rep = run(args.quick, args.random_weights, args.threads, args.data, args.data_root, not args.no_sam_package,
               args.keep_graph, tuple(args.skip or ()))
-    print(table(rep))
-    if args.json:
-        write_json(args.json, rep)
-        print(f"wrote {args.json} and {plot(rep, args.plot or default_plot_path(args.json, 'speed'))}")
-    return 0
+    return finish(args, rep, table, plot)
 
 
 def main(argv=None) -> int:
-    from ..cli.main import main as cli_main
-
-    return cli_main(["bench", "speed", *(argv if argv is not None else __import__("sys").argv[1:])])
+    return script_main("speed", argv)
 
 
 __all__ = ["run", "table", "plot", "run_from_args", "main"]

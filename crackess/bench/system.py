@@ -126,4 +126,26 @@ def default_plot_path(json_path: str | None, name: str) -> str | None:
     return str(Path(json_path).with_suffix("")) + ".png"
 
 
-__all__ = ["build_models", "make_pipeline", "stitched_frame", "bar_chart_png", "default_plot_path"]
+def finish(args, rep: dict, table, plot) -> int:
+    """Print the table; with ``--json`` write the report and its plot (``--plot`` or beside the JSON)."""
+    from .common import write_json
+
+    print(table(rep))
+    if args.json:
+        write_json(args.json, rep)
+        print(f"wrote {args.json} and {plot(rep, args.plot or default_plot_path(args.json, rep['benchmark']))}")
+    elif getattr(args, "plot", None):
+        plot(rep, args.plot)
+    return 0
+
+
+def script_main(name: str, argv=None) -> int:
+    """``benchmarks/bench_<name>.py``: the same as ``crackess bench <name>``."""
+    import sys
+
+    from ..cli.main import main as cli_main
+
+    return cli_main(["bench", name, *(argv if argv is not None else sys.argv[1:])])
+
+
+__all__ = ["finish", "script_main", "build_models", "make_pipeline", "stitched_frame", "bar_chart_png", "default_plot_path"]

@@ -16,8 +16,8 @@ from tqdm import tqdm
 
 from ..data.boxes import gt_box_prompts
 from ..metrics.segmentation import SegMetrics
-from .common import check_json_path, describe_machine, format_table, set_threads, write_json
-from .system import bar_chart_png, build_models, default_plot_path, make_pipeline
+from .common import check_json_path, describe_machine, format_table, set_threads
+from .system import bar_chart_png, build_models, finish, make_pipeline, script_main
 
 FULL = {"max_images": None, "points": (0, 2, 4, 6)}
 QUICK = {"max_images": 3, "points": (0, 4)}
@@ -97,19 +97,11 @@ def run_from_args(args) -> int:
     check_json_path(args.json)
     rep = run(args.data, args.points, args.prompts, args.max_images, args.quick, args.random_weights, args.threads,
               args.data_root, progress=not args.no_progress)
-    print(table(rep))
-    if args.json:
-        write_json(args.json, rep)
-        print(f"wrote {args.json} and {plot(rep, args.plot or default_plot_path(args.json, 'variants'))}")
-    elif args.plot:
-        plot(rep, args.plot)
-    return 0
+    return finish(args, rep, table, plot)
 
 
 def main(argv=None) -> int:
-    from ..cli.main import main as cli_main
-
-    return cli_main(["bench", "variants", *(argv if argv is not None else __import__("sys").argv[1:])])
+    return script_main("variants", argv)
 
 
 __all__ = ["run", "table", "plot", "run_from_args", "main"]

@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# How the weights in crackess/weights/ were made, step by step (CPU, 2 cores; times are those measured,
+# with two jobs sharing the cores most of the time). Run from the repository root after `make install`.
+# Data: the train splits of crack500_448, uav_crack_kaggle and uav75 in ../shared/data (see its README).
+set -euo pipefail
+PY=${PY:-.venv/bin/python}
+RUNS=${RUNS:-runs}
+export OMP_NUM_THREADS=1
+
+# 1. Detector: YOLOv8n from random init at 320 px, boxes derived from the masks (about 70 min + 55 min).
+$PY -m crackess train detector --data crack500_448 uav_crack_kaggle uav75 --val uav_crack_kaggle:val \
+    --imgsz 320 --epochs 25 --batch 8 --threads 1 --out $RUNS/det320 --no-progress
+$PY -m crackess train detector --data crack500_448 uav_crack_kaggle uav75 --val uav_crack_kaggle:val \
+    --imgsz 320 --epochs 20 --batch 8 --lr 0.002 --warmup-steps 20 --threads 1 \
+    --weights $RUNS/det320/last.pt --out $RUNS/det320b --no-progress
+
+# 2. Segmenter: EdgeSAM from random init (no pretrained EdgeSAM exists offline), the whole model, 256 px,
+#    box prompts. Launched for 30 epochs and stopped after 14 for time (about 5 min an epoch); best.pt is
+#    the epoch with the best val Dice. The learning-rate schedule is per-step Adam without decay, so
+#    stopping early leaves the same weights as a 14-epoch run.
+$PY -m crackess train segmenter --data crack500_448:train uav_crack_kaggle:train uav75:train \
+    --val uav_crack_kaggle:val --max-val 40 --out $RUNS/seg256 --mode full --img-size 256 \
+    --epochs 14 --batch-size 4 --lr 5e-4 --no-progress
+
+# 3. Point prompts: prompt encoder + decoder only, boxes plus 1..6 sampled points on half the samples, so
+#    the decoder learns the prompts CMRM gives it (about 3 min an epoch).
+$PY -m crackess train segmenter --data crack500_448:train uav_crack_kaggle:train uav75:train \
+    --val uav_crack_kaggle:val --max-val 40 --out $RUNS/segpts --checkpoint $RUNS/seg256/best.pt \
+    --mode decoder --point-prompts 6 --img-size 256 --epochs 4 --batch-size 4 --lr 2e-4 --no-progress
+
+# 4. Kernel head: Huber targets from a kernel sweep and the end-to-end mixture relaxation, compared on
+#    val crops; the better one is shipped.
+$PY -m crackess train kernel-head --segmenter $RUNS/segpts/best.pt --data uav_crack_kaggle:train \
+    crack500_448:train --val uav_crack_kaggle:val --out $RUNS/kh --mode both --relaxation mixture --points 4 \
+    --max-images 40 --max-val-images 20 --no-progress
+
+# 5. Package: fp16, no optimizer state, bilinear fusion upsampling (what the exported graph uses), and the
+#    detector's confidence threshold.
+$PY -m crackess weights pack --segmenter $RUNS/segpts/best.pt --detector $RUNS/det320b/best.pt \
+    --kernel-head $RUNS/kh/kernel_head_huber.pt --conf 0.05 --out crackess/weights

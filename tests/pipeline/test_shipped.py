@@ -1,0 +1,86 @@
+"""The weights shipped in crackess/weights: they load, they are small and clean, they segment real
+cracks, and their exported single graph matches the eager pipeline in onnxruntime on real images."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import crackess
+from crackess.data.boxes import gt_box_prompts
+from crackess.data.datasets import open_dataset
+from crackess.metrics.segmentation import SegMetrics
+from crackess.pipeline.pipeline import SHIPPED, WEIGHTS_DIR
+from crackess.weights import read_checkpoint
+
+
+def _strings(obj):
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield str(k)
+            yield from _strings(v)
+    elif isinstance(obj, (list, tuple)):
+        for v in obj:
+            yield from _strings(v)
+    elif isinstance(obj, str):
+        yield obj
+
+
+def test_shipped_files_are_small_fp16_and_path_free():
+    card = WEIGHTS_DIR / "MODEL_CARD.md"
+    assert card.exists()
+    for name in SHIPPED.values():
+        path = WEIGHTS_DIR / name
+        assert path.exists(), path
+        assert path.stat().st_size < 25e6
+        obj = read_checkpoint(path)
+        assert obj["format"] == "crackess" and "train_state" not in obj
+        floats = [v for v in obj["state_dict"].values() if v.is_floating_point()]
+        if name != "kernel_head.pt":
+            assert all(v.dtype == torch.float16 for v in floats)
+        for s in _strings({"config": obj["config"], "meta": obj["meta"]}):
+            assert not s.startswith("/") and "\\" not in s, s
+
+
+@pytest.mark.parametrize("points", [0, 2, 4, 6])
+def test_from_pretrained_variants(points, one_thread):
+    pipe = crackess.Pipeline.from_pretrained(points=points)
+    assert pipe.points == points and pipe.kernel_head is not None and pipe.detector is not None
+    assert pipe.segmenter.image_encoder.upsample_mode == "bilinear"
+    assert pipe.conf == read_checkpoint(WEIGHTS_DIR / "detector.pt")["meta"]["conf"]
+    img = (np.random.default_rng(points).random((120, 200, 3)) * 255).astype(np.uint8)
+    r = pipe(img)
+    assert r.mask.shape == (120, 200) and r.mask.dtype == bool
+
+
+def test_shipped_pipeline_segments_real_cracks(data_dir, one_thread):
+    ds = open_dataset("uav_crack_kaggle:val", data_root=data_dir)
+    pipe = crackess.Pipeline.from_pretrained(points=4)
+    met = SegMetrics()
+    for i in range(4):
+        s = ds[i]
+        met.update(pipe(s.image, boxes=gt_box_prompts(s.mask)).mask, s.mask)
+    dice = met.compute().per_image.dice
+    print(f"shipped weights, GT boxes, 4 points, 4 val images: Dice {dice:.3f}")
+    assert dice > 0.25   # random weights give about 0.03 here
+
+
+def test_exported_graph_matches_eager_on_real_images(data_dir, tmp_path, one_thread):
+    from crackess.export.ort import OrtPipeline
+    from crackess.export.pipeline_graph import export_pipeline
+
+    ds = open_dataset("uav_crack_kaggle:val", data_root=data_dir)
+    pipe = crackess.Pipeline.from_pretrained(points=4, max_boxes=8)
+    imgs = [ds[i].image for i in range(3)]
+    h, w = imgs[0].shape[:2]
+    path = export_pipeline(pipe, tmp_path / "shipped.onnx", h, w).path
+    ort_pipe = OrtPipeline(path)
+    for img in imgs:
+        ref, got = pipe(img), ort_pipe(img)
+        assert len(got.boxes) == len(ref.boxes)
+        assert np.abs(got.boxes - ref.boxes).max(initial=0) < 0.05
+        u = (ref.mask | got.mask).sum()
+        iou = 1.0 if u == 0 else (ref.mask & got.mask).sum() / u
+        print(f"{len(ref.boxes)} boxes, {int(ref.mask.sum())} px, mask IoU ORT vs eager {iou:.5f}")
+        assert iou >= 0.99
