@@ -75,6 +75,8 @@ def add_variants_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--points", type=int, nargs="+", choices=[0, 2, 4, 6], help="variants (default 0 2 4 6)")
     p.add_argument("--prompts", nargs="+", choices=["gt", "detector"], default=["gt", "detector"])
     p.add_argument("--max-images", type=int, help="first N images of the split (default all; quick 3)")
+    p.add_argument("--fallback", choices=["initial", "recrop"], default="initial",
+                   help="what a crop without CMRM points keeps: M (the paper) or M'")
     p.add_argument("--no-progress", action="store_true")
 
 

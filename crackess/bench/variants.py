@@ -25,7 +25,7 @@ QUICK = {"max_images": 3, "points": (0, 4)}
 
 def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detector"), max_images: int | None = None,
         quick: bool = False, random_weights: bool = False, threads: int = 2, data_root=None,
-        progress: bool = True) -> dict:
+        progress: bool = True, fallback: str = "initial") -> dict:
     from ..data.datasets import open_dataset
 
     cfg = dict(QUICK if quick else FULL)
@@ -40,7 +40,7 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
     t_start = time.perf_counter()
     for src in prompts:
         for p in points:
-            pipe = make_pipeline(models, p)
+            pipe = make_pipeline(models, p, fallback=fallback)
             met = SegMetrics()
             elapsed = 0.0
             boxes_used = 0
@@ -56,7 +56,7 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
                                      "fps": n / elapsed if elapsed > 0 else float("inf"),
                                      **{k: float(v) for k, v in _flat(scores).items()}}
     return {"benchmark": "variants", "data": data, "quick": bool(quick), "weights": models[4],
-            "img_size": models[0].img_size, "threads": threads, "variants": results,
+            "img_size": models[0].img_size, "threads": threads, "fallback": fallback, "variants": results,
             "machine": describe_machine(torch.device("cpu")), "wall_s": time.perf_counter() - t_start}
 
 
@@ -96,7 +96,7 @@ def plot(report: dict, path: str) -> str:
 def run_from_args(args) -> int:
     check_json_path(args.json)
     rep = run(args.data, args.points, args.prompts, args.max_images, args.quick, args.random_weights, args.threads,
-              args.data_root, progress=not args.no_progress)
+              args.data_root, progress=not args.no_progress, fallback=args.fallback)
     return finish(args, rep, table, plot)
 
 

@@ -197,7 +197,7 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
     _merge_adapters(pipeline)
     pipe = Pipeline(pipeline.segmenter, pipeline.detector, pipeline.kernel_head, points, max_boxes=max_boxes,
                     conf=pipeline.conf, iou=pipeline.iou, det_imgsz=pipeline.core.det_imgsz,
-                    fixed_kernel=pipeline.fixed_kernel, device="cpu")
+                    fixed_kernel=pipeline.fixed_kernel, device="cpu", fallback=pipeline.fallback)
     graph = PipelineGraph(pipe, height, width).eval()
     example = torch.full((1, 3, height, width), 114.0)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")

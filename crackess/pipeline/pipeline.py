@@ -50,12 +50,14 @@ class Pipeline:
         paste_chunk: crops pasted back per step (bounds memory on large images:
             one step holds ``paste_chunk x H x W`` floats).
         min_crack_area: instances smaller than this many pixels are not measured.
+        fallback: a crop where CMRM finds no point keeps ``"initial"`` (``M``, the
+            paper) or ``"recrop"`` (``M'``); see :class:`CrackMaskRefiner`.
     """
 
     def __init__(self, segmenter: EdgeSAM, detector=None, kernel_head: KernelHead | None = None, points: int = 4, *,
                  max_boxes: int = 32, conf: float = 0.25, iou: float = 0.7, det_imgsz: int | None = None,
                  fixed_kernel: int = 5, device: str | torch.device = "cpu", paste_chunk: int = 8,
-                 min_crack_area: int = 16, merge_gap: int = 0):
+                 min_crack_area: int = 16, merge_gap: int = 0, fallback: str = "initial"):
         if not isinstance(segmenter, EdgeSAM):
             raise InputError(f"segmenter must be an EdgeSAM, got {type(segmenter).__name__}")
         if points not in (0, 2, 4, 6):
@@ -69,7 +71,8 @@ class Pipeline:
         self.points = points
         self.fixed_kernel = fixed_kernel
         self.refiner = CrackMaskRefiner(self.segmenter, points=points, kernel_head=self.kernel_head,
-                                        fixed_kernel=fixed_kernel)
+                                        fixed_kernel=fixed_kernel, fallback=fallback)
+        self.fallback = fallback
         post = None
         if self.detector is not None:
             from ..detect import YOLOv8Postprocess

@@ -53,6 +53,10 @@ class CrackMaskRefiner(nn.Module):
             probabilities are mixed with the softmax weights, so the loss
             differences between kernels reach the head directly.
         temperature: softmax temperature of the soft selection.
+        fallback: what a crop without any CMRM point returns: ``"initial"``
+            (the paper: ``M``) or ``"recrop"`` (``M'``, the crop re-segmented at
+            the segmenter's full input size, often the sharper of the two on
+            large frames).
         work_size: CMRM works on masks of this side. The decoder's masks
             (``img_size / 4``) are resized to it first: kernel sizes 3..31
             and the area threshold 50 are in its pixels, and a 64 x 64 mask
@@ -62,7 +66,7 @@ class CrackMaskRefiner(nn.Module):
     def __init__(self, segmenter: EdgeSAM, points: int = 4, kernel_head: KernelHead | None = None,
                  fixed_kernel: int = DEFAULT_KERNEL, deterministic: bool = True, soft: bool | str = False,
                  temperature: float = 1.0, capacity: int = 32, cc_iterations: int | None = None,
-                 work_size: int = 256):
+                 work_size: int = 256, fallback: str = "initial"):
         super().__init__()
         if points not in (0, 2, 4, 6):
             raise InputError(f"points must be 0, 2, 4 or 6, got {points!r}")
@@ -80,6 +84,9 @@ class CrackMaskRefiner(nn.Module):
         self.capacity = capacity
         self.cc_iterations = cc_iterations
         self.work_size = int(work_size)
+        if fallback not in ("initial", "recrop"):
+            raise InputError(f"fallback must be 'initial' or 'recrop', got {fallback!r}")
+        self.fallback = fallback
 
     def choose_kernel(self, m: torch.Tensor, m2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         if self.kernel_head is None:
@@ -134,7 +141,8 @@ class CrackMaskRefiner(nn.Module):
         points_model = torch.where(prompts.labels[..., None] >= 0, points_model, torch.zeros_like(points_model))
         refined, _ = self.segmenter.decode(crop_embeddings, points=(points_model, prompts.labels), boxes=crop_boxes,
                                            multimask_output=False)
-        out = torch.where(prompts.refine[:, None, None, None], refined, m_low)
+        keep = m2_low if self.fallback == "recrop" else m_low
+        out = torch.where(prompts.refine[:, None, None, None], refined, keep)
         return RefineOutput(out, prompts, points_model, kernel_index, logits)
 
 

@@ -139,3 +139,16 @@ def test_mixture_selection_mixes_every_kernel_and_trains_the_head(seg):
         hard = CrackMaskRefiner(seg, points=4, work_size=64)(emb, boxes, m, m2,
                                                              kernel_index=torch.tensor([2, 2])).low_res
     assert torch.equal(mix > 0, hard > 0)
+
+
+def test_recrop_fallback_keeps_m_prime_where_no_point_was_found(seg):
+    m, m2 = _masks()
+    emb = torch.randn(2, 256, 16, 16)
+    boxes = torch.tensor([[20.0, 20.0, 160.0, 240.0]] * 2)
+    with torch.no_grad():
+        paper = CrackMaskRefiner(seg, points=4, work_size=64)(emb, boxes, m, m2)
+        recrop = CrackMaskRefiner(seg, points=4, work_size=64, fallback="recrop")(emb, boxes, m, m2)
+    assert torch.equal(recrop.low_res[1], m2[1]) and torch.equal(paper.low_res[1], m[1])
+    assert torch.equal(recrop.low_res[0], paper.low_res[0])     # refined crops are the same
+    with pytest.raises(crackess.InputError, match="fallback"):
+        CrackMaskRefiner(seg, points=4, fallback="best")
