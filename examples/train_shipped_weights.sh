@@ -7,11 +7,12 @@ PY=${PY:-.venv/bin/python}
 RUNS=${RUNS:-runs}
 export OMP_NUM_THREADS=1
 
-# 1. Detector: YOLOv8n from random init at 320 px, boxes derived from the masks (about 70 min + 55 min).
+# 1. Detector: YOLOv8n from random init at 320 px, boxes derived from the masks (about 70 min + 45 min).
+#    The second run was launched for 20 epochs and stopped after 14 for time; its best.pt (epoch 14) is shipped.
 $PY -m crackess train detector --data crack500_448 uav_crack_kaggle uav75 --val uav_crack_kaggle:val \
     --imgsz 320 --epochs 25 --batch 8 --threads 1 --out $RUNS/det320 --no-progress
 $PY -m crackess train detector --data crack500_448 uav_crack_kaggle uav75 --val uav_crack_kaggle:val \
-    --imgsz 320 --epochs 20 --batch 8 --lr 0.002 --warmup-steps 20 --threads 1 \
+    --imgsz 320 --epochs 14 --batch 8 --lr 0.002 --warmup-steps 20 --threads 1 \
     --weights $RUNS/det320/last.pt --out $RUNS/det320b --no-progress
 
 # 2. Segmenter: EdgeSAM from random init (no pretrained EdgeSAM exists offline), the whole model, 256 px,
@@ -32,7 +33,7 @@ $PY -m crackess train segmenter --data crack500_448:train uav_crack_kaggle:train
 #    val crops; the better one is shipped.
 $PY -m crackess train kernel-head --segmenter $RUNS/segpts/best.pt --data uav_crack_kaggle:train \
     crack500_448:train --val uav_crack_kaggle:val --out $RUNS/kh --mode both --relaxation mixture --points 4 \
-    --max-images 40 --max-val-images 20 --no-progress
+    --max-images 30 --max-val-images 15 --epochs 6 --no-progress
 
 # 5. Package: fp16, no optimizer state, bilinear fusion upsampling (what the exported graph uses), and the
 #    detector's confidence threshold.
