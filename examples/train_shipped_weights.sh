@@ -8,11 +8,12 @@ RUNS=${RUNS:-runs}
 export OMP_NUM_THREADS=1
 
 # 1. Detector: YOLOv8n from random init at 320 px, boxes derived from the masks (about 70 min + 45 min).
-#    The second run was launched for 20 epochs and stopped after 14 for time; its best.pt (epoch 14) is shipped.
+#    The second run (cosine schedule over its 20 epochs) was stopped during epoch 15 for time; its best.pt
+#    (best val AP50, epoch 14, step 1302) is shipped. To stop at the same point, kill it after epoch 14.
 $PY -m crackess train detector --data crack500_448 uav_crack_kaggle uav75 --val uav_crack_kaggle:val \
     --imgsz 320 --epochs 25 --batch 8 --threads 1 --out $RUNS/det320 --no-progress
 $PY -m crackess train detector --data crack500_448 uav_crack_kaggle uav75 --val uav_crack_kaggle:val \
-    --imgsz 320 --epochs 14 --batch 8 --lr 0.002 --warmup-steps 20 --threads 1 \
+    --imgsz 320 --epochs 20 --batch 8 --lr 0.002 --warmup-steps 20 --threads 1 \
     --weights $RUNS/det320/last.pt --out $RUNS/det320b --no-progress
 
 # 2. Segmenter: EdgeSAM from random init (no pretrained EdgeSAM exists offline), the whole model, 256 px,
