@@ -52,7 +52,9 @@ def main(argv=None) -> int:
              "No GPU, Orin or TensorRT was available to this project, so no GPU timing is reported; "
              "`docs/export.md` gives the TensorRT procedure. Ratios are measured side by side in one run; "
              "absolute times say little about another machine. Quality figures are for the shipped "
-             "weights (small models trained from scratch on a CPU, `crackess/weights/MODEL_CARD.md`).", ""]
+             "weights (small models trained from scratch on a CPU, `crackess/weights/MODEL_CARD.md`). The FPS "
+             "column of the variants tables comes from one pass over the split, at times with other jobs on "
+             "the machine (see each load average): compare FPS within a table, not across tables.", ""]
     variants = sorted(folder.glob("variants*.json"))
     if variants:
         lines += ["## Variants (paper Tables 2 and 3)", ""]

@@ -106,15 +106,16 @@ def paste_full_max(low_res: torch.Tensor, input_hw: tuple[int, int], image_hw: t
     ``chunk`` boxes at a time so memory stays ``chunk x H x W``.
     """
     k = low_res.shape[0]
-    out = torch.full(tuple(image_hw), fill, dtype=low_res.dtype, device=low_res.device)
+    fill_t = low_res.new_tensor(fill)   # a scalar: a full-size constant would be folded into exported files
+    out = fill_t
     for i in range(0, k, chunk):
         m = F.interpolate(low_res[i:i + chunk], (img_size, img_size), mode="bilinear", align_corners=False)
         m = m[..., : input_hw[0], : input_hw[1]]
         m = F.interpolate(m, tuple(image_hw), mode="bilinear", align_corners=False)[:, 0]
         if valid is not None:
-            m = torch.where(valid[i:i + chunk, None, None], m, torch.full_like(m, fill))
+            m = torch.where(valid[i:i + chunk, None, None], m, fill_t)
         out = torch.maximum(out, m.amax(0))
-    return out
+    return out.expand(*image_hw)
 
 
 @dataclass

@@ -172,7 +172,9 @@ def paste_crops_max(crop_maps: torch.Tensor, rois: torch.Tensor, size: int, imag
     s = crop_scale(rois, size) * (low / size)               # low-res px per original px
     ys = torch.arange(h, device=rois.device).float() + 0.5
     xs = torch.arange(w, device=rois.device).float() + 0.5
-    out = torch.full((h, w), fill, device=crop_maps.device, dtype=crop_maps.dtype)
+    # Scalars, not (H, W) planes: an exporter folds a full-size constant into the file once per box.
+    fill_t = crop_maps.new_tensor(fill)
+    out = fill_t
     for i in range(k):
         y0, y1, fy = _bilinear_taps((ys - rois[i, 1]) * s[i], low)
         x0, x1, fx = _bilinear_taps((xs - rois[i, 0]) * s[i], low)
@@ -184,8 +186,8 @@ def paste_crops_max(crop_maps: torch.Tensor, rois: torch.Tensor, size: int, imag
         inside = inside_y[:, None] & inside_x[None, :]
         if valid is not None:
             inside = inside & valid[i]
-        out = torch.maximum(out, torch.where(inside, vals, torch.full_like(vals, fill)))
-    return out
+        out = torch.maximum(out, torch.where(inside, vals, fill_t))
+    return out.expand(h, w)
 
 
 __all__ = ["ENLARGE", "paste_crops_max", "enlarge_boxes", "crop_scale", "crop_images", "crop_valid_mask", "boxes_to_crop_frame",

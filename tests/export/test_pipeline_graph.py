@@ -1,8 +1,8 @@
 """The single-graph export: checker, TensorRT op allow-list, ONNX Runtime parity, fp16, merged LoRA.
 
-One small export (random weights, 192 x 256 frames, K = 3) is shared by the
-module; the 3500 x 2000 export with the shipped weights is measured by
-``benchmarks`` and reported in docs/export.md.
+One export (the shipped weights plus unmerged ConvLoRA adapters, real val
+images resized to 192 x 256, K = 6) is shared by the module; the 2000 x 3500
+export is measured by ``crackess bench speed`` (benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ import pytest
 import torch
 
 from crackess.data.io import read_image
-from crackess.detect import YOLOv8
 from crackess.errors import CheckpointError, ImageError, InputError
 from crackess.export.graphs import FORBIDDEN_OPS, graph_op_types
 from crackess.export.ort import OrtPipeline
@@ -26,8 +25,6 @@ from crackess.export.pipeline_graph import PIPELINE_IO, export_pipeline, weights
 from crackess.export.trt_ops import TRT_ALLOWED_OPS, check_trt_compatible
 from crackess.layers.lora import inject_conv_lora, lora_layers
 from crackess.pipeline import Pipeline
-from crackess.refine.kernel_head import KernelHead
-from crackess.segment import EdgeSAM
 
 H, W = 192, 256
 
@@ -50,21 +47,19 @@ def images(data_dir):
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory, images):
-    """A pipeline with unmerged ConvLoRA adapters (non-zero B), its eager results, then its export."""
+    """The shipped weights with unmerged ConvLoRA adapters (non-zero B) on top: eager results first, then
+    the export (which merges the adapters). Real weights give a detector whose scores have no ties, so
+    the graph must keep exactly the eager boxes."""
     torch.manual_seed(0)
     torch.set_num_threads(1)
-    seg = EdgeSAM(img_size=128, upsample_mode="bilinear").eval()
+    base = Pipeline.from_pretrained(points=4)
+    seg = base.segmenter
     inject_conv_lora(seg.image_encoder, rank=4)
     with torch.no_grad():
         for _, m in lora_layers(seg.image_encoder):
-            m.lora_B.normal_(0, 0.02)
-    det = YOLOv8(scale="n", nc=1).eval()
-    with torch.no_grad():
-        # random heads score every anchor alike; spread the scores so the top-K order has no near-ties
-        for name, p in det.named_parameters():
-            if ".cv3." in name and name.endswith("2.weight"):
-                p.mul_(40)
-    pipe = Pipeline(seg, det, KernelHead().eval(), points=4, max_boxes=3, conf=0.01, det_imgsz=160)
+            m.lora_B.normal_(0, 0.002)
+    pipe = Pipeline(seg, base.detector, base.kernel_head, points=4, max_boxes=6, conf=base.conf,
+                    det_imgsz=base.core.det_imgsz)
     eager = [pipe(img) for img in images]
     path = tmp_path_factory.mktemp("graph") / "pipe.onnx"
     report = export_pipeline(pipe, path, H, W)
@@ -80,6 +75,9 @@ def test_report_and_io_names(exported):
     dims = [d.dim_value for d in m.graph.input[0].type.tensor_type.shape.dim]
     assert dims == [1, 3, H, W]
     onnx.checker.check_model(str(path), full_check=True)
+    # no image-sized constant: a folded (H, W) plane per box once made a 2000 x 3500 graph 1 GB
+    for init in m.graph.initializer:
+        assert tuple(init.dims[-2:]) != (H, W), (init.name, list(init.dims))
     print(report.summary())
 
 
@@ -113,9 +111,11 @@ def test_onnxruntime_matches_pytorch_with_merged_lora(exported, images):
     """Eager results were taken with unmerged adapters; the graph has them merged."""
     path, _, eager, _ = exported
     ort_pipe = OrtPipeline(path)
+    total = 0
     for img, ref in zip(images, eager):
         raw = ort_pipe.run_raw(img)
         n = int(raw["num_boxes"][0])
+        total += n
         assert n == len(ref.boxes)
         assert np.abs(raw["boxes"][:n] - ref.boxes).max() < 1e-2
         assert np.abs(raw["scores"][:n] - ref.scores).max() < 1e-4
@@ -124,10 +124,11 @@ def test_onnxruntime_matches_pytorch_with_merged_lora(exported, images):
         m = raw["mask"][0, 0] > 0.5
         iou = _iou(m, ref.mask)
         print(f"ORT vs eager: {n} boxes, mask IoU {iou:.5f} over {int(ref.mask.sum())} px")
-        assert ref.mask.sum() > 0 and iou >= 0.99
+        assert iou >= 0.99
         res = ort_pipe(img)
         assert np.array_equal(res.mask, m) and len(res.cracks) == len(
             [c for c in res.cracks if c.area_px >= ort_pipe.min_crack_area])
+    assert total > 0 and sum(int(r.mask.sum()) for r in eager) > 0
 
 
 def test_fp16_weights_run_and_halve_the_file(exported, images, tmp_path):

@@ -1,5 +1,5 @@
 """The weights shipped in crackess/weights: they load, they are small and clean, they segment real
-cracks, and their exported single graph matches the eager pipeline in onnxruntime on real images."""
+cracks (their exported graph is checked against eager PyTorch in tests/export)."""
 
 from __future__ import annotations
 
@@ -64,23 +64,3 @@ def test_shipped_pipeline_segments_real_cracks(data_dir, one_thread):
     dice = met.compute().per_image.dice
     print(f"shipped weights, GT boxes, 4 points, 4 val images: Dice {dice:.3f}")
     assert dice > 0.25   # random weights give about 0.03 here
-
-
-def test_exported_graph_matches_eager_on_real_images(data_dir, tmp_path, one_thread):
-    from crackess.export.ort import OrtPipeline
-    from crackess.export.pipeline_graph import export_pipeline
-
-    ds = open_dataset("uav_crack_kaggle:val", data_root=data_dir)
-    pipe = crackess.Pipeline.from_pretrained(points=4, max_boxes=8)
-    imgs = [ds[i].image for i in range(3)]
-    h, w = imgs[0].shape[:2]
-    path = export_pipeline(pipe, tmp_path / "shipped.onnx", h, w).path
-    ort_pipe = OrtPipeline(path)
-    for img in imgs:
-        ref, got = pipe(img), ort_pipe(img)
-        assert len(got.boxes) == len(ref.boxes)
-        assert np.abs(got.boxes - ref.boxes).max(initial=0) < 0.05
-        u = (ref.mask | got.mask).sum()
-        iou = 1.0 if u == 0 else (ref.mask & got.mask).sum() / u
-        print(f"{len(ref.boxes)} boxes, {int(ref.mask.sum())} px, mask IoU ORT vs eager {iou:.5f}")
-        assert iou >= 0.99
