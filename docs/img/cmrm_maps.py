@@ -81,7 +81,6 @@ def main() -> int:
         size = (refiner.work_size, refiner.work_size)
         up = lambda t: (F.interpolate(t, size, mode="bilinear", align_corners=False) > 0)[0, 0].numpy()  # noqa
         pts = out.prompts.points[0].numpy()
-        print("points", pts.tolist(), "labels", out.prompts.labels[0].tolist(), "refine", bool(out.prompts.refine[0]))
         labs = out.prompts.labels[0].numpy()
         crop_img = crops[0].permute(1, 2, 0).clamp(0, 255).byte().numpy()
         tiles = [_tile(crop_img), _tile(gt[0, 0].numpy()), _tile(up(m), (120, 170, 255)),
