@@ -9,23 +9,13 @@ from __future__ import annotations
 
 import json
 
-import cv2
 import pytest
-import torch
 
 from crackess.cli.main import main
 
 
-@pytest.fixture
-def one_thread():
-    """The benchmarks set torch and OpenCV threads; give the rest of the session its settings back."""
-    n, m = torch.get_num_threads(), cv2.getNumThreads()
-    yield
-    torch.set_num_threads(n)
-    cv2.setNumThreads(m)
 
-
-def test_bench_cmrm_quick_json(tmp_path, data_dir, one_thread, capsys):
+def test_bench_cmrm_quick_json(tmp_path, data_dir, restore_threads, capsys):
     out = tmp_path / "cmrm.json"
     rc = main(["bench", "cmrm", "--quick", "--batch", "2", "--size", "128", "--repeats", "1", "--warmup", "0",
                "--data-root", str(data_dir), "--json", str(out)])
@@ -50,7 +40,7 @@ def test_bench_cmrm_quick_json(tmp_path, data_dir, one_thread, capsys):
     assert "agreement_rate" in capsys.readouterr().out
 
 
-def test_bench_morphology_quick_exact(tmp_path, data_dir, one_thread):
+def test_bench_morphology_quick_exact(tmp_path, data_dir, restore_threads):
     out = tmp_path / "morph.json"
     rc = main(["bench", "morphology", "--quick", "--no-memory", "--kernels", "3", "7", "--repeats", "1",
                "--data-root", str(data_dir), "--json", str(out)])
@@ -82,7 +72,7 @@ def test_bench_memory_probe_reports_growth():
     (["bench", "morphology", "--kernels", "4"], "--kernels"),
     (["bench", "morphology", "--engines", "nope"], "engine"),
 ])
-def test_bad_cli_input_is_a_clear_error(argv, msg, capsys, one_thread):
+def test_bad_cli_input_is_a_clear_error(argv, msg, capsys, restore_threads):
     assert main(argv) == 1
     assert msg in capsys.readouterr().err
 

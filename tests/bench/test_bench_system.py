@@ -10,18 +10,8 @@ from __future__ import annotations
 import json
 
 import cv2
-import pytest
-import torch
 
 from crackess.cli.main import main
-
-
-@pytest.fixture
-def restore_threads():
-    n, m = torch.get_num_threads(), cv2.getNumThreads()
-    yield
-    torch.set_num_threads(n)
-    cv2.setNumThreads(m)
 
 
 def _report(path):
