@@ -134,13 +134,15 @@ def boxes_to_original(boxes: torch.Tensor, lb: Letterbox, clip: bool = True) -> 
     pad_x = round((w_in - new_w) / 2 - 0.1)
     pad_y = round((h_in - new_h) / 2 - 0.1)
     gx, gy = new_w / w0, new_h / h0
-    out = boxes.clone()
-    out[..., 0::2] = (out[..., 0::2] - pad_x) / gx
-    out[..., 1::2] = (out[..., 1::2] - pad_y) / gy
+    # Built with stack, not in-place slice writes: those export as ScatterND, and the
+    # single-graph pipeline export traces this function.
+    x1, y1, x2, y2 = boxes.unbind(-1)
+    xs = [(x1 - pad_x) / gx, (x2 - pad_x) / gx]
+    ys = [(y1 - pad_y) / gy, (y2 - pad_y) / gy]
     if clip:
-        out[..., 0::2] = out[..., 0::2].clamp(0, w0)
-        out[..., 1::2] = out[..., 1::2].clamp(0, h0)
-    return out
+        xs = [v.clamp(0, w0) for v in xs]
+        ys = [v.clamp(0, h0) for v in ys]
+    return torch.stack([xs[0], ys[0], xs[1], ys[1]], dim=-1)
 
 
 def boxes_to_input(boxes: torch.Tensor, lb: Letterbox) -> torch.Tensor:

@@ -215,9 +215,7 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
             except Exception as e:  # noqa: BLE001 - report as our error
                 raise ExportError(f"the exported graph fails onnx.checker: {e}") from e
         os.replace(tmp, path)
-    except ExportError:
-        raise
-    except InputError:
+    except (ExportError, InputError):
         raise
     except Exception as e:  # noqa: BLE001
         raise ExportError(f"exporting the pipeline failed: {type(e).__name__}: {e}") from e

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..detect.letterbox import PAD_VALUE, Letterbox, letterbox_params
+from ..detect.letterbox import PAD_VALUE, Letterbox, boxes_to_original, letterbox_params
 from ..refine.crops import (
     boxes_to_crop_frame,
     crop_images,
@@ -33,7 +33,7 @@ from ..refine.crops import (
 )
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
-from ..segment.transforms import get_preprocess_shape
+from ..segment.transforms import get_preprocess_shape, postprocess_masks
 
 FILL_LOGIT = -20.0  # logit of "certainly background" outside every box
 
@@ -51,22 +51,6 @@ def letterbox_tensor(image: torch.Tensor, lb: Letterbox) -> torch.Tensor:
     if lb.pad_top or lb.pad_bottom or lb.pad_left or lb.pad_right:
         x = F.pad(x, (lb.pad_left, lb.pad_right, lb.pad_top, lb.pad_bottom), value=float(PAD_VALUE))
     return x / 255.0
-
-
-def boxes_from_letterbox(boxes: torch.Tensor, lb: Letterbox) -> torch.Tensor:
-    """``(K, 4)`` XYXY boxes in the detector's input frame -> original pixels, clipped.
-
-    The same rule as :func:`~crackess.detect.boxes_to_original`, written
-    without in-place slice writes (they export as ScatterND).
-    """
-    gx, gy = lb.gain_xy
-    px, py = lb.pad_xy
-    h0, w0 = lb.orig_hw
-    x1 = ((boxes[:, 0] - px) / gx).clamp(0, w0)
-    y1 = ((boxes[:, 1] - py) / gy).clamp(0, h0)
-    x2 = ((boxes[:, 2] - px) / gx).clamp(0, w0)
-    y2 = ((boxes[:, 3] - py) / gy).clamp(0, h0)
-    return torch.stack([x1, y1, x2, y2], dim=1)
 
 
 def model_input_hw(h: int, w: int, size: int) -> tuple[int, int]:
@@ -101,7 +85,7 @@ def paste_full_max(low_res: torch.Tensor, input_hw: tuple[int, int], image_hw: t
                    valid: torch.Tensor | None = None, chunk: int = 1, fill: float = FILL_LOGIT) -> torch.Tensor:
     """Full-image decoder logits ``(K, 1, L, L)`` -> their maximum in the original frame ``(H, W)``.
 
-    Per box as :func:`~crackess.segment.transforms.postprocess_masks`
+    Each box through :func:`~crackess.segment.transforms.postprocess_masks`
     (bilinear to ``img_size``, crop ``input_hw``, bilinear to ``image_hw``),
     ``chunk`` boxes at a time so memory stays ``chunk x H x W``.
     """
@@ -109,9 +93,7 @@ def paste_full_max(low_res: torch.Tensor, input_hw: tuple[int, int], image_hw: t
     fill_t = low_res.new_tensor(fill)   # a scalar: a full-size constant would be folded into exported files
     out = fill_t
     for i in range(0, k, chunk):
-        m = F.interpolate(low_res[i:i + chunk], (img_size, img_size), mode="bilinear", align_corners=False)
-        m = m[..., : input_hw[0], : input_hw[1]]
-        m = F.interpolate(m, tuple(image_hw), mode="bilinear", align_corners=False)[:, 0]
+        m = postprocess_masks(low_res[i:i + chunk], input_hw, image_hw, img_size)[:, 0]
         if valid is not None:
             m = torch.where(valid[i:i + chunk, None, None], m, fill_t)
         out = torch.maximum(out, m.amax(0))
@@ -174,7 +156,7 @@ class PipelineCore(nn.Module):
         boxes, scores, _, num, _ = self.postprocess.tensors(raw.float())
         k = scores.shape[1]
         valid = torch.arange(k, device=scores.device) < num[0]
-        boxes = boxes_from_letterbox(boxes[0], lb) * valid[:, None].to(boxes.dtype)
+        boxes = boxes_to_original(boxes[0], lb) * valid[:, None].to(boxes.dtype)
         return boxes, scores[0], valid
 
     def segment(self, image: torch.Tensor, boxes: torch.Tensor) -> Segmented:
@@ -222,5 +204,5 @@ class PipelineCore(nn.Module):
         return paste_full_max(segd.low_full, segd.input_hw, image_hw, self.segmenter.img_size, valid, chunk)
 
 
-__all__ = ["PipelineCore", "Segmented", "letterbox_tensor", "boxes_from_letterbox", "resize_longest_tensor",
+__all__ = ["PipelineCore", "Segmented", "letterbox_tensor", "resize_longest_tensor",
            "paste_full_max", "model_input_hw", "FILL_LOGIT"]

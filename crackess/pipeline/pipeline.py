@@ -47,8 +47,10 @@ class Pipeline:
         points: 0 (no refinement), 2, 4 or 6.
         max_boxes: detector boxes kept per image (top scores).
         conf, iou: detector thresholds.
-        paste_chunk: crops pasted back per step (bounds memory on large images:
-            one step holds ``paste_chunk x H x W`` floats).
+        paste_chunk: initial (full-image) masks pasted back per step, for
+            ``result.initial_mask`` (bounds memory on large images: one step
+            holds ``paste_chunk x H x W`` floats). Refined crop masks are
+            pasted one at a time.
         min_crack_area: instances smaller than this many pixels are not measured.
         fallback: a crop where CMRM finds no point keeps ``"initial"`` (``M``, the
             paper) or ``"recrop"`` (``M'``); see :class:`CrackMaskRefiner`.
