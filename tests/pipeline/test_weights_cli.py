@@ -1,0 +1,36 @@
+"""``crackess weights pack/info``: small fp16 files that load back; bad input is a clear error."""
+
+from __future__ import annotations
+
+import torch
+
+from crackess.cli.main import main
+from crackess.detect import YOLOv8
+from crackess.pipeline import Pipeline
+from crackess.refine.kernel_head import KernelHead
+from crackess.segment import EdgeSAM
+from crackess.weights import atomic_save, make_checkpoint, read_checkpoint
+
+
+def test_pack_writes_fp16_files_that_load(tmp_path):
+    torch.manual_seed(0)
+    seg, det, head = EdgeSAM(img_size=64), YOLOv8(scale="n", nc=1), KernelHead()
+    seg.save(tmp_path / "seg.pt", meta={"epoch": 3, "data": "/somewhere/train"})
+    atomic_save(make_checkpoint("yolov8", det.state_dict(), det.config, {"ap50": 0.1}), tmp_path / "det.pt")
+    head.save(tmp_path / "kh.pt")
+    out = tmp_path / "pack"
+    assert main(["weights", "pack", "--segmenter", str(tmp_path / "seg.pt"), "--detector", str(tmp_path / "det.pt"),
+                 "--kernel-head", str(tmp_path / "kh.pt"), "--conf", "0.07", "--out", str(out)]) == 0
+    s, d = read_checkpoint(out / "segmenter.pt"), read_checkpoint(out / "detector.pt")
+    assert s["config"]["upsample_mode"] == "bilinear" and s["meta"] == {"epoch": 3}   # the path is dropped
+    assert d["meta"]["conf"] == 0.07
+    assert all(v.dtype == torch.float16 for v in s["state_dict"].values() if v.is_floating_point())
+    pipe = Pipeline.from_pretrained(points=4, weights_dir=out)
+    assert pipe.conf == 0.07 and pipe.kernel_head is not None and pipe.segmenter.img_size == 64
+    assert main(["weights", "info", str(out)]) == 0
+
+
+def test_pack_missing_file_is_a_clear_error(tmp_path, capsys):
+    rc = main(["weights", "pack", "--segmenter", str(tmp_path / "nope.pt"), "--detector", str(tmp_path / "x.pt"),
+               "--out", str(tmp_path / "o")])
+    assert rc == 1 and "nope.pt" in capsys.readouterr().err
