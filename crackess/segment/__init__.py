@@ -7,11 +7,12 @@
 """
 
 from .edge_sam import EdgeSAM
+from .hr_head import HRMaskHead, PointMapPrompt
 from .image_encoder import RepViTConfig, RepViTImageEncoder
 from .mask_decoder import MaskDecoder
 from .predictor import SamPredictor
 from .prompt_encoder import PromptEncoder
 from .transformer import TwoWayTransformer
 
-__all__ = ["EdgeSAM", "SamPredictor", "RepViTImageEncoder", "RepViTConfig", "PromptEncoder", "MaskDecoder",
+__all__ = ["EdgeSAM", "SamPredictor", "HRMaskHead", "PointMapPrompt", "RepViTImageEncoder", "RepViTConfig", "PromptEncoder", "MaskDecoder",
            "TwoWayTransformer"]

@@ -72,12 +72,18 @@ class EdgeSAM(nn.Module):
 
     def decode(self, image_embeddings: torch.Tensor, points: tuple[torch.Tensor, torch.Tensor] | None = None,
                boxes: torch.Tensor | None = None, mask_input: torch.Tensor | None = None,
-               multimask_output: bool | int = False) -> tuple[torch.Tensor, torch.Tensor]:
+               multimask_output: bool | int = False, dense_extra: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
         """Prompt encoder + mask decoder in one call (1024-frame prompts).
+
+        ``dense_extra`` (``(B, 256, g, g)``) is added to the dense prompt embedding: crackess'
+        point maps (:class:`~crackess.segment.hr_head.PointMapPrompt`); ``None`` is SAM's decoder.
 
         Returns ``(low_res_logits (B, M, 256, 256), iou (B, M))``.
         """
         sparse, dense = self.prompt_encoder(points=points, boxes=boxes, masks=mask_input)
+        if dense_extra is not None:
+            dense = dense + dense_extra
         return self.mask_decoder(
             image_embeddings=image_embeddings,
             image_pe=self.prompt_encoder.get_dense_pe(),

@@ -179,9 +179,14 @@ class RepViTImageEncoder(nn.Module):
         return outs
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.forward_with_early(x)[0]
+
+    def forward_with_early(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The embedding ``(B, 256, S/16, S/16)`` and the first stage's features ``(B, 48, S/4, S/4)``
+        from one pass (the high-resolution mask head reads the latter)."""
         stages = self.forward_stages(x)
         x = self.fuse_stage2(stages[2]) + self.fuse_stage3(stages[3])
-        return self.neck(x)
+        return self.neck(x), stages[0]
 
     @torch.no_grad()
     def fuse(self) -> "RepViTImageEncoder":

@@ -1,0 +1,188 @@
+"""A light high-resolution mask head: decoder logits at ``S / 4`` -> crack logits at ``S``.
+
+SAM's decoder predicts a ``S / 4`` grid (64 x 64 for a 256-pixel crop), so
+a crack 4 pixels wide is at most one mask pixel wide there, and bilinear
+upsampling turns it into a band several pixels too wide. In the spirit of
+HQ-SAM, this head fuses three inputs to predict the mask at full crop
+resolution:
+
+* the normalised crop itself (``(B, 3, S, S)``: where the dark line really is);
+* the encoder's first-stage features (stride 4, 48 channels for RepViT-M1);
+* the decoder's low-resolution logits (``(B, 1, S / 4, S / 4)``: which crack).
+
+The same weights file carries a :class:`PointMapPrompt`: CMRM's point
+prompts rendered as positive and negative maps and added to the decoder's
+dense prompt embedding. SAM's own point tokens reach the mask only through
+attention, and a decoder trained from scratch on boxes learns to ignore them
+(measured: a logit change of under 0.01 for four oracle points); a map added
+on the embedding grid is a direct, spatially aligned path that trains in a
+few epochs.
+
+The head is residual: the output is the bilinearly upsampled logits plus a
+correction, and the correction's last layer starts at zero, so an untrained
+head returns exactly what the pipeline returned without one. It is a
+separate module with its own weights file (``hr_head.pt``); official
+EdgeSAM checkpoints load unchanged and simply run without it.
+
+All ops are plain convolutions, ReLU, bilinear resizes and concatenation
+(ONNX opset 17 and TensorRT 8.6+ support each of them).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import CheckpointError, InputError
+from ..layers.common import LayerNorm2d
+from ..weights import extract_state_dict, is_crackess_checkpoint, load_state_dict_checked, make_checkpoint, \
+    read_checkpoint
+
+ARCH = "crackess-hr-head"
+
+
+def _cbr(cin: int, cout: int, dilation: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=dilation, dilation=dilation, bias=False),
+                         nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+def hr_head_forward(image_feats: torch.Tensor, early_feats: torch.Tensor, up_logits: torch.Tensor,
+                    fuse: nn.Module, out: nn.Conv2d) -> torch.Tensor:
+    """The head's tensor core: concatenate and predict the residual (used by :class:`HRMaskHead`)."""
+    return up_logits + out(fuse(torch.cat([image_feats, early_feats, up_logits], dim=1)))
+
+
+def render_point_maps(points: torch.Tensor, labels: torch.Tensor, size: int, img_size: int,
+                      sigma: float) -> torch.Tensor:
+    """Points -> ``(B, 2, size, size)`` maps: channel 0 the positive points, 1 the negative ones,
+    each a Gaussian of ``sigma`` map pixels (maximum over points); label -1 draws nothing.
+
+    ``points (B, P, 2)`` are ``(x, y)`` in the ``img_size`` model frame (pixel centres at +0.5).
+    """
+    scale = size / img_size
+    t = torch.arange(size, device=points.device, dtype=points.dtype) + 0.5
+    px = points[..., 0:1, None] * scale                                     # (B, P, 1, 1)
+    py = points[..., 1:2, None] * scale
+    d2 = (t[None, None, None, :] - px) ** 2 + (t[None, None, :, None] - py) ** 2   # (B, P, size, size)
+    g = torch.exp(-d2 / (2 * sigma * sigma))
+    pos = (labels == 1).to(g.dtype)[..., None, None]
+    neg = (labels == 0).to(g.dtype)[..., None, None]
+    return torch.stack([(g * pos).amax(1), (g * neg).amax(1)], 1)
+
+
+class PointMapPrompt(nn.Module):
+    """Point prompts as a dense prompt: ``(B, P, 2)`` points and ``(B, P)`` labels ->
+    ``(B, C, S/16, S/16)`` added to the decoder's dense embedding.
+
+    The maps are rendered at ``S / 4`` (the decoder's mask grid) and brought to the embedding
+    grid by two stride-2 convolutions, as SAM's mask prompt is. The last layer starts at zero, so
+    an untrained module changes nothing.
+    """
+
+    def __init__(self, embed_dim: int = 256, sigma: float = 2.0):
+        super().__init__()
+        self.embed_dim, self.sigma = int(embed_dim), float(sigma)
+        self.net = nn.Sequential(nn.Conv2d(2, 16, 3, stride=2, padding=1), LayerNorm2d(16), nn.GELU(),
+                                 nn.Conv2d(16, 64, 3, stride=2, padding=1), LayerNorm2d(64), nn.GELU(),
+                                 nn.Conv2d(64, embed_dim, 1))
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, points: torch.Tensor, labels: torch.Tensor, img_size: int) -> torch.Tensor:
+        maps = render_point_maps(points, labels, img_size // 4, img_size, self.sigma)
+        return self.net(maps)
+
+
+class HRMaskHead(nn.Module):
+    """Full-resolution crack logits from a crop, its early encoder features and decoder logits.
+
+    Args:
+        early_channels: channels of the encoder's stride-4 features (48 for RepViT-M1).
+        width: channels of the head (16 keeps it at about 30 k parameters).
+
+    Shapes (``S`` the crop side, a multiple of 4):
+        ``image (B, 3, S, S)`` normalised as the encoder's input;
+        ``early (B, C, S/4, S/4)``; ``low_res (B, 1, S/4, S/4)`` decoder logits.
+        Returns ``(B, 1, S, S)`` logits in the crop's model frame.
+    """
+
+    def __init__(self, early_channels: int = 48, width: int = 16, point_prompt: bool = True):
+        super().__init__()
+        if early_channels < 1 or width < 1:
+            raise InputError(f"early_channels and width must be >= 1, got {early_channels}, {width}")
+        self.early_channels, self.width = int(early_channels), int(width)
+        self.image_branch = nn.Sequential(_cbr(3, width), _cbr(width, width))
+        self.early_proj = nn.Sequential(nn.Conv2d(early_channels, width, 1, bias=False), nn.BatchNorm2d(width),
+                                        nn.ReLU(inplace=True))
+        self.fuse = nn.Sequential(_cbr(2 * width + 1, width), _cbr(width, width, dilation=2),
+                                  _cbr(width, width, dilation=4))
+        self.out = nn.Conv2d(width, 1, 1)
+        self.point_prompt = PointMapPrompt() if point_prompt else None
+        # zero correction at the start: an untrained head is the plain bilinear upsampling
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, image: torch.Tensor, early: torch.Tensor, low_res: torch.Tensor) -> torch.Tensor:
+        if not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()):
+            self._check(image, early, low_res)
+        size = tuple(image.shape[-2:])
+        up = F.interpolate(low_res, size, mode="bilinear", align_corners=False)
+        e = F.interpolate(self.early_proj(early), size, mode="bilinear", align_corners=False)
+        return hr_head_forward(self.image_branch(image), e, up, self.fuse, self.out)
+
+    def _check(self, image: torch.Tensor, early: torch.Tensor, low_res: torch.Tensor) -> None:
+        if image.dim() != 4 or image.shape[1] != 3:
+            raise InputError(f"image must be (B, 3, S, S), got {tuple(image.shape)}")
+        if early.dim() != 4 or early.shape[1] != self.early_channels or early.shape[0] != image.shape[0]:
+            raise InputError(f"early features must be (B={image.shape[0]}, {self.early_channels}, h, w), "
+                             f"got {tuple(early.shape)}")
+        if low_res.dim() != 4 or low_res.shape[1] != 1 or low_res.shape[0] != image.shape[0]:
+            raise InputError(f"low_res must be (B={image.shape[0]}, 1, L, L), got {tuple(low_res.shape)}")
+
+    # ------------------------------------------------------------------ weights
+    def config(self) -> dict[str, int]:
+        return {"early_channels": self.early_channels, "width": self.width,
+                "point_prompt": self.point_prompt is not None}
+
+    def save(self, path: str | os.PathLike, *, half: bool = False, meta: dict | None = None) -> None:
+        from ..weights import atomic_save
+
+        atomic_save(make_checkpoint(ARCH, self.state_dict(), self.config(), meta, half=half), path)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike) -> "HRMaskHead":
+        """Load a file written by :meth:`save` (``weights_only`` reading, CPU, strict keys)."""
+        obj = read_checkpoint(path)
+        return cls.from_state_dict(obj, source=os.fspath(path))
+
+    @classmethod
+    def from_state_dict(cls, obj: Any, source: str = "state dict") -> "HRMaskHead":
+        cfg: dict = {}
+        if is_crackess_checkpoint(obj):
+            if obj.get("arch") != ARCH:
+                raise CheckpointError(f"{source} is a crackess {obj.get('arch')!r} checkpoint, not {ARCH!r}")
+            cfg = obj.get("config") or {}
+            if not isinstance(cfg, dict):
+                raise CheckpointError(f"{source}: config must be a mapping, got {type(cfg).__name__}")
+        kw = {}
+        for key in ("early_channels", "width"):
+            if key in cfg:
+                v = cfg[key]
+                if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 1024:
+                    raise CheckpointError(f"{source}: config {key} must be an integer in [1, 1024], got {v!r}")
+                kw[key] = v
+        if "point_prompt" in cfg:
+            if not isinstance(cfg["point_prompt"], bool):
+                raise CheckpointError(f"{source}: config point_prompt must be true or false, got {cfg['point_prompt']!r}")
+            kw["point_prompt"] = cfg["point_prompt"]
+        head = cls(**kw)
+        load_state_dict_checked(head, extract_state_dict(obj, source=source), model_name="HRMaskHead",
+                                hint="Expected a crackess hr_head.pt (crackess train segmenter --hr-head).")
+        return head.eval()
+
+
+__all__ = ["HRMaskHead", "PointMapPrompt", "render_point_maps", "hr_head_forward", "ARCH"]
