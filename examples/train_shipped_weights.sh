@@ -30,6 +30,23 @@ $PY -m crackess train segmenter --data crack500_448:train uav_crack_kaggle:train
     --val uav_crack_kaggle:val --max-val 40 --out $RUNS/segpts --checkpoint $RUNS/seg256/best.pt \
     --mode decoder --point-prompts 6 --img-size 256 --epochs 4 --batch-size 4 --lr 2e-4 --no-progress
 
+# 3b. Native scale, points and the high-resolution head (thin cracks on full frames). The pipeline
+#     segments frames in native-scale 256 px tiles, so the segmenter is fine-tuned on 256 px windows cut
+#     at the images' own scale (jittered 0.75..1.33), with SAM's interactive prompting: a box, then 3
+#     rounds each adding a point from the previous mask's error. The high-resolution mask head and its
+#     point maps (crackess/segment/hr_head.py) train with it. Train sets plus CFD (asphalt, like the
+#     pavement frames the pipeline is judged on; never nha12d_dev). Two chunks: the first epoch without
+#     point maps (about 12 min), then 5 epochs with them (about 7 min each on 2 uncontended cores).
+#     Each chunk resumes with --resume after an interruption.
+$PY -m crackess train segmenter --data crack500_448:train uav_crack_kaggle:train uav75:train crackforest_cfd \
+    --val crack500_448:val --max-val 40 --out $RUNS/seg_native_e1 --checkpoint $RUNS/seg256/best.pt \
+    --mode full --img-size 256 --native-crops --point-rounds 3 --point-prompts 4 --hr-head \
+    --epochs 1 --batch-size 4 --lr 2e-4 --no-progress
+$PY -m crackess train segmenter --data crack500_448:train uav_crack_kaggle:train uav75:train crackforest_cfd \
+    --val crack500_448:val --max-val 40 --out $RUNS/seg_pm --checkpoint $RUNS/seg_native_e1/last.pt \
+    --mode full --img-size 256 --native-crops --point-rounds 3 --point-prompts 4 --hr-head \
+    --epochs 5 --batch-size 4 --lr 2e-4 --no-progress
+
 # 4. Kernel head: Huber targets from a kernel sweep and the end-to-end mixture relaxation, compared on
 #    val crops; the better one is shipped.
 $PY -m crackess train kernel-head --segmenter $RUNS/segpts/best.pt --data uav_crack_kaggle:train \

@@ -34,6 +34,15 @@ def register(sub) -> None:
     p.add_argument("--point-prompts", type=int, default=0, metavar="P",
                    help="also prompt half the samples with 1..P points (positive on the crack, negative off it) "
                         "besides the box, so the decoder learns the prompts CMRM gives it (default 0: boxes only)")
+    p.add_argument("--native-crops", action="store_true",
+                   help="train on IMG_SIZE windows at the images' own scale (jittered 0.75..1.33) instead of whole "
+                        "images resized to IMG_SIZE: the scale the pipeline's native-scale tiles show the model")
+    p.add_argument("--point-rounds", type=int, default=0, metavar="R",
+                   help="after the first prediction, R more rounds each adding a point drawn from its error "
+                        "(positive on missed crack, negative on false crack), as SAM is trained (default 0)")
+    p.add_argument("--hr-head", action="store_true",
+                   help="train the high-resolution mask head with the segmenter (written as OUT/hr_head_*.pt)")
+    p.add_argument("--hr-checkpoint", help="start the high-resolution head from this file (implies --hr-head)")
     p.set_defaults(func=run)
 
 
@@ -46,7 +55,8 @@ def run(args) -> int:
         lr=args.lr, img_size=args.img_size, amp=args.amp, device=args.device, seed=args.seed, workers=args.workers,
         augment=not args.no_augment, box_jitter=not args.no_box_jitter, max_steps=args.max_steps,
         max_val=args.max_val, resume=args.resume, progress=not args.no_progress, log_seen=args.log_seen,
-        point_prompts=args.point_prompts,
+        point_prompts=args.point_prompts, native_crops=args.native_crops, point_rounds=args.point_rounds,
+        hr_head=args.hr_head, hr_checkpoint=args.hr_checkpoint,
     )
     train_segmenter(cfg)
     return 0

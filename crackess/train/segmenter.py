@@ -71,6 +71,10 @@ class SegmenterTrainConfig:
     data_root: str | None = None
     log_seen: bool = False
     point_prompts: int = 0
+    native_crops: bool = False
+    point_rounds: int = 0
+    hr_head: bool = False
+    hr_checkpoint: str | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -186,18 +190,56 @@ def cv2_resize_area(a: np.ndarray, w: int, h: int) -> np.ndarray:
 
 
 class SegmenterForTraining(nn.Module):
-    """encoder -> prompt encoder -> decoder on a batch; returns ``(B, 1, S, S)`` logits."""
+    """encoder -> prompt encoder -> decoder (-> high-resolution head) on a batch.
 
-    def __init__(self, model: EdgeSAM):
+    Returns ``(B, 1, S, S)`` logit maps, the last one the final prediction: round 0 uses
+    the batch's prompts (a box, maybe sampled points); each of the
+    ``point_rounds`` later rounds adds one point drawn from the error of the
+    previous round's prediction against ``targets`` (SAM's interactive
+    training, :func:`~crackess.train.prompt_sampling.sample_error_points`).
+    The encoder runs once; only the prompt encoder, decoder and head repeat. With a head, the
+    first and last rounds return its full-resolution logits, the others the upsampled decoder's.
+    """
+
+    def __init__(self, model: EdgeSAM, hr_head: nn.Module | None = None, point_rounds: int = 0):
         super().__init__()
         self.model = model
+        self.hr_head = hr_head
+        self.point_rounds = int(point_rounds)
 
     def forward(self, images: torch.Tensor, boxes: torch.Tensor, points: torch.Tensor | None = None,
-                point_labels: torch.Tensor | None = None) -> torch.Tensor:
-        emb = self.model.image_encoder(images)
-        prompts = (points, point_labels) if points is not None else None
-        low, _ = self.model.decode(emb, points=prompts, boxes=boxes, multimask_output=False)
-        return F.interpolate(low, images.shape[-2:], mode="bilinear", align_corners=False)
+                point_labels: torch.Tensor | None = None, targets: torch.Tensor | None = None,
+                generator: torch.Generator | None = None) -> list[torch.Tensor]:
+        from .prompt_sampling import sample_error_points
+
+        if self.hr_head is not None:
+            emb, early = self.model.image_encoder.forward_with_early(images)
+        else:
+            emb, early = self.model.image_encoder(images), None
+        b = images.shape[0]
+        if points is None:
+            points = images.new_zeros(b, 0, 2)
+            point_labels = torch.zeros(b, 0, dtype=torch.long, device=images.device)
+        outs = []
+        rounds = self.point_rounds if targets is not None else 0
+        for r in range(rounds + 1):
+            prompts = (points, point_labels) if points.shape[1] else None
+            pp = getattr(self.hr_head, "point_prompt", None)
+            extra = pp(points, point_labels, images.shape[-1]) if (pp is not None and prompts) else None
+            low, _ = self.model.decode(emb, points=prompts, boxes=boxes, multimask_output=False, dense_extra=extra)
+            up = F.interpolate(low, images.shape[-2:], mode="bilinear", align_corners=False)
+            # The head is the costliest part at full resolution: it runs on the first and the last
+            # round (the box-only and the fully prompted masks the pipeline uses); the rounds in
+            # between train the decoder on its upsampled logits.
+            if self.hr_head is not None and r in (0, rounds):
+                outs.append(self.hr_head(images, early, low))
+            if self.hr_head is None or 0 < r < rounds:
+                outs.append(up)
+            if r < rounds:
+                pt, lb = sample_error_points(up.detach(), targets, generator=generator)
+                points = torch.cat([points, pt], 1)
+                point_labels = torch.cat([point_labels, lb], 1)
+        return outs
 
 
 def build_model(cfg: SegmenterTrainConfig, log) -> tuple[EdgeSAM, dict[str, int]]:
@@ -231,6 +273,18 @@ def build_model(cfg: SegmenterTrainConfig, log) -> tuple[EdgeSAM, dict[str, int]
         "trainable_total": trainable_parameter_count(model),
     }
     return model, counts
+
+
+def build_hr_head(cfg: SegmenterTrainConfig):
+    """The high-resolution mask head to train with the segmenter (``None`` unless asked for)."""
+    if not (cfg.hr_head or cfg.hr_checkpoint):
+        return None
+    from ..segment.hr_head import HRMaskHead
+
+    head = HRMaskHead.from_checkpoint(cfg.hr_checkpoint) if cfg.hr_checkpoint else HRMaskHead()
+    for p in head.parameters():
+        p.requires_grad_(True)
+    return head
 
 
 def summary_lines(cfg: SegmenterTrainConfig, counts: dict[str, int], n_train: int, n_val: int, dist: DistInfo) -> list[str]:
@@ -280,14 +334,23 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
     log = (lambda msg: print(msg, flush=True)) if dinfo.is_main else (lambda msg: None)
     out = prepare_run_dir(cfg.out) if dinfo.is_main else Path(cfg.out)
     seed_everything(cfg.seed)
-    train_ds = _dataset(cfg.data, cfg, default_train_augment() if cfg.augment else None)
-    val_ds = _dataset(cfg.val, cfg, None) if cfg.val else None
+    if cfg.point_rounds < 0 or cfg.point_rounds > 16:
+        raise InputError(f"point_rounds must be in 0..16, got {cfg.point_rounds}")
+    train_tf, val_tf = _transforms(cfg)
+    train_ds = _dataset(cfg.data, cfg, train_tf)
+    val_ds = _dataset(cfg.val, cfg, val_tf) if cfg.val else None
     model, counts = build_model(cfg, log)
     model.to(dinfo.device)
+    hr = build_hr_head(cfg)
+    if hr is not None:
+        hr.to(dinfo.device)
+        counts["hr_head_params"] = sum(p.numel() for p in hr.parameters())
     for line in summary_lines(cfg, counts, len(train_ds), len(val_ds) if val_ds else 0, dinfo):
         log(line)
 
     params = [p for p in model.parameters() if p.requires_grad]
+    if hr is not None:
+        params += list(hr.parameters())
     if not params:
         raise InputError("nothing to train: every parameter is frozen")
     optimizer = torch.optim.Adam(params, lr=cfg.lr, weight_decay=0.0)
@@ -304,13 +367,18 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
         if not ts:
             raise CheckpointError(f"{last_path} has no training state to resume from")
         _load_trainable(model, state["state_dict"])
+        if hr is not None:
+            hr_state = ts.get("hr_head")
+            if not isinstance(hr_state, dict):
+                raise CheckpointError(f"{last_path} was written without --hr-head; resume without it or start anew")
+            hr.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in hr_state.items()})
         optimizer.load_state_dict(ts["optimizer"])
         start_epoch, best = int(ts["epoch"]) + 1, float(ts["best"])
         log(f"resumed from {last_path} (epoch {ts['epoch']} done, best val dice {best:.4f})")
         if metrics_log is not None:
             metrics_log.truncate_after(ts["epoch"])
 
-    net: nn.Module = SegmenterForTraining(model)
+    net: nn.Module = SegmenterForTraining(model, hr, cfg.point_rounds)
     if dinfo.distributed:
         net = nn.parallel.DistributedDataParallel(
             net, device_ids=[dinfo.device.index] if dinfo.device.type == "cuda" else None,
@@ -329,6 +397,9 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
         sampler.set_epoch(epoch)
         train_ds.set_epoch(epoch)
         _set_train_mode(model, cfg)
+        if hr is not None:
+            hr.train()
+        gen = torch.Generator(device=dinfo.device).manual_seed(cfg.seed * 1000 + epoch)
         t0, seen, loss_sum, steps = time.perf_counter(), 0, 0.0, 0
         n_steps = len(loader) if cfg.max_steps is None else min(len(loader), cfg.max_steps)
         bar = tqdm(total=n_steps, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not (cfg.progress and dinfo.is_main),
@@ -340,8 +411,8 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
             seen_idx += [int(i) for i, _ in items]
             batch = make_batch(items, model, cfg.seed, epoch, cfg.box_jitter, dinfo.device, cfg.point_prompts)
             with torch.autocast(dinfo.device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
-                logits = net(batch.images, batch.boxes, batch.points, batch.point_labels)
-            loss = loss_fn(logits.float(), batch.targets)
+                outs = net(batch.images, batch.boxes, batch.points, batch.point_labels, batch.targets, gen)
+            loss = sum(loss_fn(o.float(), batch.targets) for o in outs) / len(outs)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"loss became {loss.item()} at epoch {epoch + 1} step {steps + 1}")
             optimizer.zero_grad(set_to_none=True)
@@ -367,7 +438,9 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
             train_loss = float(t) / dinfo.world_size
         row: dict[str, Any] = {"epoch": epoch, "train_loss": train_loss, "steps": steps,
                                "img_per_s": seen / max(time.perf_counter() - t0, 1e-9)}
-        if val_ds is not None and dinfo.is_main:
+        if val_ds is not None and dinfo.is_main and (cfg.native_crops or hr is not None):
+            row.update(validate_crops(model, hr, val_ds, cfg, dinfo.device))
+        elif val_ds is not None and dinfo.is_main:
             from .evaluate import evaluate_segmenter
 
             rep = evaluate_segmenter(model, val_ds, max_images=cfg.max_val, progress=False)
@@ -377,16 +450,23 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
             improved = val_dice > best
             best = max(best, val_dice)
             ckpt = _checkpoint(model, cfg, counts, epoch)
+            extra_state = {"hr_head": hr.state_dict()} if hr is not None else {}
             save_training_state(last_path, ckpt, {"optimizer": optimizer.state_dict(), "epoch": epoch, "best": best,
-                                                  "config": _plain(cfg)})
+                                                  "config": _plain(cfg), **extra_state})
+            if hr is not None:
+                hr.save(out / "hr_head_last.pt", meta={"epoch": epoch})
             if improved:
                 from ..weights import atomic_save
 
                 atomic_save(ckpt, best_path)
+                if hr is not None:
+                    hr.save(out / "hr_head_best.pt", meta={"epoch": epoch})
             metrics_log.append(row)
             log(f"epoch {epoch + 1}/{cfg.epochs}: loss {train_loss:.4f}" +
                 (f", val dice {row['val_dice_per_image']:.4f} (per image) / {row['val_dice_pooled']:.4f} (pooled)"
-                 if "val_dice_per_image" in row else ""))
+                 if "val_dice_pooled" in row else
+                 f", val dice {row['val_dice_per_image']:.4f} (per crop)" if "val_dice_per_image" in row else "") +
+                (f", with 4 oracle points {row['val_dice_oracle4']:.4f}" if "val_dice_oracle4" in row else ""))
         history.append(row)
         if dinfo.distributed:
             dist.barrier()
@@ -399,6 +479,50 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
 
         atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=1, default=str).encode())
     return summary
+
+
+def _transforms(cfg: SegmenterTrainConfig):
+    """Train and val transforms. With ``native_crops`` every sample is an ``img_size`` window at
+    (near) the image's own scale (train: scale jitter 0.75..1.33; val: scale 1, seeded windows), so
+    the model learns cracks at the width it will see in the pipeline's native-scale tiles."""
+    from ..data.augment import Compose, RandomScaleCrop
+
+    if not cfg.native_crops:
+        return (default_train_augment() if cfg.augment else None), None
+    train = default_train_augment(cfg.img_size) if cfg.augment else Compose([RandomScaleCrop(cfg.img_size)])
+    return train, Compose([RandomScaleCrop(cfg.img_size, scale=(1.0, 1.0))])
+
+
+@torch.no_grad()
+def validate_crops(model: EdgeSAM, hr, val_ds, cfg: SegmenterTrainConfig, device, points: int = 4
+                   ) -> dict[str, float]:
+    """Per-crop Dice on val windows: the box alone, and the box plus ``points`` oracle points drawn
+    from the ground-truth errors of the box-only mask (does the decoder listen to points?)."""
+    from .prompt_sampling import oracle_points
+
+    was = model.training
+    model.eval()
+    if hr is not None:
+        hr.eval()
+    n = len(val_ds) if cfg.max_val is None else min(cfg.max_val, len(val_ds))
+    gen = torch.Generator(device=device).manual_seed(1234)
+    dice_box, dice_orc = [], []
+    net = SegmenterForTraining(model, hr, 0)
+    for i in range(n):
+        batch = make_batch([(i, val_ds[i])], model, cfg.seed, 0, False, device)
+        if float(batch.targets.sum()) < 1:
+            continue
+        out0 = net(batch.images, batch.boxes)[-1]
+        pts, labs = oracle_points(out0, batch.targets, points, generator=gen)
+        out4 = net(batch.images, batch.boxes, pts, labs)[-1]
+        for out, acc in ((out0, dice_box), (out4, dice_orc)):
+            p, t = (out > 0).float(), (batch.targets > 0.5).float()
+            acc.append(float(2 * (p * t).sum() / (p.sum() + t.sum()).clamp(min=1)))
+    model.train(was)
+    if not dice_box:
+        return {}
+    return {"val_dice_per_image": float(np.mean(dice_box)), f"val_dice_oracle{points}": float(np.mean(dice_orc)),
+            "val_crops": len(dice_box)}
 
 
 def _dataset(spec, cfg: SegmenterTrainConfig, transform):
@@ -443,4 +567,5 @@ def _plain(cfg: SegmenterTrainConfig) -> dict:
     return out
 
 
-__all__ = ["SegmenterTrainConfig", "train_segmenter", "make_batch", "SegmenterForTraining", "build_model"]
+__all__ = ["SegmenterTrainConfig", "train_segmenter", "make_batch", "SegmenterForTraining", "build_model",
+           "build_hr_head", "validate_crops"]

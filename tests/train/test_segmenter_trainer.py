@@ -149,3 +149,34 @@ def test_point_prompts_lie_on_and_off_the_crack_inside_the_box():
     # an empty box gives no points
     _, labs = sample_points(t, np.array([5.0, 5.0, 5.0, 9.0]), 4, np.random.default_rng(0))
     assert (labs == -1).all()
+
+
+def test_native_crops_point_rounds_and_hr_head_train_and_resume(tmp_path, data_dir, one_thread):
+    """Native-scale windows, SAM-style error-point rounds and the high-resolution head in one run:
+    the head is written next to the segmenter, a resumed run picks it up, and validation reports the
+    box-only and oracle-point Dice."""
+    from crackess.data.datasets import open_dataset
+    from crackess.segment.hr_head import HRMaskHead
+
+    ds = open_dataset(SET, data_root=data_dir)
+    ds.pairs = ds.pairs[:4]
+    val = open_dataset("uav_crack_kaggle:val", data_root=data_dir)
+    val.pairs = val.pairs[:3]
+    out = tmp_path / "run"
+    kw = dict(data=ds, val=val, out=str(out), mode="full", batch_size=2, lr=5e-4, img_size=64, max_steps=2,
+              native_crops=True, point_rounds=2, point_prompts=2, hr_head=True, progress=False)
+    first = train_segmenter(SegmenterTrainConfig(epochs=1, **kw))
+    row = first["history"][0]
+    assert {"val_dice_per_image", "val_dice_oracle4"} <= set(row)
+    assert 0 <= row["val_dice_per_image"] <= 1 and 0 <= row["val_dice_oracle4"] <= 1
+    head = HRMaskHead.from_checkpoint(out / "hr_head_last.pt")
+    assert head.out.weight.abs().sum() > 0                   # it was trained, not left at its zero start
+    second = train_segmenter(SegmenterTrainConfig(epochs=2, resume=True, **kw))
+    assert second["epochs_run"] == 1 and second["history"][0]["epoch"] == 1
+    # a run written without the head cannot be resumed with one
+    plain = dict(kw, hr_head=False, out=str(tmp_path / "plain"))
+    train_segmenter(SegmenterTrainConfig(epochs=1, **plain))
+    from crackess.errors import CheckpointError
+
+    with pytest.raises(CheckpointError, match="hr-head"):
+        train_segmenter(SegmenterTrainConfig(epochs=2, resume=True, **dict(plain, hr_head=True)))
