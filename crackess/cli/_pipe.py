@@ -3,6 +3,17 @@
 from __future__ import annotations
 
 
+def _downscale(v: str):
+    import argparse
+
+    if v.lower() == "none":
+        return None
+    try:
+        return float(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'none', got {v!r}") from None
+
+
 def add_pipeline_args(p) -> None:
     p.add_argument("--points", type=int, default=4, choices=[0, 2, 4, 6], help="CMRM points (0: no refinement)")
     p.add_argument("--segmenter", help="EdgeSAM checkpoint (default: the shipped weights)")
@@ -10,6 +21,13 @@ def add_pipeline_args(p) -> None:
     p.add_argument("--kernel-head", help="CMRM kernel head checkpoint")
     p.add_argument("--lora", help="ConvLoRA adapters to merge into --segmenter")
     p.add_argument("--img-size", type=int, help="segmenter input side")
+    p.add_argument("--hr-head", help="high-resolution mask head file (default: the shipped one, if any)")
+    p.add_argument("--max-downscale", type=_downscale, default=1.0, metavar="F|none",
+                   help="segment in native-scale tiles of IMG_SIZE * F pixels, so no crack is shrunk by more "
+                        "than F (default 1); 'none': the paper's layout, whole image and boxes resized")
+    p.add_argument("--det-tile", type=int,
+                   help="sliced detection on tiles of this many pixels (default: the detector file's; 0: the "
+                        "whole frame)")
     p.add_argument("--max-boxes", type=int, default=32)
     p.add_argument("--conf", type=float,
                    help="detector confidence threshold (default: the shipped detector's, else 0.25)")
@@ -21,9 +39,13 @@ def add_pipeline_args(p) -> None:
 def build_pipeline(args):
     from ..pipeline import Pipeline
 
-    kw = dict(max_boxes=args.max_boxes, device=args.device)
+    kw = dict(max_boxes=args.max_boxes, device=args.device, max_downscale=args.max_downscale)
     if args.conf is not None:
         kw["conf"] = args.conf
+    if args.det_tile is not None:
+        kw["det_tile"] = args.det_tile
+    if args.hr_head:
+        kw["hr_head"] = args.hr_head
     if args.segmenter:
         return Pipeline.from_checkpoints(args.segmenter, args.detector, args.kernel_head, lora=args.lora,
                                          points=args.points, img_size=args.img_size, **kw)

@@ -7,17 +7,21 @@ def register(sub) -> None:
     p = sub.add_parser("weights", help="package trained weights for shipping (fp16, no optimizer state)")
     kinds = p.add_subparsers(dest="weights_cmd", metavar="{pack,info}")
     kinds.required = True
-    k = kinds.add_parser("pack", help="write segmenter.pt / detector.pt / kernel_head.pt into a folder",
+    k = kinds.add_parser("pack", help="write segmenter.pt / detector.pt / kernel_head.pt / hr_head.pt into a folder",
                          description="Reads training checkpoints (best.pt of crackess train ...), keeps only the "
                                      "weights and the model config, stores floats as fp16, and sets the "
                                      "segmenter's fusion upsampling (bilinear: what the exported graph uses).")
     k.add_argument("--segmenter", required=True)
     k.add_argument("--detector", required=True)
     k.add_argument("--kernel-head")
+    k.add_argument("--hr-head", help="high-resolution mask head (hr_head_best.pt of crackess train segmenter --hr-head)")
     k.add_argument("--out", required=True, help="output folder (e.g. crackess/weights)")
     k.add_argument("--upsample", default="bilinear", choices=["bilinear", "bicubic"])
     k.add_argument("--fp32", action="store_true", help="keep float32")
     k.add_argument("--conf", type=float, help="detector confidence threshold Pipeline.from_pretrained should use")
+    k.add_argument("--tile", type=int,
+                   help="sliced-detection tile (original pixels) Pipeline.from_pretrained should use: the side "
+                        "at which a frame has the scale of the detector's training images")
     k.set_defaults(func=run_pack)
     i = kinds.add_parser("info", help="print what a weights folder holds")
     i.add_argument("folder", nargs="?", help="default: the shipped crackess/weights")
@@ -34,6 +38,7 @@ def run_pack(args) -> int:
     from pathlib import Path
 
     from ..detect import YOLOv8
+    from ..errors import InputError
     from ..refine.kernel_head import KernelHead
     from ..segment import EdgeSAM
     from ..weights import atomic_save, ensure_writable_dir, make_checkpoint, read_checkpoint
@@ -47,10 +52,19 @@ def run_pack(args) -> int:
     det_meta = _meta(read_checkpoint(args.detector))
     if args.conf is not None:
         det_meta["conf"] = float(args.conf)
+    if args.tile is not None:
+        if not 32 <= args.tile <= 8192:
+            raise InputError(f"--tile must be in [32, 8192], got {args.tile}")
+        det_meta["tile"] = int(args.tile)
     atomic_save(make_checkpoint("yolov8", det.state_dict(), det.config, det_meta, half=half), out / "detector.pt")
     if args.kernel_head:
         head = KernelHead.from_checkpoint(args.kernel_head)
         head.save(out / "kernel_head.pt", meta=_meta(read_checkpoint(args.kernel_head)))
+    if args.hr_head:
+        from ..segment.hr_head import HRMaskHead
+
+        hr = HRMaskHead.from_checkpoint(args.hr_head)
+        hr.save(out / "hr_head.pt", half=half, meta=_meta(read_checkpoint(args.hr_head)))
     for f in sorted(Path(out).glob("*.pt")):
         print(f"{f}: {f.stat().st_size / 1e6:.2f} MB")
     return 0

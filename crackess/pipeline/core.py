@@ -38,6 +38,75 @@ from ..segment.transforms import get_preprocess_shape, postprocess_masks
 FILL_LOGIT = -20.0  # logit of "certainly background" outside every box
 
 
+def tile_starts(length: int, tile: int, overlap: int) -> list[int]:
+    """Start offsets of tiles of side ``tile`` covering ``[0, length)`` with at least ``overlap``
+    pixels shared by neighbours, spread evenly so the last tile ends at ``length``.
+
+    Depends only on sizes, so an exported graph holds a fixed grid. ``length <= tile`` gives one
+    tile at 0 (it then extends past the image; crops sample zeros there)."""
+    if tile < 1 or not 0 <= overlap < tile:
+        raise ValueError(f"need tile >= 1 and 0 <= overlap < tile, got {tile}, {overlap}")
+    if length <= tile:
+        return [0]
+    n = -(-(length - overlap) // (tile - overlap))  # ceil
+    n = max(n, 2)
+    return [round(i * (length - tile) / (n - 1)) for i in range(n)]
+
+
+def frame_tiles(image_hw: tuple[int, int], tile: int, overlap: int) -> list[tuple[int, int, int, int]]:
+    """The ``(x0, y0, x1, y1)`` tiles of a frame, row-major, original pixels (clipped to the frame)."""
+    h, w = image_hw
+    return [(x, y, min(x + tile, w), min(y + tile, h))
+            for y in tile_starts(h, tile, overlap) for x in tile_starts(w, tile, overlap)]
+
+
+def tile_prompts(boxes: torch.Tensor, tiles: torch.Tensor, box_valid: torch.Tensor | None = None,
+                 min_side: float = 4.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """One box prompt per tile: the bounding box of every box's part inside the tile.
+
+    Args:
+        boxes: ``(K, 4)`` XYXY original pixels; ``box_valid (K,)`` bool leaves rows out.
+        tiles: ``(N, 4)`` XYXY original pixels.
+        min_side: a box must overlap a tile by this many pixels on both axes to count.
+
+    Returns:
+        ``prompts (N, 4)`` original pixels (the tile itself where nothing overlaps) and
+        ``active (N,)`` bool: the tile holds part of some box.
+    """
+    b, t = boxes[None], tiles[:, None]                                           # (1, K, 4), (N, 1, 4)
+    x0 = torch.maximum(b[..., 0], t[..., 0])
+    y0 = torch.maximum(b[..., 1], t[..., 1])
+    x1 = torch.minimum(b[..., 2], t[..., 2])
+    y1 = torch.minimum(b[..., 3], t[..., 3])
+    hit = ((x1 - x0) >= min_side) & ((y1 - y0) >= min_side)                      # (N, K)
+    if box_valid is not None:
+        hit = hit & box_valid[None]
+    big = torch.tensor(1e9, dtype=boxes.dtype, device=boxes.device)
+    ux0 = torch.where(hit, x0, big).amin(1)
+    uy0 = torch.where(hit, y0, big).amin(1)
+    ux1 = torch.where(hit, x1, -big).amax(1)
+    uy1 = torch.where(hit, y1, -big).amax(1)
+    active = hit.any(1)
+    union = torch.stack([ux0, uy0, ux1, uy1], 1)
+    return torch.where(active[:, None], union, tiles), active
+
+
+def inside_any_box(boxes: torch.Tensor, image_hw: tuple[int, int], valid: torch.Tensor | None = None
+                   ) -> torch.Tensor:
+    """``(H, W)`` bool: the pixel centre lies in at least one of the ``(K, 4)`` boxes (original pixels)."""
+    h, w = image_hw
+    ys = torch.arange(h, device=boxes.device, dtype=boxes.dtype) + 0.5
+    xs = torch.arange(w, device=boxes.device, dtype=boxes.dtype) + 0.5
+    out = torch.zeros(h, w, dtype=torch.bool, device=boxes.device)
+    for i in range(boxes.shape[0]):
+        iy = (ys >= boxes[i, 1]) & (ys < boxes[i, 3])
+        ix = (xs >= boxes[i, 0]) & (xs < boxes[i, 2])
+        if valid is not None:
+            iy = iy & valid[i]
+        out = out | (iy[:, None] & ix[None, :])
+    return out
+
+
 def letterbox_tensor(image: torch.Tensor, lb: Letterbox) -> torch.Tensor:
     """``(1, 3, H, W)`` RGB 0..255 -> the detector input ``(1, 3, Hi, Wi)`` in 0..1.
 
@@ -100,6 +169,34 @@ def paste_full_max(low_res: torch.Tensor, input_hw: tuple[int, int], image_hw: t
     return out.expand(*image_hw)
 
 
+def paste_tiles_windowed(maps: torch.Tensor, tiles: torch.Tensor, size: int, image_hw: tuple[int, int],
+                         rois: torch.Tensor) -> torch.Tensor:
+    """Eager twin of ``paste_crops_max`` + ``inside_any_box`` for tile maps ``(N, 1, R, R)``:
+    each tile touches only its own window of the ``(H, W)`` frame, so the cost is the tiles' area,
+    not ``N x H x W``. Where a tile is not at scale 1 (a frame smaller than one tile on both
+    sides) it falls back to the general paste. Equal to the general form (tested)."""
+    h, w = image_hw
+    scale = crop_scale(tiles, size) * (maps.shape[-1] / size)          # map px per original px
+    if not bool(torch.all(scale == 1)):
+        out = paste_crops_max(maps, tiles, size, image_hw, fill=FILL_LOGIT)
+        return torch.where(inside_any_box(rois, image_hw), out, out.new_tensor(FILL_LOGIT))
+    out = maps.new_full((h, w), FILL_LOGIT)
+    for (x0, y0, x1, y1), m in zip(tiles.round().long().tolist(), maps[:, 0]):
+        win = out[y0:y1, x0:x1]
+        torch.maximum(win, m[: y1 - y0, : x1 - x0], out=win)
+    inside = torch.zeros(h, w, dtype=torch.bool, device=maps.device)
+    ys = torch.arange(h, device=maps.device, dtype=rois.dtype) + 0.5
+    xs = torch.arange(w, device=maps.device, dtype=rois.dtype) + 0.5
+    for bx0, by0, bx1, by1 in rois.tolist():
+        # the pixels whose centres lie in the box: the same rule as inside_any_box
+        r0, r1 = int(torch.searchsorted(ys, torch.tensor(by0, dtype=ys.dtype))), \
+            int(torch.searchsorted(ys, torch.tensor(by1, dtype=ys.dtype)))
+        c0, c1 = int(torch.searchsorted(xs, torch.tensor(bx0, dtype=xs.dtype))), \
+            int(torch.searchsorted(xs, torch.tensor(bx1, dtype=xs.dtype)))
+        inside[r0:r1, c0:c1] = True
+    return torch.where(inside, out, out.new_tensor(FILL_LOGIT))
+
+
 @dataclass
 class Segmented:
     """What :meth:`PipelineCore.segment` returns for ``K`` boxes of one image.
@@ -111,6 +208,14 @@ class Segmented:
     CMRM's prompts in original pixels (0 where unused); ``labels (K, P)``:
     1 positive, 0 negative, -1 unused. ``input_hw``: the full image's size in
     its model frame.
+
+    Tiled segmentation (:meth:`PipelineCore.segment_tiles`) fills the
+    ``tile*`` fields instead: ``tiles (N, 4)`` original pixels, ``tile_valid
+    (N,)``, ``tile_initial`` / ``tile_final (N, 1, R, R)`` logits in each
+    tile's model frame (``R = S`` with the high-resolution head, else
+    ``S / 4``) before and after CMRM; ``rois`` then are the tiles, ``points``
+    and ``labels`` are per tile, and ``box_rois``/``box_valid`` are the
+    enlarged boxes outside which the frame is background.
     """
 
     low_full: torch.Tensor
@@ -119,6 +224,17 @@ class Segmented:
     points: torch.Tensor
     labels: torch.Tensor
     input_hw: tuple[int, int]
+    tiles: torch.Tensor | None = None
+    tile_valid: torch.Tensor | None = None
+    tile_initial: torch.Tensor | None = None
+    tile_final: torch.Tensor | None = None
+    box_rois: torch.Tensor | None = None
+    box_valid: torch.Tensor | None = None
+
+    @property
+    def tiled(self) -> bool:
+        """Segmented in native-scale tiles (:meth:`PipelineCore.segment_tiles`)."""
+        return self.tiles is not None
 
 
 class PipelineCore(nn.Module):
@@ -133,13 +249,18 @@ class PipelineCore(nn.Module):
     """
 
     def __init__(self, segmenter: EdgeSAM, refiner: CrackMaskRefiner, detector: nn.Module | None = None,
-                 postprocess: nn.Module | None = None, det_imgsz: int = 640):
+                 postprocess: nn.Module | None = None, det_imgsz: int = 640, det_tile: int = 0,
+                 seg_tile: int = 0, hr_head: nn.Module | None = None, tile_batch: int = 16):
         super().__init__()
         self.segmenter = segmenter
         self.refiner = refiner
         self.detector = detector
         self.postprocess = postprocess
         self.det_imgsz = int(det_imgsz)
+        self.det_tile = int(det_tile)
+        self.seg_tile = int(seg_tile)
+        self.hr_head = hr_head
+        self.tile_batch = max(int(tile_batch), 1)
 
     @property
     def points(self) -> int:
@@ -151,6 +272,8 @@ class PipelineCore(nn.Module):
     def detect(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(1, 3, H, W)`` -> ``boxes (K, 4)`` original pixels (zeros in unused rows),
         ``scores (K,)`` descending (0 unused), ``valid (K,)`` bool (valid rows first)."""
+        if self.det_tile > 0:
+            return self.detect_sliced(image)
         lb = self.letterbox(image.shape[-2:])
         raw = self.detector(letterbox_tensor(image, lb))
         boxes, scores, _, num, _ = self.postprocess.tensors(raw.float())
@@ -159,7 +282,38 @@ class PipelineCore(nn.Module):
         boxes = boxes_to_original(boxes[0], lb) * valid[:, None].to(boxes.dtype)
         return boxes, scores[0], valid
 
-    def segment(self, image: torch.Tensor, boxes: torch.Tensor) -> Segmented:
+    def detect_sliced(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sliced detection: overlapping ``det_tile`` tiles (20 % overlap), each resized to the
+        detector's input, all in one batch; their raw predictions are moved to original pixels and
+        merged by one NMS over every tile. Same outputs as :meth:`detect`.
+
+        A thin crack in a 1920-pixel frame shrunk to 320 pixels is under one pixel wide; in a
+        448-pixel tile it keeps the width the detector was trained on. The grid depends only on
+        the frame size, so the exported graph holds a fixed tile batch.
+        """
+        h, w = int(image.shape[-2]), int(image.shape[-1])
+        t, d = self.det_tile, self.det_imgsz
+        ph, pw = max(0, t - h), max(0, t - w)
+        x = F.pad(image, (0, pw, 0, ph), value=float(PAD_VALUE)) if (ph or pw) else image
+        tiles = frame_tiles((h + ph, w + pw), t, round(0.2 * t))
+        crops = torch.cat([x[..., y0:y1, x0:x1] for x0, y0, x1, y1 in tiles], 0)     # (N, 3, t, t)
+        if t != d:
+            crops = F.interpolate(crops, size=(d, d), mode="bilinear", align_corners=False)
+        raw = self.detector(crops / 255.0).float()                                    # (N, 4 + nc, A)
+        g = t / d
+        off = torch.tensor([[x0, y0] for x0, y0, _, _ in tiles], dtype=raw.dtype, device=raw.device)
+        xy = raw[:, 0:2] * g + off[:, :, None]
+        raw = torch.cat([xy, raw[:, 2:4] * g, raw[:, 4:]], 1)
+        n, c, a = raw.shape
+        merged = raw.transpose(0, 1).reshape(1, c, n * a)
+        boxes, scores, _, num, _ = self.postprocess.tensors(merged)
+        k = scores.shape[1]
+        valid = torch.arange(k, device=scores.device) < num[0]
+        x1, y1, x2, y2 = boxes[0].unbind(-1)
+        boxes = torch.stack([x1.clamp(0, w), y1.clamp(0, h), x2.clamp(0, w), y2.clamp(0, h)], -1)
+        return boxes * valid[:, None].to(boxes.dtype), scores[0], valid
+
+    def segment(self, image: torch.Tensor, boxes: torch.Tensor, valid: torch.Tensor | None = None) -> Segmented:
         """Segment ``K`` boxes ``(K, 4)`` (original pixels) of ``image (1, 3, H, W)``.
 
         The full image goes through the encoder once and all boxes through
@@ -168,6 +322,9 @@ class PipelineCore(nn.Module):
         the encoder in one call and the decoder in one call (``M'``), and
         CMRM refines them.
         """
+        if self.seg_tile > 0:
+            # eager calls pass the valid rows only and skip empty tiles; the traced graph masks them
+            return self.segment_tiles(image, boxes, valid, active_only=valid is None)
         seg = self.segmenter
         h, w = int(image.shape[-2]), int(image.shape[-1])
         s, low = seg.img_size, seg.img_size // 4
@@ -194,10 +351,105 @@ class PipelineCore(nn.Module):
         pts = torch.where(labels[..., None] >= 0, pts, torch.zeros_like(pts))
         return Segmented(low_full, out.low_res, rois, pts, labels, (nh, nw))
 
+    def segment_tiles(self, image: torch.Tensor, boxes: torch.Tensor, box_valid: torch.Tensor | None = None,
+                      active_only: bool = True) -> Segmented:
+        """Native-scale segmentation: the frame is cut into a fixed grid of ``seg_tile`` tiles,
+        each encoded at the segmenter's input size ``S`` (so no crack is shrunk by more than
+        ``seg_tile / S``), and prompted with the bounding box of the boxes' parts inside it.
+
+        ``M`` (the initial mask of CMRM) is the whole frame segmented at ``S`` and mapped
+        into each tile; ``M'`` is the tile's own box-prompted mask; CMRM's points then prompt
+        the tile again. With a high-resolution head, masks come back at ``S`` per tile
+        (native pixels when ``seg_tile == S``). ``active_only`` (eager calls) encodes only
+        tiles that hold part of a box; the exported graph encodes every tile and masks the rest.
+        """
+        seg = self.segmenter
+        h, w = int(image.shape[-2]), int(image.shape[-1])
+        s, low = seg.img_size, seg.img_size // 4
+        p = self.points
+        grid = frame_tiles((h, w), self.seg_tile, max(self.seg_tile // 8, 1))
+        tiles = torch.tensor(grid, dtype=boxes.dtype, device=boxes.device)
+        prompts, active = tile_prompts(boxes, tiles, box_valid)
+        box_rois = enlarge_boxes(boxes, (h, w))
+        if active_only:
+            tiles, prompts, active = tiles[active], prompts[active], active[active]
+        n = tiles.shape[0]
+        nh, nw = model_input_hw(h, w, s)
+        res = s if self.hr_head is not None else low
+        if n == 0:
+            z = image.new_zeros(0, 1, res, res)
+            return Segmented(image.new_zeros(0, 1, low, low), None, tiles, boxes.new_zeros(0, p, 2),
+                             torch.zeros(0, p, dtype=torch.long, device=boxes.device), (nh, nw), tiles, active,
+                             z, z, box_rois, box_valid)
+        full_map = None
+        if p > 0:
+            emb_full = seg.image_encoder(seg.preprocess(resize_longest_tensor(image, s)))
+            scale = torch.tensor([nw / w, nh / h, nw / w, nh / h], device=boxes.device, dtype=boxes.dtype)
+            low_full_k, _ = seg.decode(emb_full, boxes=boxes * scale, multimask_output=False)   # (K, 1, L, L)
+            if box_valid is not None:
+                low_full_k = torch.where(box_valid[:, None, None, None], low_full_k,
+                                         low_full_k.new_tensor(FILL_LOGIT))
+            full_map = low_full_k.amax(0, keepdim=True)                                    # M of the frame
+        # Eager calls bound memory by running tiles in chunks (a 3500 x 2000 frame has up to 144
+        # tiles, and the head's full-resolution features of all of them at once take gigabytes);
+        # the traced graph runs them as one batch.
+        step = self.tile_batch if active_only else n
+        parts = [self._tiles_forward(image, tiles[i:i + step], prompts[i:i + step], full_map, (nh, nw), (h, w))
+                 for i in range(0, n, step)]
+        low_full, final_low, initial, final, pts, labels = (torch.cat(t, 0) for t in zip(*parts))
+        return Segmented(low_full, final_low if p > 0 else None, tiles, pts, labels, (nh, nw), tiles, active,
+                         initial, final, box_rois, box_valid)
+
+    def _tiles_forward(self, image, tiles, prompts, full_map, input_hw, image_hw):
+        """One batch of tiles: ``(M, refined low-res, initial, final, points, labels)``."""
+        seg, p = self.segmenter, self.points
+        s, low = seg.img_size, seg.img_size // 4
+        nw, w = input_hw[1], image_hw[1]
+        n = tiles.shape[0]
+        crops = crop_images(image, tiles, s)
+        x = (crops - seg.pixel_mean) / seg.pixel_std * crop_valid_mask(tiles, s)
+        emb, early = seg.image_encoder.forward_with_early(x)                              # one call, n tiles
+        cboxes = boxes_to_crop_frame(prompts, tiles, s)
+        m2, _ = seg.decode(emb, boxes=cboxes, multimask_output=False)                     # M', (n, 1, L, L)
+        pts = tiles.new_zeros(n, 0, 2)
+        labels = torch.zeros(n, 0, dtype=torch.long, device=tiles.device)
+        final_low, low_full = m2, m2
+        if p > 0:
+            m = sample_into_crops(full_map, tiles, s, low, src_scale=(nw / w) * low / s, fill=FILL_LOGIT)
+            out = self.refiner(emb, cboxes, m, m2)
+            final_low, low_full = out.low_res, m
+            labels = out.prompts.labels
+            cs = crop_scale(tiles, s)[:, None, None]
+            pts = out.points_model / cs + tiles[:, None, :2]
+            pts = torch.where(labels[..., None] >= 0, pts, torch.zeros_like(pts))
+        if self.hr_head is not None:
+            if p > 0:
+                hr = self.hr_head(torch.cat([x, x], 0), torch.cat([early, early], 0), torch.cat([m2, final_low], 0))
+                initial, final = hr[:n], hr[n:]
+            else:
+                initial = final = self.hr_head(x, early, m2)
+        else:
+            initial, final = m2, final_low
+        return low_full, final_low, initial, final, pts, labels
+
+    def paste_tiles(self, segd: Segmented, image_hw: tuple[int, int], refined: bool = True) -> torch.Tensor:
+        """``(H, W)`` logits of a tiled segmentation: the maximum over tiles, background outside
+        every enlarged box."""
+        maps = segd.tile_final if refined else segd.tile_initial
+        tracing = torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
+        if not tracing and segd.box_valid is None:
+            return paste_tiles_windowed(maps, segd.tiles, self.segmenter.img_size, image_hw, segd.box_rois)
+        out = paste_crops_max(maps, segd.tiles, self.segmenter.img_size, image_hw, segd.tile_valid,
+                              fill=FILL_LOGIT)
+        inside = inside_any_box(segd.box_rois, image_hw, segd.box_valid)
+        return torch.where(inside, out, out.new_tensor(FILL_LOGIT))
+
     def paste(self, segd: Segmented, image_hw: tuple[int, int], valid: torch.Tensor | None = None,
               refined: bool = True, chunk: int = 1) -> torch.Tensor:
         """The ``(H, W)`` crack logits of the whole image: the maximum over boxes of the
         refined crop masks (``refined`` and ``points > 0``) or of the initial masks."""
+        if segd.tiled:
+            return self.paste_tiles(segd, image_hw, refined)
         if refined and segd.crop_logits is not None:
             return paste_crops_max(segd.crop_logits, segd.rois, self.segmenter.img_size, image_hw, valid,
                                    fill=FILL_LOGIT)
@@ -205,4 +457,5 @@ class PipelineCore(nn.Module):
 
 
 __all__ = ["PipelineCore", "Segmented", "letterbox_tensor", "resize_longest_tensor",
-           "paste_full_max", "model_input_hw", "FILL_LOGIT"]
+           "paste_full_max", "model_input_hw", "FILL_LOGIT", "tile_starts", "frame_tiles", "tile_prompts",
+           "inside_any_box", "paste_tiles_windowed"]

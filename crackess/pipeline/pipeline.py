@@ -34,7 +34,8 @@ from .core import PipelineCore
 from .result import Crack, CrackResult, measure_mask
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
-SHIPPED = {"detector": "detector.pt", "segmenter": "segmenter.pt", "kernel_head": "kernel_head.pt"}
+SHIPPED = {"detector": "detector.pt", "segmenter": "segmenter.pt", "kernel_head": "kernel_head.pt",
+           "hr_head": "hr_head.pt"}
 
 
 class Pipeline:
@@ -53,13 +54,28 @@ class Pipeline:
             pasted one at a time.
         min_crack_area: instances smaller than this many pixels are not measured.
         fallback: a crop where CMRM finds no point keeps ``"initial"`` (``M``, the
-            paper) or ``"recrop"`` (``M'``); see :class:`CrackMaskRefiner`.
+            paper) or ``"recrop"`` (``M'``); see :class:`CrackMaskRefiner`. ``None`` (default):
+            ``"recrop"`` with native-scale tiles, where ``M`` is the whole frame shrunk to the
+            model size and far coarser than the tile's own ``M'``; ``"initial"`` in the paper's
+            layout.
+        max_downscale: segment at (near) native scale: the frame is cut into tiles of
+            ``img_size * max_downscale`` original pixels, so no crack is shrunk by more than
+            this factor (default 1: native pixels). ``None`` is the paper's layout: the whole
+            image and each enlarged box are resized to ``img_size``, however large.
+        det_tile: sliced detection: the detector runs on overlapping tiles of this many
+            original pixels (resized to its input) and their boxes are merged by NMS.
+            ``None`` takes the detector file's ``tile`` (or its input size); 0 runs it once on
+            the whole letterboxed frame.
+        hr_head: a :class:`~crackess.segment.HRMaskHead` that predicts each tile's mask at full
+            tile resolution; without one, masks are the decoder's ``img_size / 4`` grid
+            upsampled. Used with ``max_downscale`` only.
     """
 
     def __init__(self, segmenter: EdgeSAM, detector=None, kernel_head: KernelHead | None = None, points: int = 4, *,
                  max_boxes: int = 32, conf: float = 0.25, iou: float = 0.7, det_imgsz: int | None = None,
                  fixed_kernel: int = 5, device: str | torch.device = "cpu", paste_chunk: int = 8,
-                 min_crack_area: int = 16, merge_gap: int = 0, fallback: str = "initial"):
+                 min_crack_area: int = 16, merge_gap: int = 0, fallback: str | None = None,
+                 max_downscale: float | None = 1.0, det_tile: int | None = None, hr_head=None):
         if not isinstance(segmenter, EdgeSAM):
             raise InputError(f"segmenter must be an EdgeSAM, got {type(segmenter).__name__}")
         if points not in (0, 2, 4, 6):
@@ -72,6 +88,8 @@ class Pipeline:
         self.kernel_head = kernel_head.to(self.device).eval() if kernel_head is not None else None
         self.points = points
         self.fixed_kernel = fixed_kernel
+        if fallback is None:
+            fallback = "initial" if max_downscale is None else "recrop"
         self.refiner = CrackMaskRefiner(self.segmenter, points=points, kernel_head=self.kernel_head,
                                         fixed_kernel=fixed_kernel, fallback=fallback)
         self.fallback = fallback
@@ -81,7 +99,24 @@ class Pipeline:
 
             post = YOLOv8Postprocess(conf, iou, max_boxes)
         imgsz = det_imgsz or (getattr(self.detector, "imgsz", None) or 640)
-        self.core = PipelineCore(self.segmenter, self.refiner, self.detector, post, imgsz)
+        if max_downscale is not None and not (isinstance(max_downscale, (int, float)) and 0.25 <= max_downscale <= 16):
+            raise InputError(f"max_downscale must be a number in [0.25, 16] or None, got {max_downscale!r}")
+        seg_tile = 0 if max_downscale is None else max(32, int(round(segmenter.img_size * max_downscale)))
+        if det_tile is None:
+            det_tile = int(getattr(self.detector, "tile", 0) or imgsz) if self.detector is not None else 0
+        if not isinstance(det_tile, int) or isinstance(det_tile, bool) or not 0 <= det_tile <= 8192:
+            raise InputError(f"det_tile must be an integer in [0, 8192] (0: whole frame), got {det_tile!r}")
+        if hr_head is not None:
+            from ..segment.hr_head import HRMaskHead
+
+            if not isinstance(hr_head, HRMaskHead):
+                raise InputError(f"hr_head must be an HRMaskHead, got {type(hr_head).__name__}")
+            hr_head = hr_head.to(self.device).eval()
+        self.hr_head, self.max_downscale, self.det_tile = hr_head, max_downscale, det_tile
+        if hr_head is not None and hr_head.point_prompt is not None:
+            self.refiner.point_prompt = hr_head.point_prompt
+        self.core = PipelineCore(self.segmenter, self.refiner, self.detector, post, imgsz, det_tile=det_tile,
+                                 seg_tile=seg_tile, hr_head=hr_head)
         self.max_boxes, self.conf, self.iou, self.det_imgsz = max_boxes, conf, iou, det_imgsz
         self.paste_chunk, self.min_crack_area, self.merge_gap = max(1, paste_chunk), min_crack_area, merge_gap
 
@@ -89,9 +124,11 @@ class Pipeline:
     @classmethod
     def from_checkpoints(cls, segmenter: str | os.PathLike, detector: str | os.PathLike | None = None,
                          kernel_head: str | os.PathLike | None = None, lora: str | os.PathLike | None = None,
-                         points: int = 4, img_size: int | None = None, **kw) -> "Pipeline":
+                         points: int = 4, img_size: int | None = None, hr_head: str | os.PathLike | None = None,
+                         **kw) -> "Pipeline":
         """Build from files: official ``edge_sam.pth`` or crackess segmenter files, a YOLOv8
-        ``best.pt`` (or state dict), an optional kernel head and ConvLoRA adapters."""
+        ``best.pt`` (or state dict), an optional kernel head, ConvLoRA adapters and
+        high-resolution mask head (``hr_head.pt``)."""
         seg = EdgeSAM.from_checkpoint(segmenter, img_size=img_size)
         if lora is not None:
             from ..layers.lora import load_lora_adapters, merge_conv_lora
@@ -104,6 +141,10 @@ class Pipeline:
 
             det = YOLOv8.from_checkpoint(detector)
         head = KernelHead.from_checkpoint(kernel_head) if kernel_head is not None else None
+        if hr_head is not None:
+            from ..segment.hr_head import HRMaskHead
+
+            kw["hr_head"] = hr_head if isinstance(hr_head, HRMaskHead) else HRMaskHead.from_checkpoint(hr_head)
         return cls(seg, det, head, points, **kw)
 
     @classmethod
@@ -111,7 +152,7 @@ class Pipeline:
         """The weights shipped in ``crackess/weights/`` (see its model card)."""
         folder = Path(weights_dir) if weights_dir else WEIGHTS_DIR
         paths = {k: folder / v for k, v in SHIPPED.items()}
-        missing = [str(p.name) for k, p in paths.items() if k != "kernel_head" and not p.exists()]
+        missing = [str(p.name) for k, p in paths.items() if k in ("detector", "segmenter") and not p.exists()]
         if missing:
             raise CheckpointError(f"shipped weights not found in {folder}: {', '.join(missing)}. Train your own "
                                   "(docs/finetuning.md, docs/detector.md) and use Pipeline.from_checkpoints")
@@ -123,6 +164,15 @@ class Pipeline:
             conf = read_checkpoint(paths["detector"]).get("meta", {}).get("conf")
             if isinstance(conf, float) and 0 < conf < 1:
                 kw["conf"] = conf
+        if "det_tile" not in kw:
+            # and the tile size at which its training images' scale is matched (sliced detection)
+            from ..weights import read_checkpoint
+
+            tile = read_checkpoint(paths["detector"]).get("meta", {}).get("tile")
+            if isinstance(tile, int) and not isinstance(tile, bool) and 32 <= tile <= 8192:
+                kw["det_tile"] = tile
+        if "hr_head" not in kw and paths["hr_head"].exists():
+            kw["hr_head"] = paths["hr_head"]
         return cls.from_checkpoints(paths["segmenter"], paths["detector"], head, points=points, **kw)
 
     # ------------------------------------------------------------------ calling

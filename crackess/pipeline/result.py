@@ -48,8 +48,10 @@ class CrackResult:
         initial_mask: ``(H, W)`` bool, the segmentation before CMRM.
         boxes: ``(K, 4)`` float32 XYXY box prompts (detector or given).
         scores: ``(K,)`` detector scores (1.0 for given boxes).
-        points: ``(K, P, 2)`` CMRM point prompts ``(x, y)``; ``point_labels``
-            ``(K, P)``: 1 positive, 0 negative, -1 unused slot.
+        points: ``(R, P, 2)`` CMRM point prompts ``(x, y)``, one row per refined region: a
+            box in the paper's layout (``R = K``), a segmenter tile in the native-scale layout
+            (``Pipeline(max_downscale=...)``, the default); ``point_labels`` ``(R, P)``: 1
+            positive, 0 negative, -1 unused slot.
         cracks: measured crack instances.
         timings: seconds per stage.
     """

@@ -87,6 +87,13 @@ class CrackMaskRefiner(nn.Module):
         if fallback not in ("initial", "recrop"):
             raise InputError(f"fallback must be 'initial' or 'recrop', got {fallback!r}")
         self.fallback = fallback
+        # crackess' point maps (HRMaskHead.point_prompt), set by the pipeline when its head has one
+        self.point_prompt: nn.Module | None = None
+
+    def _dense(self, points: torch.Tensor, labels: torch.Tensor) -> torch.Tensor | None:
+        if self.point_prompt is None:
+            return None
+        return self.point_prompt(points, labels, self.segmenter.img_size)
 
     def choose_kernel(self, m: torch.Tensor, m2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         if self.kernel_head is None:
@@ -140,7 +147,7 @@ class CrackMaskRefiner(nn.Module):
         points_model = (pts + 0.5) * scale - 0.5
         points_model = torch.where(prompts.labels[..., None] >= 0, points_model, torch.zeros_like(points_model))
         refined, _ = self.segmenter.decode(crop_embeddings, points=(points_model, prompts.labels), boxes=crop_boxes,
-                                           multimask_output=False)
+                                           multimask_output=False, dense_extra=self._dense(points_model, prompts.labels))
         keep = m2_low if self.fallback == "recrop" else m_low
         out = torch.where(prompts.refine[:, None, None, None], refined, keep)
         return RefineOutput(out, prompts, points_model, kernel_index, logits)
@@ -158,7 +165,7 @@ class CrackMaskRefiner(nn.Module):
         pts = (prompts.points.float() + 0.5) * scale - 0.5
         pts = torch.where(prompts.labels[..., None] >= 0, pts, torch.zeros_like(pts))
         refined, _ = self.segmenter.decode(rep(emb), points=(pts, prompts.labels), boxes=rep(boxes),
-                                           multimask_output=False)
+                                           multimask_output=False, dense_extra=self._dense(pts, prompts.labels))
         per_kernel = torch.where(prompts.refine[:, None, None, None], refined, rep(m_low))
         w = torch.softmax(logits / self.temperature, dim=-1)
         prob = (torch.sigmoid(per_kernel).reshape(bsz, nk, *m_low.shape[1:]) * w[:, :, None, None, None]).sum(1)

@@ -24,7 +24,10 @@ def tiny_pipes():
 
     torch.manual_seed(0)
     seg, det = EdgeSAM(img_size=64).eval(), YOLOv8(scale="n", nc=1).eval()
-    return [Pipeline(seg, det, points=p, max_boxes=4, det_imgsz=64) for p in (0, 2)]
+    # the paper's per-box layout with a whole-frame detector, and native-scale tiles (256 px) with
+    # sliced detection (128 px tiles)
+    return [Pipeline(seg, det, points=0, max_boxes=4, det_imgsz=64, max_downscale=None, det_tile=0),
+            Pipeline(seg, det, points=2, max_boxes=4, det_imgsz=64, max_downscale=4.0, det_tile=128)]
 
 
 @pytest.fixture(scope="module")

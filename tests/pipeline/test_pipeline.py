@@ -35,7 +35,7 @@ def test_boxes_mode_full_resolution(models, sample, points, one_thread):
     seg, det = models
     img, gt = sample
     boxes = gt_box_prompts(gt)
-    r = Pipeline(seg, det, points=points)(img, boxes=boxes)
+    r = Pipeline(seg, det, points=points, max_downscale=None)(img, boxes=boxes)   # the paper's per-box layout
     assert isinstance(r, CrackResult)
     assert r.mask.shape == gt.shape and r.mask.dtype == bool and r.initial_mask.shape == gt.shape
     assert np.allclose(r.boxes, boxes) and r.scores.tolist() == [1.0] * len(boxes)
@@ -56,7 +56,7 @@ def test_boxes_mode_full_resolution(models, sample, points, one_thread):
 def test_points_are_in_original_pixels_inside_their_rois(models, sample, one_thread):
     seg, det = models
     img, gt = sample
-    r = Pipeline(seg, det, points=4)(img, boxes=gt_box_prompts(gt))
+    r = Pipeline(seg, det, points=4, max_downscale=None)(img, boxes=gt_box_prompts(gt))
     for pts, labs, b in zip(r.points, r.point_labels, r.boxes):
         w, h = b[2] - b[0], b[3] - b[1]
         for (x, y), lab in zip(pts, labs):
@@ -100,14 +100,16 @@ def test_stitched_3500x2000_frame(models, data_dir, one_thread):
         canvas[y:y + im.shape[0], x:x + im.shape[1]] = im
         gt[y:y + m.shape[0], x:x + m.shape[1]] = m
     boxes = gt_box_prompts(gt)
-    r = Pipeline(seg, det, points=4, max_boxes=64)(canvas, boxes=boxes)
-    assert r.mask.shape == (2000, 3500) and len(r.boxes) == min(len(boxes), 64)
-    # nothing is pasted far away from the cracks' enlarged boxes
     inside = np.zeros_like(gt)
     for x0, y0, x1, y1 in boxes:
         w, h = x1 - x0, y1 - y0
         inside[int(max(0, y0 - 0.2 * h - 2)):int(y1 + 0.2 * h + 2), int(max(0, x0 - 0.2 * w - 2)):int(x1 + 0.2 * w + 2)] = True
-    assert not (r.mask & ~inside).any()
+    # the paper's layout and native-scale tiles (512 px tiles for this 128 px model)
+    for kw in ({"max_downscale": None}, {"max_downscale": 4.0}):
+        r = Pipeline(seg, det, points=4, max_boxes=64, **kw)(canvas, boxes=boxes)
+        assert r.mask.shape == (2000, 3500) and len(r.boxes) == min(len(boxes), 64)
+        # nothing is pasted far away from the cracks' enlarged boxes
+        assert not (r.mask & ~inside).any()
 
 
 @pytest.mark.parametrize("image,ok", [

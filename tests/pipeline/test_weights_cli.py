@@ -18,15 +18,20 @@ def test_pack_writes_fp16_files_that_load(tmp_path):
     seg.save(tmp_path / "seg.pt", meta={"epoch": 3, "data": "/somewhere/train"})
     atomic_save(make_checkpoint("yolov8", det.state_dict(), det.config, {"ap50": 0.1}), tmp_path / "det.pt")
     head.save(tmp_path / "kh.pt")
+    from crackess.segment.hr_head import HRMaskHead
+
+    HRMaskHead().save(tmp_path / "hr.pt")
     out = tmp_path / "pack"
     assert main(["weights", "pack", "--segmenter", str(tmp_path / "seg.pt"), "--detector", str(tmp_path / "det.pt"),
-                 "--kernel-head", str(tmp_path / "kh.pt"), "--conf", "0.07", "--out", str(out)]) == 0
+                 "--kernel-head", str(tmp_path / "kh.pt"), "--hr-head", str(tmp_path / "hr.pt"), "--conf", "0.07",
+                 "--tile", "96", "--out", str(out)]) == 0
     s, d = read_checkpoint(out / "segmenter.pt"), read_checkpoint(out / "detector.pt")
     assert s["config"]["upsample_mode"] == "bilinear" and s["meta"] == {"epoch": 3}   # the path is dropped
-    assert d["meta"]["conf"] == 0.07
+    assert d["meta"]["conf"] == 0.07 and d["meta"]["tile"] == 96
     assert all(v.dtype == torch.float16 for v in s["state_dict"].values() if v.is_floating_point())
     pipe = Pipeline.from_pretrained(points=4, weights_dir=out)
     assert pipe.conf == 0.07 and pipe.kernel_head is not None and pipe.segmenter.img_size == 64
+    assert pipe.hr_head is not None and pipe.det_tile == 96
     assert main(["weights", "info", str(out)]) == 0
 
 
