@@ -15,6 +15,11 @@ name                      shape, dtype            meaning
 ``point_labels``          (K, P) int32            1 positive, 0 negative, -1 unused
 ========================  ======================  ==========================================
 
+With native-scale tiles (``Pipeline(max_downscale=...)``, the default), the
+prompts belong to the frame's fixed grid of ``N`` segmenter tiles:
+``points`` is ``(N, P, 2)`` and ``point_labels`` ``(N, P)``, -1 on tiles
+that hold no box. The detector then runs on its own fixed tile grid too.
+
 Inside: letterbox, YOLOv8, fixed top-K NMS, the full image through the
 encoder and all K boxes through the decoder, K ROI crops (GridSample) through
 the encoder in one batch, the decoder, CMRM with a fixed number of
@@ -60,12 +65,13 @@ class PipelineGraph(nn.Module):
     def forward(self, image: torch.Tensor):
         core = self.core
         boxes, scores, valid = core.detect(image)
-        segd = core.segment(image, boxes)
+        segd = core.segment(image, boxes, valid if core.seg_tile > 0 else None)
         logits = core.paste(segd, self.hw, valid=valid)
         mask = torch.sigmoid(logits)[None, None]
         num = valid.to(torch.int32).sum().reshape(1)
-        labels = torch.where(valid[:, None], segd.labels, torch.full_like(segd.labels, -1)).to(torch.int32)
-        points = segd.points * valid[:, None, None].to(segd.points.dtype)
+        rows = segd.tile_valid if segd.tiled else valid       # points belong to tiles in tiled mode
+        labels = torch.where(rows[:, None], segd.labels, torch.full_like(segd.labels, -1)).to(torch.int32)
+        points = segd.points * rows[:, None, None].to(segd.points.dtype)
         return mask, boxes, scores * valid.to(scores.dtype), num, points, labels
 
 
@@ -197,7 +203,8 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
     _merge_adapters(pipeline)
     pipe = Pipeline(pipeline.segmenter, pipeline.detector, pipeline.kernel_head, points, max_boxes=max_boxes,
                     conf=pipeline.conf, iou=pipeline.iou, det_imgsz=pipeline.core.det_imgsz,
-                    fixed_kernel=pipeline.fixed_kernel, device="cpu", fallback=pipeline.fallback)
+                    fixed_kernel=pipeline.fixed_kernel, device="cpu", fallback=pipeline.fallback,
+                    max_downscale=pipeline.max_downscale, det_tile=pipeline.det_tile, hr_head=pipeline.hr_head)
     graph = PipelineGraph(pipe, height, width).eval()
     example = torch.full((1, 3, height, width), 114.0)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")

@@ -58,8 +58,9 @@ def exported(tmp_path_factory, images):
     with torch.no_grad():
         for _, m in lora_layers(seg.image_encoder):
             m.lora_B.normal_(0, 0.002)
+    # the paper's layout here; tests/export/test_tiled_graph.py covers native-scale tiles
     pipe = Pipeline(seg, base.detector, base.kernel_head, points=4, max_boxes=6, conf=base.conf,
-                    det_imgsz=base.core.det_imgsz)
+                    det_imgsz=base.core.det_imgsz, max_downscale=None, det_tile=0)
     eager = [pipe(img) for img in images]
     path = tmp_path_factory.mktemp("graph") / "pipe.onnx"
     report = export_pipeline(pipe, path, H, W)

@@ -1,0 +1,81 @@
+"""The native-scale layout in one graph: sliced detection, a fixed tile grid, CMRM with point maps and the
+high-resolution head, against the eager pipeline on the same real image."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from crackess.data.io import read_image
+from crackess.export import export_pipeline
+from crackess.export.ort import OrtPipeline
+from crackess.pipeline import Pipeline
+from crackess.segment import HRMaskHead
+
+H, W = 160, 224
+
+
+@pytest.fixture(scope="module")
+def tiled(tmp_path_factory, data_dir):
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    # real detector weights: random ones tie their scores, and tied boxes may come out in any order
+    base = Pipeline.from_pretrained(points=4)
+    head = HRMaskHead().eval()
+    with torch.no_grad():      # a head that does something: its zero start would hide a wrong export
+        for p in list(head.out.parameters()) + list(head.point_prompt.net[-1].parameters()):
+            p.normal_(0, 0.05)
+    # 128 px tiles (max_downscale 0.5) on a 160 x 224 frame: a 2 x 2 tile grid; 96 px detector tiles
+    pipe = Pipeline(base.segmenter, base.detector, base.kernel_head, points=4, max_boxes=6, conf=base.conf,
+                    det_imgsz=base.core.det_imgsz, det_tile=96, max_downscale=0.5, hr_head=head)
+    stem = (data_dir / "uav_crack_kaggle" / "splits" / "val.txt").read_text().split()[0]
+    img = cv2.resize(read_image(data_dir / "uav_crack_kaggle" / "images" / f"{stem}.jpg"), (W, H),
+                     interpolation=cv2.INTER_AREA)
+    path = tmp_path_factory.mktemp("tiled") / "tiled.onnx"
+    report = export_pipeline(pipe, path, H, W)
+    return pipe, img, path, report
+
+
+def _eager_probability(pipe, img):
+    x = torch.from_numpy(img.astype(np.float32)).permute(2, 0, 1)[None]
+    with torch.no_grad():
+        boxes, scores, valid = pipe.core.detect(x)
+        segd = pipe.core.segment(x, boxes[valid])
+        return torch.sigmoid(pipe.core.paste(segd, (H, W))).numpy(), boxes[valid].numpy(), segd
+
+
+def test_graph_matches_eager_tile_for_tile(tiled):
+    pipe, img, path, report = tiled
+    prob, boxes, segd = _eager_probability(pipe, img)
+    assert segd.tiled and len(boxes) > 0 and len(segd.tiles) > 1
+    raw = OrtPipeline(path).run_raw(img)
+    n = int(raw["num_boxes"][0])
+    assert n == len(boxes) and np.abs(raw["boxes"][:n] - boxes).max() < 1e-2
+    got = raw["mask"][0, 0]
+    assert got.shape == (H, W)
+    assert np.abs(got - prob).max() < 1e-3
+    a, b = got > 0.5, prob > 0.5
+    union = (a | b).sum()
+    assert union == 0 or (a & b).sum() / union >= 0.99
+    # one point row per tile of the fixed grid; unused tiles are labelled -1
+    assert raw["points"].shape[1:] == (4, 2) and raw["point_labels"].shape == raw["points"].shape[:2]
+
+
+def test_the_tiled_graph_holds_the_head_and_no_frame_sized_constant(tiled):
+    import onnx
+
+    _, _, path, report = tiled
+    m = onnx.load(str(path))
+    for init in m.graph.initializer:
+        assert tuple(init.dims[-2:]) != (H, W), init.name
+    assert report.op_counts.get("Exp", 0) >= 1            # the point maps' Gaussians
+    assert report.bytes < 60e6
+    from crackess.export.graphs import FORBIDDEN_OPS, graph_op_types
+    from crackess.export.trt_ops import TRT_ALLOWED_OPS, check_trt_compatible
+
+    ops = graph_op_types(path)
+    assert not set(ops) & FORBIDDEN_OPS
+    assert set(ops) <= TRT_ALLOWED_OPS, sorted(set(ops) - TRT_ALLOWED_OPS)
+    assert check_trt_compatible(path) == []
