@@ -29,14 +29,26 @@ def _machine(rep) -> str:
 
 def _variants(rep, title) -> list[str]:
     out = [f"### {title}", "", f"`{rep['data']}`, {rep['weights']} weights, segmenter {rep['img_size']} px, "
-           f"fallback `{rep.get('fallback', 'initial')}`. Machine: {_machine(rep)}.", "",
-           "| boxes | points | images | boxes used | precision | recall | IoU | Dice | Dice pooled | FPS |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+           f"fallback `{rep.get('fallback') or 'default'}`. Machine: {_machine(rep)}.", "",
+           "| layout | boxes | points | images | boxes used | precision | recall | IoU | Dice | Dice pooled | "
+           "comp. recall | width ratio | FPS | s per stage |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for v in rep["variants"].values():
-        out.append(f"| {v['prompts']} | {v['points']} | {v['images']} | {v['boxes']} | "
+        stages = ", ".join(f"{k} {t:.2f}" for k, t in v.get("stage_s", {}).items())
+        out.append(f"| {v.get('layout', 'paper')} | {v['prompts']} | {v['points']} | {v['images']} | {v['boxes']} | "
                    f"{v['precision_per_image']:.3f} | {v['recall_per_image']:.3f} | {v['iou_per_image']:.3f} | "
-                   f"**{v['dice_per_image']:.3f}** | {v['dice_pooled']:.3f} | {v['fps']:.2f} |")
+                   f"**{v['dice_per_image']:.3f}** | {v['dice_pooled']:.3f} | "
+                   f"{v.get('component_recall', float('nan')):.3f} | {v.get('width_ratio', float('nan')):.2f} | "
+                   f"{v['fps']:.2f} | {stages} |")
     return out + [""]
+
+
+def _oracle(rep) -> list[str]:
+    return ["## Oracle points (does the decoder listen to points?)", "",
+            f"`{rep['data']}`, {rep['crops']} native-scale {rep['img_size']} px windows, {rep['weights']} weights, "
+            f"high-resolution head {rep['hr_head']}. Machine: {_machine(rep)}.", "",
+            f"| box only | box + {rep['points']} oracle points | gain |", "|---|---|---|",
+            f"| {rep['dice_box']:.4f} | {rep['dice_oracle']:.4f} | **{rep['gain']:+.4f}** |", ""]
 
 
 def main(argv=None) -> int:
@@ -62,6 +74,9 @@ def main(argv=None) -> int:
             rep = json.loads(p.read_text())
             lines += _variants(rep, rep["data"] + ("" if rep.get("fallback", "initial") == "initial"
                                                    else f", fallback {rep['fallback']}"))
+    orc = _load(folder, "oracle")
+    if orc:
+        lines += _oracle(orc)
     sp = _load(folder, "speed")
     if sp:
         lines += ["## Speed ratios", "", f"Machine: {_machine(sp)}. Weights: {sp['weights']}, segmenter "

@@ -75,9 +75,22 @@ def add_variants_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--points", type=int, nargs="+", choices=[0, 2, 4, 6], help="variants (default 0 2 4 6)")
     p.add_argument("--prompts", nargs="+", choices=["gt", "detector"], default=["gt", "detector"])
     p.add_argument("--max-images", type=int, help="first N images of the split (default all; quick 3)")
-    p.add_argument("--fallback", choices=["initial", "recrop"], default="initial",
-                   help="what a crop without CMRM points keeps: M (the paper) or M'")
+    p.add_argument("--fallback", choices=["initial", "recrop"],
+                   help="what a crop without CMRM points keeps: M (the paper) or M' (default: the pipeline's, "
+                        "M' with native-scale tiles, M in the paper's layout)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--layout", nargs="+", choices=["native", "paper"], default=["native"],
+                   help="native: native-scale segmenter tiles and sliced detection (the default pipeline); "
+                        "paper: the whole image and each enlarged box resized to the segmenter input, the "
+                        "detector on the whole frame. Several run side by side (default native)")
+
+
+def add_oracle_arguments(p: argparse.ArgumentParser) -> None:
+    """``crackess bench oracle``."""
+    _system_common(p)
+    p.add_argument("--data", default="crack500_448:val", help="dataset split (default crack500_448:val)")
+    p.add_argument("--max-images", type=int, help="first N images of the split (default all; quick 4)")
+    p.add_argument("--points", type=int, default=4, choices=[2, 4, 6], help="oracle points per window (default 4)")
 
 
 def add_speed_arguments(p: argparse.ArgumentParser) -> None:

@@ -18,7 +18,9 @@ from ..errors import InputError
 
 
 def build_models(random_weights: bool = False, img_size: int | None = None, seed: int = 0):
-    """``(segmenter, detector, kernel_head, det_imgsz, source, conf)``: shipped weights or random ones."""
+    """``(segmenter, detector, kernel_head, det_imgsz, source, conf, hr_head, det_tile)``: shipped
+    weights or random ones (random ones have no high-resolution head and slice the detector at its
+    input size)."""
     if random_weights:
         from ..detect import YOLOv8
         from ..refine.kernel_head import KernelHead
@@ -26,18 +28,21 @@ def build_models(random_weights: bool = False, img_size: int | None = None, seed
 
         torch.manual_seed(seed)
         seg = EdgeSAM(img_size=img_size or 256, upsample_mode="bilinear").eval()
-        return seg, YOLOv8(scale="n", nc=1).eval(), KernelHead().eval(), 320, "random", 0.25
+        return seg, YOLOv8(scale="n", nc=1).eval(), KernelHead().eval(), 320, "random", 0.25, None, 320
     from ..pipeline.pipeline import Pipeline
 
     pipe = Pipeline.from_pretrained(points=4, img_size=img_size)
-    return pipe.segmenter, pipe.detector, pipe.kernel_head, pipe.core.det_imgsz, "shipped", pipe.conf
+    return (pipe.segmenter, pipe.detector, pipe.kernel_head, pipe.core.det_imgsz, "shipped", pipe.conf,
+            pipe.hr_head, pipe.det_tile)
 
 
 def make_pipeline(models, points: int, **kw):
     from ..pipeline.pipeline import Pipeline
 
-    seg, det, head, det_imgsz, _, conf = models
+    seg, det, head, det_imgsz, _, conf, hr, det_tile = models
     kw.setdefault("conf", conf)
+    kw.setdefault("hr_head", hr)
+    kw.setdefault("det_tile", det_tile)
     return Pipeline(seg, det, head, points, det_imgsz=det_imgsz, **kw)
 
 

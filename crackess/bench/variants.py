@@ -16,6 +16,7 @@ from tqdm import tqdm
 
 from ..data.boxes import gt_box_prompts
 from ..metrics.segmentation import SegMetrics
+from ..metrics.thin import ThinCrackMetrics
 from .common import check_json_path, describe_machine, format_table, set_threads
 from .system import bar_chart_png, build_models, finish, make_pipeline, script_main
 
@@ -25,7 +26,7 @@ QUICK = {"max_images": 3, "points": (0, 4)}
 
 def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detector"), max_images: int | None = None,
         quick: bool = False, random_weights: bool = False, threads: int = 2, data_root=None,
-        progress: bool = True, fallback: str = "initial") -> dict:
+        progress: bool = True, fallback: str | None = None, layouts=("native",)) -> dict:
     from ..data.datasets import open_dataset
 
     cfg = dict(QUICK if quick else FULL)
@@ -38,26 +39,35 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
     samples = [ds[i] for i in range(n)]
     results: dict[str, dict] = {}
     t_start = time.perf_counter()
-    for src in prompts:
-        for p in points:
-            pipe = make_pipeline(models, p, fallback=fallback)
-            met = SegMetrics()
-            elapsed = 0.0
-            boxes_used = 0
-            for s in tqdm(samples, desc=f"{src} {p} pts", disable=not progress, dynamic_ncols=True):
-                boxes = gt_box_prompts(s.mask) if src == "gt" else None
-                t0 = time.perf_counter()
-                r = pipe(s.image, boxes=boxes)
-                elapsed += time.perf_counter() - t0
-                boxes_used += len(r.boxes)
-                met.update(r.mask, s.mask)
-            scores = met.compute()
-            results[f"{src}/{p}"] = {"prompts": src, "points": p, "images": n, "boxes": boxes_used,
-                                     "fps": n / elapsed if elapsed > 0 else float("inf"),
-                                     **{k: float(v) for k, v in _flat(scores).items()}}
+    runs = [(lay, src, p) for lay in layouts for src in prompts for p in points]
+    for lay, src, p in runs:
+        kw = {"max_downscale": None, "det_tile": 0} if lay == "paper" else {}
+        pipe = make_pipeline(models, p, fallback=fallback, **kw)
+        met = SegMetrics()
+        thin = ThinCrackMetrics()
+        stages: dict[str, float] = {}
+        elapsed = 0.0
+        boxes_used = 0
+        for s in tqdm(samples, desc=f"{lay} {src} {p} pts", disable=not progress, dynamic_ncols=True):
+            boxes = gt_box_prompts(s.mask) if src == "gt" else None
+            t0 = time.perf_counter()
+            r = pipe(s.image, boxes=boxes)
+            elapsed += time.perf_counter() - t0
+            boxes_used += len(r.boxes)
+            met.update(r.mask, s.mask)
+            thin.update(r.mask, s.mask)
+            for k, v in r.timings.items():
+                stages[k] = stages.get(k, 0.0) + v
+        scores = met.compute()
+        key = f"{src}/{p}" if len(layouts) == 1 else f"{lay}/{src}/{p}"
+        results[key] = {"layout": lay, "prompts": src, "points": p, "images": n, "boxes": boxes_used,
+                        "fps": n / elapsed if elapsed > 0 else float("inf"),
+                        "stage_s": {k: v / max(n, 1) for k, v in stages.items()},
+                        **thin.compute(),
+                        **{k: float(v) for k, v in _flat(scores).items()}}
     return {"benchmark": "variants", "data": data, "quick": bool(quick), "weights": models[4],
             "img_size": models[0].img_size, "threads": threads, "fallback": fallback, "variants": results,
-            "machine": describe_machine(torch.device("cpu")), "wall_s": time.perf_counter() - t_start}
+            "layouts": list(layouts), "machine": describe_machine(torch.device("cpu")), "wall_s": time.perf_counter() - t_start}
 
 
 def _flat(scores) -> dict[str, float]:
@@ -76,27 +86,28 @@ def _flat(scores) -> dict[str, float]:
 def table(report: dict) -> str:
     rows = []
     for v in report["variants"].values():
-        rows.append([v["prompts"], v["points"], v["images"], v["boxes"], f"{v.get('precision_per_image', float('nan')):.4f}",
+        rows.append([v.get("layout", "paper"), v["prompts"], v["points"], v["images"], v["boxes"], f"{v.get('precision_per_image', float('nan')):.4f}",
                      f"{v.get('recall_per_image', float('nan')):.4f}", f"{v.get('iou_per_image', float('nan')):.4f}",
                      f"{v.get('dice_per_image', float('nan')):.4f}", f"{v.get('dice_pooled', float('nan')):.4f}",
-                     f"{v['fps']:.3f}"])
+                     f"{v.get('component_recall', float('nan')):.3f}", f"{v.get('width_ratio', float('nan')):.2f}",
+                     f"{v['fps']:.3f}", " ".join(f"{k} {t:.2f}" for k, t in v.get("stage_s", {}).items())])
     head = (f"variants on {report['data']} ({report['weights']} weights, segmenter {report['img_size']} px, "
             f"{report['threads']} threads)")
-    return head + "\n" + format_table(["prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
-                                       "FPS"], rows)
+    return head + "\n" + format_table(["layout", "prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
+                                       "comp. recall", "width ratio", "FPS", "s per stage"], rows)
 
 
 def plot(report: dict, path: str) -> str:
     groups: dict[str, dict[str, float]] = {}
     for v in report["variants"].values():
-        groups.setdefault(f"{v['prompts']} boxes", {})[f"{v['points']} pts"] = v.get("dice_per_image", float("nan"))
+        groups.setdefault(f"{v.get('layout', 'paper')} {v['prompts']} boxes", {})[f"{v['points']} pts"] = v.get("dice_per_image", float("nan"))
     return bar_chart_png(path, f"Dice per variant, {report['data']}", groups, "Dice")
 
 
 def run_from_args(args) -> int:
     check_json_path(args.json)
     rep = run(args.data, args.points, args.prompts, args.max_images, args.quick, args.random_weights, args.threads,
-              args.data_root, progress=not args.no_progress, fallback=args.fallback)
+              args.data_root, progress=not args.no_progress, fallback=args.fallback, layouts=tuple(args.layout))
     return finish(args, rep, table, plot)
 
 

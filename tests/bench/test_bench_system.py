@@ -32,6 +32,29 @@ def test_variants_quick(tmp_path, data_dir, restore_threads):
         assert v["images"] == 2 and 0 <= v["dice_per_image"] <= 1 and v["fps"] > 0
 
 
+def test_variants_layouts_and_thin_crack_columns(tmp_path, data_dir, restore_threads):
+    """Both layouts side by side on a full 1920 x 1080 frame, with the width ratio, component recall and
+    per-stage times in every row."""
+    out = tmp_path / "v.json"
+    assert main(["bench", "variants", "--quick", "--random-weights", "--threads", "1", "--max-images", "1",
+                 "--data", "nha12d_dev:val", "--prompts", "gt", "--points", "0", "--layout", "native", "paper",
+                 "--data-root", str(data_dir), "--json", str(out), "--no-progress"]) == 0
+    rep = _report(out)
+    assert set(rep["variants"]) == {"native/gt/0", "paper/gt/0"} and rep["layouts"] == ["native", "paper"]
+    for v in rep["variants"].values():
+        assert {"width_ratio", "component_recall", "stage_s"} <= set(v)
+        assert set(v["stage_s"]) >= {"detect", "segment", "paste"}
+
+
+def test_oracle_quick(tmp_path, data_dir, restore_threads):
+    out = tmp_path / "oracle.json"
+    assert main(["bench", "oracle", "--quick", "--random-weights", "--threads", "1", "--data-root", str(data_dir),
+                 "--json", str(out)]) == 0
+    rep = _report(out)
+    assert rep["crops"] >= 1 and 0 <= rep["dice_box"] <= 1 and 0 <= rep["dice_oracle"] <= 1
+    assert rep["gain"] == rep["dice_oracle"] - rep["dice_box"]
+
+
 def test_speed_quick(tmp_path, data_dir, restore_threads):
     out = tmp_path / "speed.json"
     assert main(["bench", "speed", "--quick", "--random-weights", "--threads", "1", "--skip", "ort", "reference",
