@@ -18,9 +18,10 @@ def _runner(module: str):
 
 def register(sub) -> None:
     from ..bench.options import (add_cmrm_arguments, add_efficiency_arguments, add_memory_arguments,
-                                 add_morphology_arguments, add_speed_arguments, add_variants_arguments)
+                                 add_morphology_arguments, add_oracle_arguments, add_speed_arguments,
+                                 add_variants_arguments)
 
-    p = sub.add_parser("bench", help="benchmarks: variants, speed, efficiency, memory, CMRM, erosion engines",
+    p = sub.add_parser("bench", help="benchmarks: variants, speed, efficiency, memory, oracle, CMRM, erosion engines",
                        description="Timed, seeded benchmarks on real crack masks; each prints a table and "
                                    "--json writes the full report with machine metadata.")
     bsub = p.add_subparsers(dest="what", metavar="WHAT")
@@ -42,7 +43,9 @@ def register(sub) -> None:
             ("variants", add_variants_arguments, "0 vs 2/4/6-point CMRM: P/R/IoU/Dice and FPS, GT and detector boxes"),
             ("speed", add_speed_arguments, "throughput ratios: CMRM cost, ORT vs eager, vs reference, vs SAM ViT-B"),
             ("efficiency", add_efficiency_arguments, "encoder GFLOP/s against the fp32 matmul peak"),
-            ("memory", add_memory_arguments, "peak RSS for one 3500x2000 image end to end")):
+            ("memory", add_memory_arguments, "peak RSS for one 3500x2000 image end to end"),
+            ("oracle", add_oracle_arguments, "box alone vs box + oracle points from its errors: does the decoder "
+                                             "listen to points?")):
         s = bsub.add_parser(name, help=help_, description=help_)
         add(s)
         s.set_defaults(func=_runner(name))
