@@ -64,3 +64,42 @@ def test_shipped_pipeline_segments_real_cracks(data_dir, one_thread):
     dice = met.compute().per_image.dice
     print(f"shipped weights, GT boxes, 4 points, 4 val images: Dice {dice:.3f}")
     assert dice > 0.25   # random weights give about 0.03 here
+
+
+def test_shipped_set_is_native_scale_with_a_head_and_sliced_detection():
+    pipe = crackess.Pipeline.from_pretrained(points=4)
+    assert pipe.hr_head is not None and pipe.hr_head.point_prompt is not None
+    assert pipe.refiner.point_prompt is pipe.hr_head.point_prompt
+    assert pipe.max_downscale == 1.0 and pipe.core.seg_tile == pipe.segmenter.img_size
+    assert pipe.det_tile == read_checkpoint(WEIGHTS_DIR / "detector.pt")["meta"]["tile"] > pipe.core.det_imgsz
+
+
+def test_shipped_decoder_listens_to_oracle_points(data_dir, one_thread):
+    """Four points from the ground-truth errors of the box-only mask must raise Dice by at least 5 points
+    on native-scale val windows: a decoder trained on boxes alone gains nothing here."""
+    from crackess.data.augment import Compose, RandomScaleCrop
+    from crackess.train.segmenter import SegmenterTrainConfig, validate_crops
+
+    pipe = crackess.Pipeline.from_pretrained(points=4)
+    seg = pipe.segmenter
+    ds = open_dataset("crack500_448:val", data_root=data_dir,
+                      transform=Compose([RandomScaleCrop(seg.img_size, scale=(1.0, 1.0))]))
+    cfg = SegmenterTrainConfig(data=[], out="", img_size=seg.img_size, max_val=40, native_crops=True)
+    scores = validate_crops(seg, pipe.hr_head, ds, cfg, torch.device("cpu"))
+    gain = scores["val_dice_oracle4"] - scores["val_dice_per_image"]
+    print(f"oracle points on {scores['val_crops']} windows: {scores['val_dice_per_image']:.3f} -> "
+          f"{scores['val_dice_oracle4']:.3f}")
+    assert gain >= 0.05
+
+
+def test_point_count_changes_the_shipped_result(data_dir, one_thread):
+    """2, 4 and 6 CMRM points must not give identical masks (they did when the decoder ignored points)."""
+    ds = open_dataset("crack500_448:val", data_root=data_dir)
+    masks = {p: [] for p in (2, 4, 6)}
+    for p in masks:
+        pipe = crackess.Pipeline.from_pretrained(points=p)
+        for i in range(3):
+            s = ds[i]
+            masks[p].append(pipe(s.image, boxes=gt_box_prompts(s.mask)).mask)
+    differ = [not all(np.array_equal(a, b) for a, b in zip(masks[p], masks[q])) for p, q in ((2, 4), (4, 6), (2, 6))]
+    assert sum(differ) >= 2
