@@ -25,6 +25,8 @@ def add_pipeline_args(p) -> None:
     p.add_argument("--max-downscale", type=_downscale, default=1.0, metavar="F|none",
                    help="segment in native-scale tiles of IMG_SIZE * F pixels, so no crack is shrunk by more "
                         "than F (default 1); 'none': the paper's layout, whole image and boxes resized")
+    p.add_argument("--mask-threshold", type=float,
+                   help="logit above which a pixel is crack (default: the shipped weights' own, else 0)")
     p.add_argument("--det-tile", type=int,
                    help="sliced detection on tiles of this many pixels (default: the detector file's; 0: the "
                         "whole frame)")
@@ -44,6 +46,8 @@ def build_pipeline(args):
         kw["conf"] = args.conf
     if args.det_tile is not None:
         kw["det_tile"] = args.det_tile
+    if args.mask_threshold is not None:
+        kw["mask_threshold"] = args.mask_threshold
     if args.hr_head:
         kw["hr_head"] = args.hr_head
     if args.segmenter:

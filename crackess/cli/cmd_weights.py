@@ -19,6 +19,9 @@ def register(sub) -> None:
     k.add_argument("--upsample", default="bilinear", choices=["bilinear", "bicubic"])
     k.add_argument("--fp32", action="store_true", help="keep float32")
     k.add_argument("--conf", type=float, help="detector confidence threshold Pipeline.from_pretrained should use")
+    k.add_argument("--mask-threshold", type=float,
+                   help="logit threshold Pipeline.from_pretrained should use with this segmenter and head "
+                        "(stored with the head; default 0)")
     k.add_argument("--tile", type=int,
                    help="sliced-detection tile (original pixels) Pipeline.from_pretrained should use: the side "
                         "at which a frame has the scale of the detector's training images")
@@ -64,7 +67,12 @@ def run_pack(args) -> int:
         from ..segment.hr_head import HRMaskHead
 
         hr = HRMaskHead.from_checkpoint(args.hr_head)
-        hr.save(out / "hr_head.pt", half=half, meta=_meta(read_checkpoint(args.hr_head)))
+        hr_meta = _meta(read_checkpoint(args.hr_head))
+        if args.mask_threshold is not None:
+            if not -20 < args.mask_threshold < 20:
+                raise InputError(f"--mask-threshold must be a logit in (-20, 20), got {args.mask_threshold}")
+            hr_meta["mask_threshold"] = float(args.mask_threshold)
+        hr.save(out / "hr_head.pt", half=half, meta=hr_meta)
     for f in sorted(Path(out).glob("*.pt")):
         print(f"{f}: {f.stat().st_size / 1e6:.2f} MB")
     return 0

@@ -61,13 +61,15 @@ class PipelineGraph(nn.Module):
             raise InputError("the exported graph contains the detector: build the pipeline with one")
         self.core = pipeline.core
         self.hw = (int(height), int(width))
+        self.threshold = float(getattr(pipeline, "mask_threshold", 0.0))
 
     def forward(self, image: torch.Tensor):
         core = self.core
         boxes, scores, valid = core.detect(image)
         segd = core.segment(image, boxes, valid if core.seg_tile > 0 else None)
         logits = core.paste(segd, self.hw, valid=valid)
-        mask = torch.sigmoid(logits)[None, None]
+        # shifted so that probability > 0.5 is exactly the eager rule logit > mask_threshold
+        mask = torch.sigmoid(logits - self.threshold)[None, None]
         num = valid.to(torch.int32).sum().reshape(1)
         rows = segd.tile_valid if segd.tiled else valid       # points belong to tiles in tiled mode
         labels = torch.where(rows[:, None], segd.labels, torch.full_like(segd.labels, -1)).to(torch.int32)
@@ -204,7 +206,8 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
     pipe = Pipeline(pipeline.segmenter, pipeline.detector, pipeline.kernel_head, points, max_boxes=max_boxes,
                     conf=pipeline.conf, iou=pipeline.iou, det_imgsz=pipeline.core.det_imgsz,
                     fixed_kernel=pipeline.fixed_kernel, device="cpu", fallback=pipeline.fallback,
-                    max_downscale=pipeline.max_downscale, det_tile=pipeline.det_tile, hr_head=pipeline.hr_head)
+                    max_downscale=pipeline.max_downscale, det_tile=pipeline.det_tile, hr_head=pipeline.hr_head,
+                    mask_threshold=pipeline.mask_threshold)
     graph = PipelineGraph(pipe, height, width).eval()
     example = torch.full((1, 3, height, width), 114.0)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")

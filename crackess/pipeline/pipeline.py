@@ -66,6 +66,8 @@ class Pipeline:
             original pixels (resized to its input) and their boxes are merged by NMS.
             ``None`` takes the detector file's ``tile`` (or its input size); 0 runs it once on
             the whole letterboxed frame.
+        mask_threshold: a pixel is crack where its logit is above this (0: probability 0.5,
+            SAM's rule). The shipped weights carry their own (``from_pretrained``).
         hr_head: a :class:`~crackess.segment.HRMaskHead` that predicts each tile's mask at full
             tile resolution; without one, masks are the decoder's ``img_size / 4`` grid
             upsampled. Used with ``max_downscale`` only.
@@ -75,7 +77,8 @@ class Pipeline:
                  max_boxes: int = 32, conf: float = 0.25, iou: float = 0.7, det_imgsz: int | None = None,
                  fixed_kernel: int = 5, device: str | torch.device = "cpu", paste_chunk: int = 8,
                  min_crack_area: int = 16, merge_gap: int = 0, fallback: str | None = None,
-                 max_downscale: float | None = 1.0, det_tile: int | None = None, hr_head=None):
+                 max_downscale: float | None = 1.0, det_tile: int | None = None, hr_head=None,
+                 mask_threshold: float = 0.0):
         if not isinstance(segmenter, EdgeSAM):
             raise InputError(f"segmenter must be an EdgeSAM, got {type(segmenter).__name__}")
         if points not in (0, 2, 4, 6):
@@ -112,6 +115,10 @@ class Pipeline:
             if not isinstance(hr_head, HRMaskHead):
                 raise InputError(f"hr_head must be an HRMaskHead, got {type(hr_head).__name__}")
             hr_head = hr_head.to(self.device).eval()
+        if not isinstance(mask_threshold, (int, float)) or isinstance(mask_threshold, bool) or \
+                not -20.0 < float(mask_threshold) < 20.0:
+            raise InputError(f"mask_threshold must be a logit in (-20, 20), got {mask_threshold!r}")
+        self.mask_threshold = float(mask_threshold)
         self.hr_head, self.max_downscale, self.det_tile = hr_head, max_downscale, det_tile
         if hr_head is not None and hr_head.point_prompt is not None:
             self.refiner.point_prompt = hr_head.point_prompt
@@ -173,6 +180,13 @@ class Pipeline:
                 kw["det_tile"] = tile
         if "hr_head" not in kw and paths["hr_head"].exists():
             kw["hr_head"] = paths["hr_head"]
+        if "mask_threshold" not in kw and paths["hr_head"].exists():
+            # the logit threshold chosen for the shipped segmenter and head on validation frames
+            from ..weights import read_checkpoint
+
+            thr = read_checkpoint(paths["hr_head"]).get("meta", {}).get("mask_threshold")
+            if isinstance(thr, float) and -20 < thr < 20:
+                kw["mask_threshold"] = thr
         return cls.from_checkpoints(paths["segmenter"], paths["detector"], head, points=points, **kw)
 
     # ------------------------------------------------------------------ calling
@@ -252,10 +266,11 @@ class Pipeline:
         segd = self.core.segment(image, b)
         timings["segment"] = time.perf_counter() - t
         t = time.perf_counter()
-        initial = (self.core.paste(segd, (h, w), refined=False, chunk=self.paste_chunk) > 0).cpu().numpy()
+        thr = self.mask_threshold
+        initial = (self.core.paste(segd, (h, w), refined=False, chunk=self.paste_chunk) > thr).cpu().numpy()
         mask = initial.copy()
         if self.points:
-            mask = (self.core.paste(segd, (h, w)) > 0).cpu().numpy()
+            mask = (self.core.paste(segd, (h, w)) > thr).cpu().numpy()
         timings["paste"] = time.perf_counter() - t
         pts = segd.points.cpu().numpy().astype(np.float32)
         labs = segd.labels.cpu().numpy().astype(np.int64)

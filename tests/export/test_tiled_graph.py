@@ -29,7 +29,8 @@ def tiled(tmp_path_factory, data_dir):
             p.normal_(0, 0.05)
     # 128 px tiles (max_downscale 0.5) on a 160 x 224 frame: a 2 x 2 tile grid; 96 px detector tiles
     pipe = Pipeline(base.segmenter, base.detector, base.kernel_head, points=4, max_boxes=6, conf=base.conf,
-                    det_imgsz=base.core.det_imgsz, det_tile=96, max_downscale=0.5, hr_head=head)
+                    det_imgsz=base.core.det_imgsz, det_tile=96, max_downscale=0.5, hr_head=head,
+                    mask_threshold=0.7)
     stem = (data_dir / "uav_crack_kaggle" / "splits" / "val.txt").read_text().split()[0]
     img = cv2.resize(read_image(data_dir / "uav_crack_kaggle" / "images" / f"{stem}.jpg"), (W, H),
                      interpolation=cv2.INTER_AREA)
@@ -43,7 +44,9 @@ def _eager_probability(pipe, img):
     with torch.no_grad():
         boxes, scores, valid = pipe.core.detect(x)
         segd = pipe.core.segment(x, boxes[valid])
-        return torch.sigmoid(pipe.core.paste(segd, (H, W))).numpy(), boxes[valid].numpy(), segd
+        # the graph's probability is shifted so that > 0.5 means logit > mask_threshold
+        prob = torch.sigmoid(pipe.core.paste(segd, (H, W)) - pipe.mask_threshold).numpy()
+        return prob, boxes[valid].numpy(), segd
 
 
 def test_graph_matches_eager_tile_for_tile(tiled):
@@ -57,6 +60,7 @@ def test_graph_matches_eager_tile_for_tile(tiled):
     assert got.shape == (H, W)
     assert np.abs(got - prob).max() < 1e-3
     a, b = got > 0.5, prob > 0.5
+    assert np.array_equal(pipe(img).mask, b) or (pipe(img).mask != b).mean() < 1e-4
     union = (a | b).sum()
     assert union == 0 or (a & b).sum() / union >= 0.99
     # one point row per tile of the fixed grid; unused tiles are labelled -1

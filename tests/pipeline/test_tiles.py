@@ -180,3 +180,16 @@ def test_tiles_in_chunks_equal_tiles_in_one_batch(models, sample, one_thread):
     # batch size may change conv summation order by ~1e-6: compare up to that
     assert (one.mask != chunked.mask).mean() < 1e-4
     assert one.points.shape == chunked.points.shape and (one.point_labels == chunked.point_labels).mean() > 0.95
+
+
+def test_mask_threshold_trades_pixels_and_is_checked(models, sample, one_thread):
+    seg, det = models
+    img, gt = sample
+    boxes = gt_box_prompts(gt)
+    low = Pipeline(seg, det, points=0, mask_threshold=-5.0)(img, boxes=boxes).mask
+    mid = Pipeline(seg, det, points=0)(img, boxes=boxes).mask
+    high = Pipeline(seg, det, points=0, mask_threshold=5.0)(img, boxes=boxes).mask
+    assert (high <= mid).all() and (mid <= low).all()
+    for bad in (float("nan"), 25.0, "1", True):
+        with pytest.raises(crackess.InputError, match="mask_threshold"):
+            Pipeline(seg, det, mask_threshold=bad)
