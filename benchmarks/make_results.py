@@ -72,14 +72,18 @@ def main(argv=None) -> int:
         lines += ["## Variants (paper Tables 2 and 3)", ""]
         for p in variants:
             rep = json.loads(p.read_text())
-            lines += _variants(rep, rep["data"] + ("" if rep.get("fallback", "initial") == "initial"
-                                                   else f", fallback {rep['fallback']}"))
+            n = max((v["images"] for v in rep["variants"].values()), default=0)
+            lines += _variants(rep, f"{rep['data']}, {n} images, {rep['threads']} thread(s)"
+                               + ("" if rep.get("fallback") in (None, "initial") else f", fallback {rep['fallback']}"))
     orc = _load(folder, "oracle")
     if orc:
         lines += _oracle(orc)
     sp = _load(folder, "speed")
     if sp:
-        lines += ["## Speed ratios", "", f"Machine: {_machine(sp)}. Weights: {sp['weights']}, segmenter "
+        lines += ["## Speed ratios", "",
+                  "Each report below names the commit it was measured on: a speed, efficiency or memory report "
+                  "older than the variants tables above was taken with the earlier weights and the paper's "
+                  "layout.", "", f"Machine: {_machine(sp)}. Weights: {sp['weights']}, segmenter "
                   f"{sp['img_size']} px; median of {sp['repeats']} after {sp['warmup']} warm-up.", "",
                   "| ratio | value | detail |", "|---|---|---|"]
         if "cmrm4_over_none" in sp:

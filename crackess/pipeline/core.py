@@ -250,7 +250,7 @@ class PipelineCore(nn.Module):
 
     def __init__(self, segmenter: EdgeSAM, refiner: CrackMaskRefiner, detector: nn.Module | None = None,
                  postprocess: nn.Module | None = None, det_imgsz: int = 640, det_tile: int = 0,
-                 seg_tile: int = 0, hr_head: nn.Module | None = None, tile_batch: int = 16):
+                 seg_tile: int = 0, hr_head: nn.Module | None = None, tile_batch: int = 8):
         super().__init__()
         self.segmenter = segmenter
         self.refiner = refiner
