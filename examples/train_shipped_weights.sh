@@ -53,7 +53,10 @@ $PY -m crackess train kernel-head --segmenter $RUNS/segpts/best.pt --data uav_cr
     crack500_448:train --val uav_crack_kaggle:val --out $RUNS/kh --mode both --relaxation mixture --points 4 \
     --max-images 30 --max-val-images 15 --epochs 6 --no-progress
 
-# 5. Package: fp16, no optimizer state, bilinear fusion upsampling (what the exported graph uses), and the
-#    detector's confidence threshold.
-$PY -m crackess weights pack --segmenter $RUNS/segpts/best.pt --detector $RUNS/det320b/best.pt \
-    --kernel-head $RUNS/kh/kernel_head_huber.pt --conf 0.05 --out crackess/weights
+# 5. Package: fp16, no optimizer state, bilinear fusion upsampling (what the exported graph uses), the
+#    detector's confidence threshold and sliced-detection tile (448 px: the scale of its training images at
+#    its 320 px input), and the mask threshold (a logit; 1.0 was chosen by one sweep on nha12d_dev frames,
+#    which are never trained on). The shipped segmenter and head are the best box-only val epoch of step 3b.
+$PY -m crackess weights pack --segmenter $RUNS/seg_pm/best.pt --hr-head $RUNS/seg_pm/hr_head_best.pt \
+    --detector $RUNS/det320b/best.pt --kernel-head $RUNS/kh/kernel_head_huber.pt --conf 0.05 --tile 448 \
+    --mask-threshold 1.0 --out crackess/weights
