@@ -16,6 +16,14 @@ $PY -m crackess train detector --data crack500_448 uav_crack_kaggle uav75 --val 
     --imgsz 320 --epochs 20 --batch 8 --lr 0.002 --warmup-steps 20 --threads 1 \
     --weights $RUNS/det320/last.pt --out $RUNS/det320b --no-progress
 
+# 1b. Detector fine-tune (this release): 8 more epochs from step 1's best.pt with CFD added (asphalt roads,
+#     like the pavement frames the pipeline is judged on), lr 0.002, validated on 50 crack500_448:val
+#     images; about 65 s an epoch on 2 cores, 10 min in all. Its best.pt (epoch 7, AP50 0.451 on those 50
+#     images) is shipped. 320 px input on 448-512 px images: the scale of a 448 px sliced-detection tile.
+$PY -m crackess train detector --data crack500_448 uav_crack_kaggle uav75 crackforest_cfd \
+    --val crack500_448:val --val-limit 50 --imgsz 320 --epochs 8 --batch 8 --lr 0.002 --warmup-steps 20 \
+    --threads 2 --weights $RUNS/det320b/best.pt --out $RUNS/det_cfd --no-progress
+
 # 2. Segmenter: EdgeSAM from random init (no pretrained EdgeSAM exists offline), the whole model, 256 px,
 #    box prompts. Launched for 30 epochs and stopped after 14 for time (about 5 min an epoch); best.pt is
 #    the epoch with the best val Dice. The learning-rate schedule is per-step Adam without decay, so
@@ -58,5 +66,5 @@ $PY -m crackess train kernel-head --segmenter $RUNS/segpts/best.pt --data uav_cr
 #    its 320 px input), and the mask threshold (a logit; 1.0 was chosen by one sweep on nha12d_dev frames,
 #    which are never trained on). The shipped segmenter and head are the best box-only val epoch of step 3b.
 $PY -m crackess weights pack --segmenter $RUNS/seg_pm/best.pt --hr-head $RUNS/seg_pm/hr_head_best.pt \
-    --detector $RUNS/det320b/best.pt --kernel-head $RUNS/kh/kernel_head_huber.pt --conf 0.05 --tile 448 \
+    --detector $RUNS/det_cfd/best.pt --kernel-head $RUNS/kh/kernel_head_huber.pt --conf 0.05 --tile 448 \
     --mask-threshold 1.0 --out crackess/weights

@@ -18,7 +18,7 @@ from ..errors import InputError
 
 
 def build_models(random_weights: bool = False, img_size: int | None = None, seed: int = 0):
-    """``(segmenter, detector, kernel_head, det_imgsz, source, conf, hr_head, det_tile)``: shipped
+    """``(segmenter, detector, kernel_head, det_imgsz, source, conf, hr_head, det_tile, mask_threshold)``: shipped
     weights or random ones (random ones have no high-resolution head and slice the detector at its
     input size)."""
     if random_weights:
@@ -28,19 +28,20 @@ def build_models(random_weights: bool = False, img_size: int | None = None, seed
 
         torch.manual_seed(seed)
         seg = EdgeSAM(img_size=img_size or 256, upsample_mode="bilinear").eval()
-        return seg, YOLOv8(scale="n", nc=1).eval(), KernelHead().eval(), 320, "random", 0.25, None, 320
+        return seg, YOLOv8(scale="n", nc=1).eval(), KernelHead().eval(), 320, "random", 0.25, None, 320, 0.0
     from ..pipeline.pipeline import Pipeline
 
     pipe = Pipeline.from_pretrained(points=4, img_size=img_size)
     return (pipe.segmenter, pipe.detector, pipe.kernel_head, pipe.core.det_imgsz, "shipped", pipe.conf,
-            pipe.hr_head, pipe.det_tile)
+            pipe.hr_head, pipe.det_tile, pipe.mask_threshold)
 
 
 def make_pipeline(models, points: int, **kw):
     from ..pipeline.pipeline import Pipeline
 
-    seg, det, head, det_imgsz, _, conf, hr, det_tile = models
+    seg, det, head, det_imgsz, _, conf, hr, det_tile, threshold = models
     kw.setdefault("conf", conf)
+    kw.setdefault("mask_threshold", threshold)
     kw.setdefault("hr_head", hr)
     kw.setdefault("det_tile", det_tile)
     return Pipeline(seg, det, head, points, det_imgsz=det_imgsz, **kw)

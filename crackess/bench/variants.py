@@ -66,7 +66,7 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
                         **thin.compute(),
                         **{k: float(v) for k, v in _flat(scores).items()}}
     return {"benchmark": "variants", "data": data, "quick": bool(quick), "weights": models[4],
-            "img_size": models[0].img_size, "threads": threads, "fallback": fallback, "variants": results,
+            "img_size": models[0].img_size, "threads": threads, "fallback": fallback, "mask_threshold": models[8], "variants": results,
             "layouts": list(layouts), "machine": describe_machine(torch.device("cpu")), "wall_s": time.perf_counter() - t_start}
 
 
