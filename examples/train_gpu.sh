@@ -15,4 +15,4 @@ $PY -m crackess train segmenter --data crack500_448:train uav_crack_kaggle:train
     --native-crops --point-rounds 3 --point-prompts 4 --hr-head --device cuda --amp fp16 --workers 8 \
     --epochs 30 --batch-size 16 --lr 2e-4 --no-progress --resume
 # Then: crackess weights pack ... --segmenter $RUNS/seg_gpu/best.pt --hr-head $RUNS/seg_gpu/hr_head_best.pt
-# into a folder, and judge it with crackess bench variants --data nha12d_dev:val (see the model card).
+# into a folder, and judge it on the full validation frames with crackess bench variants (model card).

@@ -43,7 +43,7 @@ $PY -m crackess train segmenter --data crack500_448:train uav_crack_kaggle:train
 #     at the images' own scale (jittered 0.75..1.33), with SAM's interactive prompting: a box, then 3
 #     rounds each adding a point from the previous mask's error. The high-resolution mask head and its
 #     point maps (crackess/segment/hr_head.py) train with it. Train sets plus CFD (asphalt, like the
-#     pavement frames the pipeline is judged on; never nha12d_dev). Two chunks: the first epoch without
+#     pavement frames the pipeline is judged on; the validation frames are never trained on). Two chunks: the first epoch without
 #     point maps (about 12 min), then 5 epochs with them (about 7 min each on 2 uncontended cores).
 #     Each chunk resumes with --resume after an interruption.
 $PY -m crackess train segmenter --data crack500_448:train uav_crack_kaggle:train uav75:train crackforest_cfd \
@@ -63,7 +63,7 @@ $PY -m crackess train kernel-head --segmenter $RUNS/segpts/best.pt --data uav_cr
 
 # 5. Package: fp16, no optimizer state, bilinear fusion upsampling (what the exported graph uses), the
 #    detector's confidence threshold and sliced-detection tile (448 px: the scale of its training images at
-#    its 320 px input), and the mask threshold (a logit; 1.0 was chosen by one sweep on nha12d_dev frames,
+#    its 320 px input), and the mask threshold (a logit; 1.0 was chosen by one sweep on the full validation frames,
 #    which are never trained on). The shipped segmenter and head are the best box-only val epoch of step 3b.
 $PY -m crackess weights pack --segmenter $RUNS/seg_pm/best.pt --hr-head $RUNS/seg_pm/hr_head_best.pt \
     --detector $RUNS/det_cfd/best.pt --kernel-head $RUNS/kh/kernel_head_huber.pt --conf 0.05 --tile 448 \
