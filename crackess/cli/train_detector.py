@@ -32,6 +32,11 @@ def register(tsub) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--data-root", default=None, help="folder holding the named sets (default: ../shared/data)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--negatives", type=float, default=0.0, metavar="P",
+                   help="replace this fraction of training images by a crack-free window of them, mirror-tiled to "
+                        "full size, with no boxes (the sets hold no crack-free images; default 0)")
+    p.add_argument("--markings", type=float, default=0.0, metavar="P",
+                   help="paint road-marking bands on this fraction of training images (hard negatives; default 0)")
     p.set_defaults(func=_run)
 
 
@@ -46,7 +51,8 @@ def _run(args: argparse.Namespace) -> int:
         data=list(args.data), val=args.val, out=args.out, scale=args.scale, imgsz=args.imgsz, epochs=args.epochs,
         batch=args.batch, lr=args.lr, weight_decay=args.weight_decay, warmup_steps=args.warmup_steps,
         seed=args.seed, weights=args.weights, augment=not args.no_augment, max_steps=args.max_steps,
-        limit=args.limit, val_limit=args.val_limit, progress=not args.no_progress)
+        limit=args.limit, val_limit=args.val_limit, progress=not args.no_progress, negatives=args.negatives,
+        markings=args.markings)
     res = train_detector(cfg, resume=args.resume, data_root=args.data_root)
     last = res.history[-1] if res.history else None
     if last is not None:

@@ -43,6 +43,12 @@ def register(sub) -> None:
     p.add_argument("--hr-head", action="store_true",
                    help="train the high-resolution mask head with the segmenter (written as OUT/hr_head_*.pt)")
     p.add_argument("--hr-checkpoint", help="start the high-resolution head from this file (implies --hr-head)")
+    p.add_argument("--negatives", type=float, default=0.0, metavar="P",
+                   help="prompt this fraction of samples with a crack-free box whose target is empty, so the "
+                        "segmenter answers a false detector box with nothing (default 0)")
+    p.add_argument("--markings", type=float, default=0.0, metavar="P",
+                   help="paint road-marking bands on this fraction of training samples (hard negatives: lane "
+                        "line edges are the commonest false crack on road frames; default 0)")
     p.set_defaults(func=run)
 
 
@@ -56,7 +62,7 @@ def run(args) -> int:
         augment=not args.no_augment, box_jitter=not args.no_box_jitter, max_steps=args.max_steps,
         max_val=args.max_val, resume=args.resume, progress=not args.no_progress, log_seen=args.log_seen,
         point_prompts=args.point_prompts, native_crops=args.native_crops, point_rounds=args.point_rounds,
-        hr_head=args.hr_head, hr_checkpoint=args.hr_checkpoint,
+        hr_head=args.hr_head, hr_checkpoint=args.hr_checkpoint, negatives=args.negatives, markings=args.markings,
     )
     train_segmenter(cfg)
     return 0

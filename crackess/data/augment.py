@@ -19,6 +19,10 @@ Why these and not others:
   model could learn).
 - **Colour jitter** (brightness, contrast, saturation, hue) touches only the
   image: surfaces and lighting vary, crack geometry does not.
+- **Painted markings** (:class:`PaintedMarkings`) add hard negatives that the
+  training sets lack: the straight, high-contrast edge of a lane line is the
+  commonest false crack on road frames. Paint hides what it covers, so the
+  mask is cleared under it.
 """
 
 from __future__ import annotations
@@ -246,11 +250,67 @@ class ColorJitter:
                 f"saturation={self.saturation}, hue={self.hue}, p={self.p})")
 
 
-def default_train_augment(size: int | tuple[int, int] | None = None) -> Compose:
-    """Flips, 90 degree rotations, colour jitter and (when ``size`` is given) scale/crop to ``size``."""
+class PaintedMarkings:
+    """Paint one or two road-marking bands (white or yellow, worn) across the image.
+
+    A band is a straight strip at a uniform random angle whose width is drawn
+    from ``width`` as a fraction of the shorter image side; its edges are
+    softened by a small blur and its paint is worn by noise, as on real roads.
+    The mask is cleared where the paint covers it. With probability ``1 - p``
+    the sample is returned unchanged (the random draws are made either way, so
+    later transforms see the same generator state).
+    """
+
+    def __init__(self, p: float = 0.3, width: tuple[float, float] = (0.04, 0.2), max_bands: int = 2):
+        self.p = _check_prob("p", p)
+        lo, hi = float(width[0]), float(width[1])
+        if not (0 < lo <= hi <= 1):
+            raise InputError(f"width must be (lo, hi) with 0 < lo <= hi <= 1, got {width!r}")
+        if max_bands < 1:
+            raise InputError(f"max_bands must be >= 1, got {max_bands!r}")
+        self.width, self.max_bands = (lo, hi), int(max_bands)
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        _check_rng(rng)
+        go = rng.random() < self.p
+        n = int(rng.integers(1, self.max_bands + 1))
+        draws = [(rng.uniform(0, np.pi), rng.uniform(-0.5, 0.5), rng.uniform(*self.width), rng.random() < 0.25,
+                  rng.uniform(0.85, 1.0), int(rng.integers(0, 2**31 - 1))) for _ in range(n)]
+        if not go:
+            return sample
+        h, w = sample.mask.shape
+        im = sample.image.astype(np.float32)
+        mask = sample.mask.copy()
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        side = float(min(h, w))
+        for angle, offset, width, yellow, strength, seed in draws:
+            # signed distance of each pixel to a line through the image centre shifted by ``offset``
+            nx, ny = np.cos(angle), np.sin(angle)
+            d = (xx - w / 2) * nx + (yy - h / 2) * ny - offset * side
+            band = (np.abs(d) <= width * side / 2).astype(np.float32)
+            if not band.any():
+                continue
+            soft = cv2.GaussianBlur(band, (0, 0), sigmaX=0.8)
+            wear = np.random.default_rng(seed).uniform(0.8, 1.0, size=(h, w)).astype(np.float32)
+            alpha = (soft * wear * strength)[:, :, None]
+            colour = np.array([230, 200, 90] if yellow else [235, 235, 230], np.float32)
+            im = im * (1 - alpha) + colour * alpha
+            mask &= ~(band > 0.5)
+        out = np.ascontiguousarray(np.rint(np.clip(im, 0, 255)).astype(np.uint8))
+        return Sample(image=out, mask=mask, stem=sample.stem, source=sample.source)
+
+    def __repr__(self) -> str:
+        return f"PaintedMarkings(p={self.p}, width={self.width}, max_bands={self.max_bands})"
+
+
+def default_train_augment(size: int | tuple[int, int] | None = None, markings: float = 0.0) -> Compose:
+    """Flips, 90 degree rotations, (when ``size`` is given) scale/crop to ``size``, painted
+    markings with probability ``markings`` (0: none) and colour jitter."""
     ts: list = [RandomFlip(), RandomRot90()]
     if size is not None:
         ts.append(RandomScaleCrop(size))
+    if markings:
+        ts.append(PaintedMarkings(p=markings))
     ts.append(ColorJitter())
     return Compose(ts)
 
@@ -262,5 +322,6 @@ __all__ = [
     "Resize",
     "RandomScaleCrop",
     "ColorJitter",
+    "PaintedMarkings",
     "default_train_augment",
 ]

@@ -209,6 +209,23 @@ def as_boxes(boxes: Any, name: str = "boxes", dtype=np.float32) -> np.ndarray:
     return b
 
 
+def negative_box(mask: np.ndarray, rng: np.random.Generator, tries: int = 20, margin: int = 3
+                 ) -> np.ndarray | None:
+    """A random box (XYXY, image px) that holds no crack pixel within ``margin`` px, or ``None``
+    when ``tries`` draws found none. Sides are drawn log-uniformly from 1/8 to 1 of the image
+    side: the sizes of the detector's false boxes, which the segmenter must answer with nothing."""
+    mask = as_bool_mask(mask)
+    h, w = mask.shape
+    grown = cv2.dilate(mask.astype(np.uint8), np.ones((2 * margin + 1,) * 2, np.uint8)) if mask.any() else None
+    for _ in range(tries):
+        bw = int(np.exp(rng.uniform(np.log(max(w / 8, 8)), np.log(w))))
+        bh = int(np.exp(rng.uniform(np.log(max(h / 8, 8)), np.log(h))))
+        x0, y0 = int(rng.integers(0, w - bw + 1)), int(rng.integers(0, h - bh + 1))
+        if grown is None or not grown[y0:y0 + bh, x0:x0 + bw].any():
+            return np.array([x0, y0, x0 + bw, y0 + bh], np.float32)
+    return None
+
+
 def jitter_boxes(
     boxes: Any,
     rng: np.random.Generator,
@@ -279,4 +296,5 @@ __all__ = [
     "mask_to_boxes",
     "gt_box_prompts",
     "jitter_boxes",
+    "negative_box",
 ]

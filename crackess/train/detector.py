@@ -29,8 +29,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..data.augment import ColorJitter, Compose, RandomFlip, RandomRot90
+from ..data.augment import ColorJitter, Compose, PaintedMarkings, RandomFlip, RandomRot90
+from ..data.boxes import negative_box
 from ..data.datasets import CrackDataset, open_dataset
+from ..data.sample import Sample
 from ..detect.letterbox import letterbox, to_tensor
 from ..detect.loss import YOLOv8Loss
 from ..detect.model import YOLOv8
@@ -74,6 +76,8 @@ class DetectorTrainConfig:
     progress: bool = True
     merge_gap: int = 10
     min_area: int = 16
+    negatives: float = 0.0
+    markings: float = 0.0
 
 
 @dataclass
@@ -136,12 +140,15 @@ class DetectionSet(torch.utils.data.Dataset):
     """
 
     def __init__(self, specs: Sequence[str], imgsz: int, augment: bool, seed: int = 0, limit: int | None = None,
-                 merge_gap: int = 10, min_area: int = 16, data_root=None):
+                 merge_gap: int = 10, min_area: int = 16, data_root=None, negatives: float = 0.0,
+                 markings: float = 0.0):
         photo = Compose([RandomFlip(), RandomRot90(), ColorJitter()]) if augment else None
         self.base = open_dataset(list(specs), data_root=data_root, transform=photo, seed=seed)
         self.n = len(self.base) if limit is None else min(limit, len(self.base))
         self.imgsz, self.augment, self.seed = imgsz, augment, seed
         self.merge_gap, self.min_area = merge_gap, min_area
+        self.negatives = float(negatives) if augment else 0.0
+        self.markings = PaintedMarkings(p=markings) if (augment and markings) else None
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -153,10 +160,38 @@ class DetectionSet(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int):
         s = self.base[i]
-        boxes = crack_boxes(s.mask, self.merge_gap, self.min_area)
         rng = np.random.default_rng((self.seed, self.epoch, i, 7)) if self.augment else None
+        if rng is not None:
+            nrng = np.random.default_rng((self.seed, self.epoch, i, 11))
+            if self.negatives and nrng.random() < self.negatives:
+                s = crack_free_sample(s, nrng)
+            if self.markings is not None:
+                s = self.markings(s, nrng)
+        boxes = crack_boxes(s.mask, self.merge_gap, self.min_area)
         p = place(s.image, boxes, self.imgsz, rng)
         return to_tensor(p.image)[0], torch.from_numpy(p.boxes), s.stem
+
+
+def crack_free_sample(s: Sample, rng: np.random.Generator, min_side: float = 0.2) -> Sample:
+    """The sample's largest-found crack-free window, mirror-tiled back to the image size: a
+    no-crack training image at the surface's own texture scale (the sets hold no crack-free
+    images). The sample is returned unchanged when no window of at least ``min_side`` of
+    each side is free of cracks."""
+    h, w = s.mask.shape
+    best = None
+    for _ in range(12):
+        b = negative_box(s.mask, rng)
+        if b is not None and (best is None or (b[2] - b[0]) * (b[3] - b[1]) > (best[2] - best[0]) * (best[3] - best[1])):
+            best = b
+    if best is None or (best[2] - best[0]) < min_side * w or (best[3] - best[1]) < min_side * h:
+        return s
+    x0, y0, x1, y1 = (int(v) for v in best)
+    crop = s.image[y0:y1, x0:x1]
+    reps = (-(-h // crop.shape[0]) + 1, -(-w // crop.shape[1]) + 1)
+    # mirror tiling: seamless at every join, unlike plain repetition
+    row = np.concatenate([crop if k % 2 == 0 else crop[:, ::-1] for k in range(reps[1])], axis=1)
+    full = np.concatenate([row if k % 2 == 0 else row[::-1] for k in range(reps[0])], axis=0)[:h, :w]
+    return Sample(image=np.ascontiguousarray(full), mask=np.zeros((h, w), bool), stem=s.stem, source=s.source)
 
 
 def _collate(items):
@@ -244,6 +279,10 @@ def train_detector(cfg: DetectorTrainConfig, resume: str | os.PathLike | None = 
         raise InputError(f"imgsz must be a positive multiple of 32, got {cfg.imgsz}")
     if cfg.batch < 1 or cfg.epochs < 1:
         raise InputError("batch and epochs must be >= 1")
+    for name in ("negatives", "markings"):
+        v = getattr(cfg, name)
+        if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+            raise InputError(f"{name} must be a probability in [0, 1], got {v!r}")
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
     start_epoch, best_fit, step = 0, -1.0, 0
@@ -271,7 +310,7 @@ def train_detector(cfg: DetectorTrainConfig, resume: str | os.PathLike | None = 
     train_specs = _split_specs(cfg.data, "train", data_root)
     val_specs = list(cfg.val) if cfg.val is not None else _split_specs(cfg.data, "val", data_root)
     ds = DetectionSet(train_specs, cfg.imgsz, cfg.augment, cfg.seed, cfg.limit, cfg.merge_gap, cfg.min_area,
-                      data_root)
+                      data_root, negatives=cfg.negatives, markings=cfg.markings)
     if len(ds) == 0:
         raise DataError("no training images")
     steps_per_epoch = math.ceil(len(ds) / cfg.batch)

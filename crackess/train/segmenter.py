@@ -28,7 +28,7 @@ from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
 from ..data.augment import default_train_augment
-from ..data.boxes import gt_box_prompts, jitter_boxes
+from ..data.boxes import gt_box_prompts, jitter_boxes, negative_box
 from ..data.datasets import open_dataset
 from ..errors import CheckpointError, InputError
 from ..layers.lora import inject_conv_lora, lora_parameter_count, trainable_parameter_count
@@ -75,6 +75,8 @@ class SegmenterTrainConfig:
     point_rounds: int = 0
     hr_head: bool = False
     hr_checkpoint: str | None = None
+    negatives: float = 0.0
+    markings: float = 0.0
     extra: dict = field(default_factory=dict)
 
 
@@ -138,9 +140,10 @@ def sample_points(target: np.ndarray, box: np.ndarray, count: int, rng: np.rando
 
 
 def make_batch(items, model: EdgeSAM, seed: int, epoch: int, jitter: bool, device,
-               point_prompts: int = 0) -> Batch:
+               point_prompts: int = 0, negatives: float = 0.0) -> Batch:
     """Resize every sample to the model frame and pick one box prompt per sample (and, with
-    ``point_prompts``, point prompts for half of the samples)."""
+    ``point_prompts``, point prompts for half of the samples). With probability ``negatives``
+    the box is a crack-free one (:func:`negative_box`) and the target is empty."""
     s = model.img_size
     imgs, boxes, targets, points, labels = [], [], [], [], []
     for index, sample in items:
@@ -151,7 +154,10 @@ def make_batch(items, model: EdgeSAM, seed: int, epoch: int, jitter: bool, devic
         m = np.clip(cv2_resize_area(sample.mask.astype(np.float32), nw, nh), 0.0, 1.0)
         rng = np.random.default_rng((seed, epoch, index, 7))
         cand = gt_box_prompts(sample.mask)
-        if len(cand) == 0:
+        neg = negative_box(sample.mask, rng) if (negatives and rng.random() < negatives) else None
+        if neg is not None:
+            box = neg
+        elif len(cand) == 0:
             box = np.array([0, 0, w, h], np.float32)
         else:
             box = cand[rng.integers(len(cand))]
@@ -321,6 +327,12 @@ def train_segmenter(cfg: SegmenterTrainConfig) -> dict[str, Any]:
     """Run the fine-tuning; returns the final summary (also in ``summary.json``)."""
     if cfg.batch_size < 1 or cfg.epochs < 1:
         raise InputError("batch_size and epochs must be >= 1")
+    if cfg.point_rounds < 0 or cfg.point_rounds > 16:
+        raise InputError(f"point_rounds must be in 0..16, got {cfg.point_rounds}")
+    for name in ("negatives", "markings"):
+        v = getattr(cfg, name)
+        if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+            raise InputError(f"{name} must be a probability in [0, 1], got {v!r}")
     dinfo = setup_distributed(cfg.device)
     try:
         return _train(cfg, dinfo)
@@ -334,8 +346,6 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
     log = (lambda msg: print(msg, flush=True)) if dinfo.is_main else (lambda msg: None)
     out = prepare_run_dir(cfg.out) if dinfo.is_main else Path(cfg.out)
     seed_everything(cfg.seed)
-    if cfg.point_rounds < 0 or cfg.point_rounds > 16:
-        raise InputError(f"point_rounds must be in 0..16, got {cfg.point_rounds}")
     train_tf, val_tf = _transforms(cfg)
     train_ds = _dataset(cfg.data, cfg, train_tf)
     val_ds = _dataset(cfg.val, cfg, val_tf) if cfg.val else None
@@ -409,7 +419,8 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
             if steps >= n_steps:
                 break
             seen_idx += [int(i) for i, _ in items]
-            batch = make_batch(items, model, cfg.seed, epoch, cfg.box_jitter, dinfo.device, cfg.point_prompts)
+            batch = make_batch(items, model, cfg.seed, epoch, cfg.box_jitter, dinfo.device, cfg.point_prompts,
+                               cfg.negatives)
             with torch.autocast(dinfo.device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
                 outs = net(batch.images, batch.boxes, batch.points, batch.point_labels, batch.targets, gen)
             loss = sum(loss_fn(o.float(), batch.targets) for o in outs) / len(outs)
@@ -488,8 +499,9 @@ def _transforms(cfg: SegmenterTrainConfig):
     from ..data.augment import Compose, RandomScaleCrop
 
     if not cfg.native_crops:
-        return (default_train_augment() if cfg.augment else None), None
-    train = default_train_augment(cfg.img_size) if cfg.augment else Compose([RandomScaleCrop(cfg.img_size)])
+        return (default_train_augment(markings=cfg.markings) if cfg.augment else None), None
+    train = default_train_augment(cfg.img_size, markings=cfg.markings) if cfg.augment else \
+        Compose([RandomScaleCrop(cfg.img_size)])
     return train, Compose([RandomScaleCrop(cfg.img_size, scale=(1.0, 1.0))])
 
 

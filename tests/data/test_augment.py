@@ -112,3 +112,49 @@ def test_bad_arguments():
         Compose([1])
     with pytest.raises(InputError, match="hue"):
         ColorJitter(hue=0.9)
+
+
+def _pavement(h=96, w=128) -> Sample:
+    rng = np.random.default_rng(1)
+    img = rng.integers(70, 110, (h, w, 3), dtype=np.uint8)
+    mask = np.zeros((h, w), bool)
+    mask[:, 60:63] = True                          # a vertical crack across the whole image
+    img[mask] = 20
+    return Sample(img, mask, "p", "test")
+
+
+def test_painted_markings_cover_image_and_clear_the_mask_under_the_paint():
+    from crackess.data.augment import PaintedMarkings
+
+    s = _pavement()
+    t = PaintedMarkings(p=1.0, width=(0.2, 0.3), max_bands=1)
+    painted = 0
+    for seed in range(6):
+        out = t(s, np.random.default_rng(seed))
+        bright = out.image.max(axis=2) > 150            # the surface is at most 110
+        painted += bright.mean() > 0.05
+        assert not (bright & out.mask).any()            # no crack shows through the paint
+        assert (out.mask <= s.mask).all()               # paint only removes crack, never adds
+    assert painted >= 3
+    out = t(s, np.random.default_rng(3))
+    # seeded, and p=0 changes nothing while drawing as many numbers
+    again = t(s, np.random.default_rng(3))
+    assert (again.image == out.image).all()
+    r1, r2 = np.random.default_rng(9), np.random.default_rng(9)
+    off = PaintedMarkings(p=0.0, max_bands=1)(s, r1)
+    assert off is s
+    PaintedMarkings(p=1.0, max_bands=1)(s, r2)
+    assert r1.random() == r2.random()
+
+
+@pytest.mark.parametrize("kw", [dict(p=1.5), dict(width=(0.3, 0.1)), dict(width=(0, 0.2)), dict(max_bands=0)])
+def test_painted_markings_bad_settings(kw):
+    from crackess.data.augment import PaintedMarkings
+
+    with pytest.raises(InputError):
+        PaintedMarkings(**kw)
+
+
+def test_default_augment_paints_markings_only_when_asked():
+    assert "PaintedMarkings" not in repr(default_train_augment(64))
+    assert "PaintedMarkings" in repr(default_train_augment(64, markings=0.3))

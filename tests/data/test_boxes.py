@@ -149,3 +149,22 @@ def test_bad_input():
         jitter_boxes(np.array([[5, 0, 1, 1]]), np.random.default_rng(0))
     with pytest.raises(InputError, match="NaN"):
         jitter_boxes(np.array([[0, 0, np.nan, 1]]), np.random.default_rng(0))
+
+
+def test_negative_box_holds_no_crack_and_none_when_there_is_no_room():
+    from crackess.data.boxes import negative_box
+
+    m = np.zeros((100, 120), bool)
+    m[40:44, :60] = True
+    for seed in range(20):
+        b = negative_box(m, np.random.default_rng(seed), margin=3)
+        if b is None:
+            continue
+        x0, y0, x1, y1 = (int(v) for v in b)
+        assert 0 <= x0 < x1 <= 120 and 0 <= y0 < y1 <= 100
+        grown = np.zeros_like(m)
+        grown[37:47, :63] = True
+        assert not grown[y0:y1, x0:x1].any()
+    full = np.ones((50, 50), bool)
+    assert negative_box(full, np.random.default_rng(0)) is None
+    assert negative_box(np.zeros((50, 50), bool), np.random.default_rng(0)) is not None

@@ -103,3 +103,34 @@ def test_bad_training_settings(data_dir, tmp_path, capsys):
     assert main(["train", "detector", "--data", "uav_crack_kaggle", "--resume", str(tmp_path / "x.pt"),
                  "--data-root", str(data_dir), "--out", str(tmp_path / "o")]) == 1
     assert "empty" in capsys.readouterr().err
+
+
+def test_crack_free_windows_and_markings_as_negatives(data_dir):
+    from crackess.data.datasets import open_dataset
+    from crackess.train.detector import crack_free_sample
+
+    ds = open_dataset(["crackforest_cfd"], data_root=data_dir)
+    s = ds[0]
+    made = 0
+    for seed in range(8):
+        n = crack_free_sample(s, np.random.default_rng(seed))
+        assert n.image.shape == s.image.shape and n.mask.shape == s.mask.shape
+        if n is not s:
+            made += 1
+            assert not n.mask.any()
+    assert made > 0
+    # with every image a negative, no item has a box
+    neg = DetectionSet(["crackforest_cfd"], 64, augment=True, limit=6, data_root=data_dir, negatives=1.0)
+    counts = [len(neg[i][1]) for i in range(6)]
+    plain = DetectionSet(["crackforest_cfd"], 64, augment=True, limit=6, data_root=data_dir)
+    assert sum(counts) < sum(len(plain[i][1]) for i in range(6))
+    # validation items (augment off) are never altered
+    val = DetectionSet(["crackforest_cfd"], 64, augment=False, limit=2, data_root=data_dir, negatives=1.0)
+    assert all(len(val[i][1]) > 0 for i in range(2))
+
+
+@pytest.mark.parametrize("flag", ["--negatives", "--markings"])
+def test_negative_and_marking_probabilities_are_checked(data_dir, tmp_path, capsys, flag):
+    rc = main(["train", "detector", "--data", "crackforest_cfd", "--data-root", str(data_dir), flag, "1.5",
+               "--out", str(tmp_path / "o")])
+    assert rc == 1 and "probability" in capsys.readouterr().err

@@ -180,3 +180,30 @@ def test_native_crops_point_rounds_and_hr_head_train_and_resume(tmp_path, data_d
 
     with pytest.raises(CheckpointError, match="hr-head"):
         train_segmenter(SegmenterTrainConfig(epochs=2, resume=True, **dict(plain, hr_head=True)))
+
+
+def test_negative_boxes_have_empty_targets(data_dir):
+    import numpy as np
+
+    from crackess.data.datasets import open_dataset
+    from crackess.segment.edge_sam import EdgeSAM
+    from crackess.train.segmenter import make_batch
+
+    ds = open_dataset("crackforest_cfd", data_root=data_dir)
+    model = EdgeSAM(img_size=64)
+    items = [(i, ds[i]) for i in range(6)]
+    pos = make_batch(items, model, 0, 0, False, "cpu")
+    neg = make_batch(items, model, 0, 0, False, "cpu", negatives=1.0)
+    assert (pos.targets.flatten(1).sum(1) > 0).all()
+    empty = neg.targets.flatten(1).sum(1) == 0
+    assert empty.sum() >= 4                          # a crack-free box was found on most images
+    assert not np.allclose(pos.boxes.numpy(), neg.boxes.numpy())
+
+
+@pytest.mark.parametrize("field,value", [("negatives", -0.1), ("markings", 2.0)])
+def test_negative_and_marking_settings_are_checked(tmp_path, field, value):
+    from crackess.errors import InputError
+
+    with pytest.raises(InputError, match=field):
+        train_segmenter(SegmenterTrainConfig(data=["x"], out=str(tmp_path / "o"), **{field: value}))
+    assert not (tmp_path / "o").exists()
