@@ -57,6 +57,14 @@ def add_morphology_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-root", help="folder of <set>/masks/*.png (default: crackess.data default roots)")
 
 
+def _existing_dir(value: str) -> str:
+    from pathlib import Path
+
+    if not Path(value).is_dir():
+        raise argparse.ArgumentTypeError(f"{value!r} is not a folder")
+    return value
+
+
 def _system_common(p: argparse.ArgumentParser, data: bool = True) -> None:
     p.add_argument("--quick", action="store_true", help="a small, fast configuration (recorded in the JSON)")
     p.add_argument("--json", metavar="FILE", help="write the full report here (and a PNG plot beside it)")
@@ -83,6 +91,10 @@ def add_variants_arguments(p: argparse.ArgumentParser) -> None:
                    help="native: native-scale segmenter tiles and sliced detection (the default pipeline); "
                         "paper: the whole image and each enlarged box resized to the segmenter input, the "
                         "detector on the whole frame. Several run side by side (default native)")
+    p.add_argument("--mask-threshold", type=float, nargs="+", metavar="T",
+                   help="mask thresholds (logits) to compare side by side (default: the weights' own)")
+    p.add_argument("--weights", metavar="DIR", type=_existing_dir,
+                   help="a packed weights folder (crackess weights pack) instead of the shipped one")
 
 
 def add_oracle_arguments(p: argparse.ArgumentParser) -> None:

@@ -17,10 +17,12 @@ import torch
 from ..errors import InputError
 
 
-def build_models(random_weights: bool = False, img_size: int | None = None, seed: int = 0):
+def build_models(random_weights: bool = False, img_size: int | None = None, seed: int = 0,
+                 weights_dir: str | os.PathLike | None = None):
     """``(segmenter, detector, kernel_head, det_imgsz, source, conf, hr_head, det_tile, mask_threshold)``: shipped
     weights or random ones (random ones have no high-resolution head and slice the detector at its
-    input size)."""
+    input size). ``weights_dir``: a folder laid out like ``crackess/weights`` (``crackess weights
+    pack``) instead of the shipped one."""
     if random_weights:
         from ..detect import YOLOv8
         from ..refine.kernel_head import KernelHead
@@ -31,8 +33,9 @@ def build_models(random_weights: bool = False, img_size: int | None = None, seed
         return seg, YOLOv8(scale="n", nc=1).eval(), KernelHead().eval(), 320, "random", 0.25, None, 320, 0.0
     from ..pipeline.pipeline import Pipeline
 
-    pipe = Pipeline.from_pretrained(points=4, img_size=img_size)
-    return (pipe.segmenter, pipe.detector, pipe.kernel_head, pipe.core.det_imgsz, "shipped", pipe.conf,
+    pipe = Pipeline.from_pretrained(points=4, img_size=img_size, weights_dir=weights_dir)
+    return (pipe.segmenter, pipe.detector, pipe.kernel_head, pipe.core.det_imgsz,
+            "shipped" if weights_dir is None else str(weights_dir), pipe.conf,
             pipe.hr_head, pipe.det_tile, pipe.mask_threshold)
 
 

@@ -15,6 +15,7 @@ import torch
 from tqdm import tqdm
 
 from ..data.boxes import gt_box_prompts
+from ..errors import InputError
 from ..metrics.segmentation import SegMetrics
 from ..metrics.thin import ThinCrackMetrics
 from .common import check_json_path, describe_machine, format_table, set_threads
@@ -26,23 +27,30 @@ QUICK = {"max_images": 3, "points": (0, 4)}
 
 def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detector"), max_images: int | None = None,
         quick: bool = False, random_weights: bool = False, threads: int = 2, data_root=None,
-        progress: bool = True, fallback: str | None = None, layouts=("native",)) -> dict:
+        progress: bool = True, fallback: str | None = None, layouts=("native",), thresholds=None,
+        weights_dir=None) -> dict:
+    """``thresholds``: mask thresholds (logits) to run side by side (default: the weights' own);
+    ``weights_dir``: a packed weights folder instead of the shipped one."""
     from ..data.datasets import open_dataset
 
     cfg = dict(QUICK if quick else FULL)
     points = tuple(points or cfg["points"])
     max_images = max_images if max_images is not None else cfg["max_images"]
     set_threads(threads)
-    models = build_models(random_weights)
+    for t in thresholds or ():
+        if not (isinstance(t, (int, float)) and -20 < t < 20):
+            raise InputError(f"mask thresholds must be logits in (-20, 20), got {t!r}")
+    models = build_models(random_weights, weights_dir=weights_dir)
+    thresholds = tuple(thresholds) if thresholds else (models[8],)
     ds = open_dataset(data, data_root=data_root)
     n = len(ds) if max_images is None else min(max_images, len(ds))
     samples = [ds[i] for i in range(n)]
     results: dict[str, dict] = {}
     t_start = time.perf_counter()
-    runs = [(lay, src, p) for lay in layouts for src in prompts for p in points]
-    for lay, src, p in runs:
+    runs = [(lay, src, p, thr) for lay in layouts for thr in thresholds for src in prompts for p in points]
+    for lay, src, p, thr in runs:
         kw = {"max_downscale": None, "det_tile": 0} if lay == "paper" else {}
-        pipe = make_pipeline(models, p, fallback=fallback, **kw)
+        pipe = make_pipeline(models, p, fallback=fallback, mask_threshold=thr, **kw)
         met = SegMetrics()
         thin = ThinCrackMetrics()
         stages: dict[str, float] = {}
@@ -60,13 +68,17 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
                 stages[k] = stages.get(k, 0.0) + v
         scores = met.compute()
         key = f"{src}/{p}" if len(layouts) == 1 else f"{lay}/{src}/{p}"
-        results[key] = {"layout": lay, "prompts": src, "points": p, "images": n, "boxes": boxes_used,
+        if len(thresholds) > 1:
+            key = f"t{thr:g}/{key}"
+        results[key] = {"layout": lay, "prompts": src, "points": p, "mask_threshold": float(thr), "images": n,
+                        "boxes": boxes_used,
                         "fps": n / elapsed if elapsed > 0 else float("inf"),
                         "stage_s": {k: v / max(n, 1) for k, v in stages.items()},
                         **thin.compute(),
                         **{k: float(v) for k, v in _flat(scores).items()}}
     return {"benchmark": "variants", "data": data, "quick": bool(quick), "weights": models[4],
-            "img_size": models[0].img_size, "threads": threads, "fallback": fallback, "mask_threshold": models[8], "variants": results,
+            "img_size": models[0].img_size, "threads": threads, "fallback": fallback, "mask_threshold": models[8],
+            "mask_thresholds": [float(t) for t in thresholds], "variants": results,
             "layouts": list(layouts), "machine": describe_machine(torch.device("cpu")), "wall_s": time.perf_counter() - t_start}
 
 
@@ -86,28 +98,31 @@ def _flat(scores) -> dict[str, float]:
 def table(report: dict) -> str:
     rows = []
     for v in report["variants"].values():
-        rows.append([v.get("layout", "paper"), v["prompts"], v["points"], v["images"], v["boxes"], f"{v.get('precision_per_image', float('nan')):.4f}",
+        rows.append([v.get("layout", "paper"), f"{v.get('mask_threshold', report.get('mask_threshold', 0.0)):g}",
+                     v["prompts"], v["points"], v["images"], v["boxes"], f"{v.get('precision_per_image', float('nan')):.4f}",
                      f"{v.get('recall_per_image', float('nan')):.4f}", f"{v.get('iou_per_image', float('nan')):.4f}",
                      f"{v.get('dice_per_image', float('nan')):.4f}", f"{v.get('dice_pooled', float('nan')):.4f}",
                      f"{v.get('component_recall', float('nan')):.3f}", f"{v.get('width_ratio', float('nan')):.2f}",
                      f"{v['fps']:.3f}", " ".join(f"{k} {t:.2f}" for k, t in v.get("stage_s", {}).items())])
     head = (f"variants on {report['data']} ({report['weights']} weights, segmenter {report['img_size']} px, "
             f"{report['threads']} threads)")
-    return head + "\n" + format_table(["layout", "prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
+    return head + "\n" + format_table(["layout", "thr", "prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
                                        "comp. recall", "width ratio", "FPS", "s per stage"], rows)
 
 
 def plot(report: dict, path: str) -> str:
     groups: dict[str, dict[str, float]] = {}
     for v in report["variants"].values():
-        groups.setdefault(f"{v.get('layout', 'paper')} {v['prompts']} boxes", {})[f"{v['points']} pts"] = v.get("dice_per_image", float("nan"))
+        thr = f" t{v['mask_threshold']:g}" if len(report.get("mask_thresholds", [])) > 1 else ""
+        groups.setdefault(f"{v.get('layout', 'paper')}{thr} {v['prompts']} boxes", {})[f"{v['points']} pts"] = v.get("dice_per_image", float("nan"))
     return bar_chart_png(path, f"Dice per variant, {report['data']}", groups, "Dice")
 
 
 def run_from_args(args) -> int:
     check_json_path(args.json)
     rep = run(args.data, args.points, args.prompts, args.max_images, args.quick, args.random_weights, args.threads,
-              args.data_root, progress=not args.no_progress, fallback=args.fallback, layouts=tuple(args.layout))
+              args.data_root, progress=not args.no_progress, fallback=args.fallback, layouts=tuple(args.layout),
+              thresholds=args.mask_threshold, weights_dir=args.weights)
     return finish(args, rep, table, plot)
 
 

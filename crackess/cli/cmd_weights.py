@@ -46,6 +46,16 @@ def run_pack(args) -> int:
     from ..segment import EdgeSAM
     from ..weights import atomic_save, ensure_writable_dir, make_checkpoint, read_checkpoint
 
+    # every setting is checked before anything is written, so a bad flag leaves no half-packed folder
+    if args.conf is not None and not 0.0 < args.conf < 1.0:
+        raise InputError(f"--conf must be in (0, 1), got {args.conf}")
+    if args.tile is not None and not 32 <= args.tile <= 8192:
+        raise InputError(f"--tile must be in [32, 8192], got {args.tile}")
+    if args.mask_threshold is not None:
+        if not args.hr_head:
+            raise InputError("--mask-threshold is stored with the high-resolution head; give --hr-head too")
+        if not -20 < args.mask_threshold < 20:
+            raise InputError(f"--mask-threshold must be a logit in (-20, 20), got {args.mask_threshold}")
     out = ensure_writable_dir(args.out)
     half = not args.fp32
     seg = EdgeSAM.from_checkpoint(args.segmenter)
@@ -56,8 +66,6 @@ def run_pack(args) -> int:
     if args.conf is not None:
         det_meta["conf"] = float(args.conf)
     if args.tile is not None:
-        if not 32 <= args.tile <= 8192:
-            raise InputError(f"--tile must be in [32, 8192], got {args.tile}")
         det_meta["tile"] = int(args.tile)
     atomic_save(make_checkpoint("yolov8", det.state_dict(), det.config, det_meta, half=half), out / "detector.pt")
     if args.kernel_head:
@@ -69,8 +77,6 @@ def run_pack(args) -> int:
         hr = HRMaskHead.from_checkpoint(args.hr_head)
         hr_meta = _meta(read_checkpoint(args.hr_head))
         if args.mask_threshold is not None:
-            if not -20 < args.mask_threshold < 20:
-                raise InputError(f"--mask-threshold must be a logit in (-20, 20), got {args.mask_threshold}")
             hr_meta["mask_threshold"] = float(args.mask_threshold)
         hr.save(out / "hr_head.pt", half=half, meta=hr_meta)
     for f in sorted(Path(out).glob("*.pt")):

@@ -327,8 +327,8 @@ def train_segmenter(cfg: SegmenterTrainConfig) -> dict[str, Any]:
     """Run the fine-tuning; returns the final summary (also in ``summary.json``)."""
     if cfg.batch_size < 1 or cfg.epochs < 1:
         raise InputError("batch_size and epochs must be >= 1")
-    if cfg.point_rounds < 0 or cfg.point_rounds > 16:
-        raise InputError(f"point_rounds must be in 0..16, got {cfg.point_rounds}")
+    if not isinstance(cfg.point_rounds, int) or not 0 <= cfg.point_rounds <= 16:
+        raise InputError(f"point_rounds must be in 0..16, got {cfg.point_rounds!r}")
     for name in ("negatives", "markings"):
         v = getattr(cfg, name)
         if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):

@@ -46,6 +46,26 @@ def test_variants_layouts_and_thin_crack_columns(tmp_path, data_dir, restore_thr
         assert set(v["stage_s"]) >= {"detect", "segment", "paste"}
 
 
+def test_variants_mask_thresholds_side_by_side(tmp_path, data_dir, restore_threads, capsys):
+    out = tmp_path / "t.json"
+    assert main(["bench", "variants", "--quick", "--random-weights", "--threads", "1", "--max-images", "2",
+                 "--prompts", "gt", "--points", "0", "--mask-threshold", "-19", "19", "--data-root", str(data_dir),
+                 "--json", str(out), "--no-progress"]) == 0
+    rep = _report(out)
+    assert set(rep["variants"]) == {"t-19/gt/0", "t19/gt/0"} and rep["mask_thresholds"] == [-19.0, 19.0]
+    lo, hi = rep["variants"]["t-19/gt/0"], rep["variants"]["t19/gt/0"]
+    assert lo["mask_threshold"] == -19.0 and hi["mask_threshold"] == 19.0
+    assert lo["recall_per_image"] >= hi["recall_per_image"]      # a lower threshold never marks fewer pixels
+    assert lo["recall_per_image"] > 0.5
+    assert main(["bench", "variants", "--quick", "--random-weights", "--mask-threshold", "nan",
+                 "--data-root", str(data_dir), "--no-progress"]) == 1
+    assert "mask thresholds" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["bench", "variants", "--quick", "--weights", str(tmp_path / "empty"), "--data-root", str(data_dir),
+                 "--no-progress"]) == 1
+    assert "weights not found" in capsys.readouterr().err
+
+
 def test_oracle_quick(tmp_path, data_dir, restore_threads):
     out = tmp_path / "oracle.json"
     assert main(["bench", "oracle", "--quick", "--random-weights", "--threads", "1", "--data-root", str(data_dir),

@@ -24,14 +24,14 @@ def test_pack_writes_fp16_files_that_load(tmp_path):
     out = tmp_path / "pack"
     assert main(["weights", "pack", "--segmenter", str(tmp_path / "seg.pt"), "--detector", str(tmp_path / "det.pt"),
                  "--kernel-head", str(tmp_path / "kh.pt"), "--hr-head", str(tmp_path / "hr.pt"), "--conf", "0.07",
-                 "--tile", "96", "--out", str(out)]) == 0
+                 "--tile", "96", "--mask-threshold", "0.5", "--out", str(out)]) == 0
     s, d = read_checkpoint(out / "segmenter.pt"), read_checkpoint(out / "detector.pt")
     assert s["config"]["upsample_mode"] == "bilinear" and s["meta"] == {"epoch": 3}   # the path is dropped
     assert d["meta"]["conf"] == 0.07 and d["meta"]["tile"] == 96
     assert all(v.dtype == torch.float16 for v in s["state_dict"].values() if v.is_floating_point())
     pipe = Pipeline.from_pretrained(points=4, weights_dir=out)
     assert pipe.conf == 0.07 and pipe.kernel_head is not None and pipe.segmenter.img_size == 64
-    assert pipe.hr_head is not None and pipe.det_tile == 96
+    assert pipe.hr_head is not None and pipe.det_tile == 96 and pipe.mask_threshold == 0.5
     assert main(["weights", "info", str(out)]) == 0
 
 
@@ -39,3 +39,27 @@ def test_pack_missing_file_is_a_clear_error(tmp_path, capsys):
     rc = main(["weights", "pack", "--segmenter", str(tmp_path / "nope.pt"), "--detector", str(tmp_path / "x.pt"),
                "--out", str(tmp_path / "o")])
     assert rc == 1 and "nope.pt" in capsys.readouterr().err
+
+
+import pytest  # noqa: E402
+
+
+@pytest.mark.parametrize("flags,word", [
+    (["--tile", "16"], "--tile"), (["--tile", "100000"], "--tile"), (["--conf", "1.5"], "--conf"),
+    (["--conf", "nan"], "--conf"), (["--mask-threshold", "50", "--hr-head", "HR"], "--mask-threshold"),
+    (["--mask-threshold", "nan", "--hr-head", "HR"], "--mask-threshold"),
+    (["--mask-threshold", "0.5"], "--hr-head"),            # stored with the head: alone it would be lost
+])
+def test_pack_refuses_bad_settings_before_writing(tmp_path, capsys, flags, word):
+    from crackess.segment.hr_head import HRMaskHead
+
+    EdgeSAM(img_size=64).save(tmp_path / "seg.pt")
+    det = YOLOv8(scale="n", nc=1)
+    atomic_save(make_checkpoint("yolov8", det.state_dict(), det.config, {}), tmp_path / "det.pt")
+    HRMaskHead().save(tmp_path / "hr.pt")
+    flags = [str(tmp_path / "hr.pt") if f == "HR" else f for f in flags]
+    out = tmp_path / "pack"
+    rc = main(["weights", "pack", "--segmenter", str(tmp_path / "seg.pt"), "--detector", str(tmp_path / "det.pt"),
+               "--out", str(out), *flags])
+    assert rc == 1 and word in capsys.readouterr().err
+    assert not out.exists() or not any(out.iterdir())

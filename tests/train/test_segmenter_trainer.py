@@ -200,7 +200,8 @@ def test_negative_boxes_have_empty_targets(data_dir):
     assert not np.allclose(pos.boxes.numpy(), neg.boxes.numpy())
 
 
-@pytest.mark.parametrize("field,value", [("negatives", -0.1), ("markings", 2.0)])
+@pytest.mark.parametrize("field,value", [("negatives", -0.1), ("markings", 2.0), ("point_rounds", 17),
+                                         ("point_rounds", -1)])
 def test_negative_and_marking_settings_are_checked(tmp_path, field, value):
     from crackess.errors import InputError
 
