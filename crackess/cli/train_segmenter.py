@@ -49,6 +49,9 @@ def register(sub) -> None:
     p.add_argument("--markings", type=float, default=0.0, metavar="P",
                    help="paint road-marking bands on this fraction of training samples (hard negatives: lane "
                         "line edges are the commonest false crack on road frames; default 0)")
+    p.add_argument("--cmrm-round", action="store_true",
+                   help="also train on the crop refined by CMRM as the pipeline runs it (M from the crop "
+                        "segmented at a coarser scale, M' from the box), so the decoder learns CMRM's points")
     p.set_defaults(func=run)
 
 
@@ -63,6 +66,7 @@ def run(args) -> int:
         max_val=args.max_val, resume=args.resume, progress=not args.no_progress, log_seen=args.log_seen,
         point_prompts=args.point_prompts, native_crops=args.native_crops, point_rounds=args.point_rounds,
         hr_head=args.hr_head, hr_checkpoint=args.hr_checkpoint, negatives=args.negatives, markings=args.markings,
+        cmrm_round=args.cmrm_round,
     )
     train_segmenter(cfg)
     return 0

@@ -77,6 +77,7 @@ class SegmenterTrainConfig:
     hr_checkpoint: str | None = None
     negatives: float = 0.0
     markings: float = 0.0
+    cmrm_round: bool = False
     extra: dict = field(default_factory=dict)
 
 
@@ -205,13 +206,23 @@ class SegmenterForTraining(nn.Module):
     training, :func:`~crackess.train.prompt_sampling.sample_error_points`).
     The encoder runs once; only the prompt encoder, decoder and head repeat. With a head, the
     first and last rounds return its full-resolution logits, the others the upsampled decoder's.
+
+    ``cmrm_round`` adds one more output: the crop refined by CMRM exactly as the pipeline does it,
+    so the decoder learns the points CMRM gives it rather than only oracle error points. ``M'`` is
+    the box-only prediction of round 0; ``M`` is the coarse mask the pipeline compares it with
+    (the whole frame segmented at the model's input size), simulated by segmenting the crop
+    shrunk by a random factor from ``coarse_range`` (no gradient: the pipeline takes ``M`` as
+    given). Points are 2, 4 or 6 per step, the kernel a random one of the bank per crop.
     """
 
-    def __init__(self, model: EdgeSAM, hr_head: nn.Module | None = None, point_rounds: int = 0):
+    def __init__(self, model: EdgeSAM, hr_head: nn.Module | None = None, point_rounds: int = 0,
+                 cmrm_round: bool = False, coarse_range: tuple[float, float] = (1.5, 4.0)):
         super().__init__()
         self.model = model
         self.hr_head = hr_head
         self.point_rounds = int(point_rounds)
+        self.cmrm_round = bool(cmrm_round)
+        self.coarse_range = coarse_range
 
     def forward(self, images: torch.Tensor, boxes: torch.Tensor, points: torch.Tensor | None = None,
                 point_labels: torch.Tensor | None = None, targets: torch.Tensor | None = None,
@@ -241,11 +252,49 @@ class SegmenterForTraining(nn.Module):
                 outs.append(self.hr_head(images, early, low))
             if self.hr_head is None or 0 < r < rounds:
                 outs.append(up)
+            if r == 0:
+                m2_low = low
             if r < rounds:
                 pt, lb = sample_error_points(up.detach(), targets, generator=generator)
                 points = torch.cat([points, pt], 1)
                 point_labels = torch.cat([point_labels, lb], 1)
+        if self.cmrm_round and targets is not None:
+            outs.append(self._cmrm(images, emb, early, boxes, m2_low, generator))
         return outs
+
+    def _coarse_mask(self, images: torch.Tensor, boxes: torch.Tensor, factor: float) -> torch.Tensor:
+        """``(B, 1, L, L)`` logits of the crops segmented after shrinking them by ``factor``, mapped
+        back onto the crop's own low-resolution grid (``M`` of CMRM)."""
+        s = images.shape[-1]
+        small = max(int(round(s / factor)), 16)
+        f = s / small
+        x = F.interpolate(images, (small, small), mode="bilinear", align_corners=False, antialias=True)
+        # zero is the padding of a normalised input: what the pipeline feeds outside the frame
+        x = F.pad(x, (0, s - small, 0, s - small))
+        emb = self.model.image_encoder(x)
+        low, _ = self.model.decode(emb, boxes=boxes / f, multimask_output=False)
+        n = low.shape[-1]
+        keep = max(int(round(n / f)), 1)
+        return F.interpolate(low[..., :keep, :keep], (n, n), mode="bilinear", align_corners=False)
+
+    def _cmrm(self, images, emb, early, boxes, m2_low, generator) -> torch.Tensor:
+        from ..refine.reference import KERNEL_SIZES
+        from ..refine.refiner import CrackMaskRefiner
+
+        dev = images.device
+        u = torch.rand(2, generator=generator, device=dev).tolist()
+        lo, hi = self.coarse_range
+        factor = float(math.exp(math.log(lo) + u[0] * (math.log(hi) - math.log(lo))))
+        points = (2, 4, 6)[min(int(u[1] * 3), 2)]
+        with torch.no_grad():
+            m_low = self._coarse_mask(images, boxes, factor)
+        refiner = CrackMaskRefiner(self.model, points=points, fallback="recrop", deterministic=True)
+        refiner.point_prompt = getattr(self.hr_head, "point_prompt", None)
+        kidx = torch.randint(0, len(KERNEL_SIZES), (images.shape[0],), generator=generator, device=dev)
+        out = refiner(emb, boxes, m_low, m2_low, kernel_index=kidx)
+        if self.hr_head is not None:
+            return self.hr_head(images, early, out.low_res)
+        return F.interpolate(out.low_res, images.shape[-2:], mode="bilinear", align_corners=False)
 
 
 def build_model(cfg: SegmenterTrainConfig, log) -> tuple[EdgeSAM, dict[str, int]]:
@@ -388,7 +437,7 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
         if metrics_log is not None:
             metrics_log.truncate_after(ts["epoch"])
 
-    net: nn.Module = SegmenterForTraining(model, hr, cfg.point_rounds)
+    net: nn.Module = SegmenterForTraining(model, hr, cfg.point_rounds, cfg.cmrm_round)
     if dinfo.distributed:
         net = nn.parallel.DistributedDataParallel(
             net, device_ids=[dinfo.device.index] if dinfo.device.type == "cuda" else None,

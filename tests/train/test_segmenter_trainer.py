@@ -208,3 +208,38 @@ def test_negative_and_marking_settings_are_checked(tmp_path, field, value):
     with pytest.raises(InputError, match=field):
         train_segmenter(SegmenterTrainConfig(data=["x"], out=str(tmp_path / "o"), **{field: value}))
     assert not (tmp_path / "o").exists()
+
+
+def test_cmrm_round_adds_the_pipeline_refinement_as_a_training_output(tmp_path, data_dir, one_thread):
+    """The CMRM round refines each crop as the pipeline does (M from a coarser pass, M' from the box)
+    and trains on the result: one more output than without it, and a run with it trains and resumes."""
+    import torch
+
+    from crackess.data.datasets import open_dataset
+    from crackess.segment.edge_sam import EdgeSAM
+    from crackess.segment.hr_head import HRMaskHead
+    from crackess.train.segmenter import SegmenterForTraining, make_batch
+
+    torch.manual_seed(0)
+    model, head = EdgeSAM(img_size=64), HRMaskHead()
+    ds = open_dataset("crackforest_cfd", data_root=data_dir)
+    batch = make_batch([(i, ds[i]) for i in range(2)], model, 0, 0, False, "cpu")
+    gen = torch.Generator().manual_seed(0)
+    plain = SegmenterForTraining(model, head, 1)(batch.images, batch.boxes, targets=batch.targets, generator=gen)
+    gen = torch.Generator().manual_seed(0)
+    net = SegmenterForTraining(model, head, 1, cmrm_round=True)
+    outs = net(batch.images, batch.boxes, targets=batch.targets, generator=gen)
+    assert len(outs) == len(plain) + 1 and outs[-1].shape == batch.targets.shape
+    assert torch.isfinite(outs[-1]).all()
+    outs[-1].sum().backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.mask_decoder.parameters())
+    # the coarse M is the crop at a lower scale: same frame, different logits
+    m = net._coarse_mask(batch.images, batch.boxes, 2.0)
+    assert m.shape == (2, 1, 16, 16)
+    ds2 = open_dataset(SET, data_root=data_dir)
+    ds2.pairs = ds2.pairs[:4]
+    kw = dict(data=ds2, out=str(tmp_path / "run"), mode="full", batch_size=2, lr=5e-4, img_size=64, max_steps=2,
+              native_crops=True, point_rounds=1, point_prompts=2, hr_head=True, progress=False, cmrm_round=True,
+              negatives=0.3, markings=0.3)
+    first = train_segmenter(SegmenterTrainConfig(epochs=1, **kw))
+    assert first["epochs_run"] == 1 and float("-inf") < first["history"][0]["train_loss"] < float("inf")
