@@ -24,6 +24,19 @@ $PY -m crackess train detector --data crack500_448 uav_crack_kaggle uav75 crackf
     --val crack500_448:val --val-limit 50 --imgsz 320 --epochs 8 --batch 8 --lr 0.002 --warmup-steps 20 \
     --threads 2 --weights $RUNS/det320b/best.pt --out $RUNS/det_cfd --no-progress
 
+# 1c. Detector with hard negatives (this release): the sets hold no crack-free image, so the detector had
+#     learnt that every tile holds a crack. Two chunks of 15 epochs from 1b: crack-free windows of the
+#     images (mirror-tiled to full size, no boxes) and painted road markings (mask cleared under the
+#     paint), 30 % each at lr 0.002, then 40 % each at lr 0.001. About 2.3 min an epoch on one thread
+#     beside another training job (35 min a chunk). The second chunk's best.pt (epoch 14, AP50 0.622 on the
+#     50 crack500_448:val images) is shipped.
+$PY -m crackess train detector --data crack500_448 uav_crack_kaggle uav75 crackforest_cfd \
+    --val crack500_448:val --val-limit 50 --imgsz 320 --epochs 15 --batch 8 --lr 0.002 --warmup-steps 20 \
+    --threads 1 --weights $RUNS/det_cfd/best.pt --negatives 0.3 --markings 0.3 --out $RUNS/det_neg --no-progress
+$PY -m crackess train detector --data crack500_448 uav_crack_kaggle uav75 crackforest_cfd \
+    --val crack500_448:val --val-limit 50 --imgsz 320 --epochs 15 --batch 8 --lr 0.001 --warmup-steps 20 \
+    --threads 1 --weights $RUNS/det_neg/best.pt --negatives 0.4 --markings 0.4 --out $RUNS/det_neg2 --no-progress
+
 # 2. Segmenter: EdgeSAM from random init (no pretrained EdgeSAM exists offline), the whole model, 256 px,
 #    box prompts. Launched for 30 epochs and stopped after 14 for time (about 5 min an epoch); best.pt is
 #    the epoch with the best val Dice. The learning-rate schedule is per-step Adam without decay, so
@@ -65,6 +78,7 @@ $PY -m crackess train kernel-head --segmenter $RUNS/segpts/best.pt --data uav_cr
 #    detector's confidence threshold and sliced-detection tile (448 px: the scale of its training images at
 #    its 320 px input), and the mask threshold (a logit; 1.0 was chosen by one sweep on the full validation frames,
 #    which are never trained on). The shipped segmenter and head are the best box-only val epoch of step 3b.
+#    The confidence threshold 0.1 was chosen among 0.05, 0.08, 0.1 and 0.15 on the same validation frames.
 $PY -m crackess weights pack --segmenter $RUNS/seg_pm/best.pt --hr-head $RUNS/seg_pm/hr_head_best.pt \
-    --detector $RUNS/det_cfd/best.pt --kernel-head $RUNS/kh/kernel_head_huber.pt --conf 0.05 --tile 448 \
+    --detector $RUNS/det_neg2/best.pt --kernel-head $RUNS/kh/kernel_head_huber.pt --conf 0.1 --tile 448 \
     --mask-threshold 1.0 --out crackess/weights

@@ -104,3 +104,22 @@ def test_point_count_changes_the_shipped_result(data_dir, one_thread):
             masks[p].append(pipe(s.image, boxes=gt_box_prompts(s.mask)).mask)
     differ = [not all(np.array_equal(a, b) for a, b in zip(masks[p], masks[q])) for p, q in ((2, 4), (4, 6), (2, 6))]
     assert sum(differ) >= 2
+
+
+def test_shipped_chain_on_full_road_frames(data_dir, one_thread):
+    """Self-prompted on four real 1920 x 1080 validation frames (never trained on): the previous
+    detector, trained without crack-free images or road markings, boxed lane lines and bare asphalt
+    and scored Dice 0.358 here; the shipped one scores 0.442 (model card, all 40 frames)."""
+    import cv2
+
+    root = data_dir / "nha12d_dev"
+    stems = (root / "splits" / "val.txt").read_text().split()[:4]
+    pipe = crackess.Pipeline.from_pretrained(points=0)
+    dice = []
+    for s in stems:
+        img = cv2.cvtColor(cv2.imread(str(root / "images" / f"{s}.jpg")), cv2.COLOR_BGR2RGB)
+        gt = cv2.imread(str(root / "masks" / f"{s}.png"), cv2.IMREAD_GRAYSCALE) > 127
+        m = pipe(img).mask
+        dice.append(2 * (m & gt).sum() / max(m.sum() + gt.sum(), 1))
+    print(f"self-prompted Dice on 4 nha12d_dev frames: {np.mean(dice):.3f}")
+    assert np.mean(dice) >= 0.40
