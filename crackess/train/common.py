@@ -67,6 +67,14 @@ def cleanup_distributed() -> None:
         dist.destroy_process_group()
 
 
+def check_probabilities(cfg: Any, *names: str) -> None:
+    """Raise :class:`InputError` unless every named field of ``cfg`` is a number in [0, 1]."""
+    for name in names:
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+            raise InputError(f"{name} must be a probability in [0, 1], got {v!r}")
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)

@@ -41,6 +41,7 @@ from ..detect.targets import crack_boxes, place, targets_from_boxes
 from ..errors import CheckpointError, DataError, InputError
 from ..metrics.detection import DetMetrics
 from ..weights import atomic_save, make_checkpoint, read_checkpoint
+from .common import check_probabilities
 
 ARCH = "yolov8"
 
@@ -279,10 +280,7 @@ def train_detector(cfg: DetectorTrainConfig, resume: str | os.PathLike | None = 
         raise InputError(f"imgsz must be a positive multiple of 32, got {cfg.imgsz}")
     if cfg.batch < 1 or cfg.epochs < 1:
         raise InputError("batch and epochs must be >= 1")
-    for name in ("negatives", "markings"):
-        v = getattr(cfg, name)
-        if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
-            raise InputError(f"{name} must be a probability in [0, 1], got {v!r}")
+    check_probabilities(cfg, "negatives", "markings")
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
     start_epoch, best_fit, step = 0, -1.0, 0

@@ -32,11 +32,13 @@ from ..data.boxes import gt_box_prompts, jitter_boxes, negative_box
 from ..data.datasets import open_dataset
 from ..errors import CheckpointError, InputError
 from ..layers.lora import inject_conv_lora, lora_parameter_count, trainable_parameter_count
+from ..refine.reference import KERNEL_SIZES
+from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from ..segment.transforms import get_preprocess_shape, resize_longest_side
 from ..weights import make_checkpoint, read_checkpoint
-from .common import DistInfo, MetricsLog, cleanup_distributed, prepare_run_dir, save_training_state, seed_everything, \
-    setup_distributed
+from .common import DistInfo, MetricsLog, check_probabilities, cleanup_distributed, prepare_run_dir, \
+    save_training_state, seed_everything, setup_distributed
 from .losses import DiceFocalLoss
 
 MODES = ("lora", "full", "decoder")
@@ -278,9 +280,6 @@ class SegmenterForTraining(nn.Module):
         return F.interpolate(low[..., :keep, :keep], (n, n), mode="bilinear", align_corners=False)
 
     def _cmrm(self, images, emb, early, boxes, m2_low, generator) -> torch.Tensor:
-        from ..refine.reference import KERNEL_SIZES
-        from ..refine.refiner import CrackMaskRefiner
-
         dev = images.device
         u = torch.rand(2, generator=generator, device=dev).tolist()
         lo, hi = self.coarse_range
@@ -378,10 +377,7 @@ def train_segmenter(cfg: SegmenterTrainConfig) -> dict[str, Any]:
         raise InputError("batch_size and epochs must be >= 1")
     if not isinstance(cfg.point_rounds, int) or not 0 <= cfg.point_rounds <= 16:
         raise InputError(f"point_rounds must be in 0..16, got {cfg.point_rounds!r}")
-    for name in ("negatives", "markings"):
-        v = getattr(cfg, name)
-        if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
-            raise InputError(f"{name} must be a probability in [0, 1], got {v!r}")
+    check_probabilities(cfg, "negatives", "markings")
     dinfo = setup_distributed(cfg.device)
     try:
         return _train(cfg, dinfo)
