@@ -8,9 +8,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import ImageError, PromptError
+from .errors import ImageError, InputError, PromptError
 
 ALLOWED_POINT_LABELS = (-1, 0, 1)
+MASK_THRESHOLD_LIMIT = 20.0  # a logit beyond this is a probability of 0 or 1 in fp32 terms
+
+
+def check_mask_threshold(value, name: str = "mask_threshold") -> float:
+    """A mask threshold as a float logit in ``(-20, 20)``; :class:`InputError` naming ``name`` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+            not -MASK_THRESHOLD_LIMIT < float(value) < MASK_THRESHOLD_LIMIT:
+        raise InputError(f"{name} must be a logit in (-20, 20), got {value!r}")
+    return float(value)
 
 
 def check_rgb_image(image, name: str = "image") -> np.ndarray:

@@ -14,8 +14,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .._checks import check_mask_threshold
 from ..data.boxes import gt_box_prompts
-from ..errors import InputError
 from ..metrics.segmentation import SegMetrics
 from ..metrics.thin import ThinCrackMetrics
 from .common import check_json_path, describe_machine, format_table, set_threads
@@ -38,8 +38,7 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
     max_images = max_images if max_images is not None else cfg["max_images"]
     set_threads(threads)
     for t in thresholds or ():
-        if not (isinstance(t, (int, float)) and -20 < t < 20):
-            raise InputError(f"mask thresholds must be logits in (-20, 20), got {t!r}")
+        check_mask_threshold(t, "each of the mask thresholds")
     models = build_models(random_weights, weights_dir=weights_dir)
     thresholds = tuple(thresholds) if thresholds else (models[8],)
     ds = open_dataset(data, data_root=data_root)

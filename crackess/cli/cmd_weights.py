@@ -40,6 +40,7 @@ def _meta(obj) -> dict:
 def run_pack(args) -> int:
     from pathlib import Path
 
+    from .._checks import check_mask_threshold
     from ..detect import YOLOv8
     from ..errors import InputError
     from ..refine.kernel_head import KernelHead
@@ -54,8 +55,7 @@ def run_pack(args) -> int:
     if args.mask_threshold is not None:
         if not args.hr_head:
             raise InputError("--mask-threshold is stored with the high-resolution head; give --hr-head too")
-        if not -20 < args.mask_threshold < 20:
-            raise InputError(f"--mask-threshold must be a logit in (-20, 20), got {args.mask_threshold}")
+        check_mask_threshold(args.mask_threshold, "--mask-threshold")
     out = ensure_writable_dir(args.out)
     half = not args.fp32
     seg = EdgeSAM.from_checkpoint(args.segmenter)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .._checks import check_boxes
+from .._checks import check_boxes, check_mask_threshold
 from ..data.io import as_rgb_uint8
 from ..errors import CheckpointError, ImageError, InputError, PromptError
 from ..refine.kernel_head import KernelHead
@@ -115,10 +115,7 @@ class Pipeline:
             if not isinstance(hr_head, HRMaskHead):
                 raise InputError(f"hr_head must be an HRMaskHead, got {type(hr_head).__name__}")
             hr_head = hr_head.to(self.device).eval()
-        if not isinstance(mask_threshold, (int, float)) or isinstance(mask_threshold, bool) or \
-                not -20.0 < float(mask_threshold) < 20.0:
-            raise InputError(f"mask_threshold must be a logit in (-20, 20), got {mask_threshold!r}")
-        self.mask_threshold = float(mask_threshold)
+        self.mask_threshold = check_mask_threshold(mask_threshold)
         self.hr_head, self.max_downscale, self.det_tile = hr_head, max_downscale, det_tile
         if hr_head is not None and hr_head.point_prompt is not None:
             self.refiner.point_prompt = hr_head.point_prompt
