@@ -209,21 +209,32 @@ def as_boxes(boxes: Any, name: str = "boxes", dtype=np.float32) -> np.ndarray:
     return b
 
 
-def negative_box(mask: np.ndarray, rng: np.random.Generator, tries: int = 20, margin: int = 3
-                 ) -> np.ndarray | None:
-    """A random box (XYXY, image px) that holds no crack pixel within ``margin`` px, or ``None``
-    when ``tries`` draws found none. Sides are drawn log-uniformly from 1/8 to 1 of the image
-    side: the sizes of the detector's false boxes, which the segmenter must answer with nothing."""
+def negative_boxes(mask: np.ndarray, rng: np.random.Generator, count: int, tries: int = 20, margin: int = 3
+                   ) -> list[np.ndarray]:
+    """Up to ``count`` random boxes (XYXY, image px) that hold no crack pixel within ``margin`` px,
+    each from at most ``tries`` draws (a draw budget that finds none adds no box). Sides are drawn
+    log-uniformly from 1/8 to 1 of the image side: the sizes of the detector's false boxes, which
+    the segmenter must answer with nothing. The mask is dilated once for all of them."""
     mask = as_bool_mask(mask)
     h, w = mask.shape
     grown = cv2.dilate(mask.astype(np.uint8), np.ones((2 * margin + 1,) * 2, np.uint8)) if mask.any() else None
-    for _ in range(tries):
-        bw = int(np.exp(rng.uniform(np.log(max(w / 8, 8)), np.log(w))))
-        bh = int(np.exp(rng.uniform(np.log(max(h / 8, 8)), np.log(h))))
-        x0, y0 = int(rng.integers(0, w - bw + 1)), int(rng.integers(0, h - bh + 1))
-        if grown is None or not grown[y0:y0 + bh, x0:x0 + bw].any():
-            return np.array([x0, y0, x0 + bw, y0 + bh], np.float32)
-    return None
+    found = []
+    for _ in range(count):
+        for _ in range(tries):
+            bw = int(np.exp(rng.uniform(np.log(max(w / 8, 8)), np.log(w))))
+            bh = int(np.exp(rng.uniform(np.log(max(h / 8, 8)), np.log(h))))
+            x0, y0 = int(rng.integers(0, w - bw + 1)), int(rng.integers(0, h - bh + 1))
+            if grown is None or not grown[y0:y0 + bh, x0:x0 + bw].any():
+                found.append(np.array([x0, y0, x0 + bw, y0 + bh], np.float32))
+                break
+    return found
+
+
+def negative_box(mask: np.ndarray, rng: np.random.Generator, tries: int = 20, margin: int = 3
+                 ) -> np.ndarray | None:
+    """One box of :func:`negative_boxes`, or ``None`` when ``tries`` draws found none."""
+    found = negative_boxes(mask, rng, 1, tries, margin)
+    return found[0] if found else None
 
 
 def jitter_boxes(
@@ -297,4 +308,5 @@ __all__ = [
     "gt_box_prompts",
     "jitter_boxes",
     "negative_box",
+    "negative_boxes",
 ]

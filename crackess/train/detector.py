@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from ..data.augment import ColorJitter, Compose, PaintedMarkings, RandomFlip, RandomRot90
-from ..data.boxes import negative_box
+from ..data.boxes import negative_boxes
 from ..data.datasets import CrackDataset, open_dataset
 from ..data.sample import Sample
 from ..detect.letterbox import letterbox, to_tensor
@@ -179,11 +179,8 @@ def crack_free_sample(s: Sample, rng: np.random.Generator, min_side: float = 0.2
     images). The sample is returned unchanged when no window of at least ``min_side`` of
     each side is free of cracks."""
     h, w = s.mask.shape
-    best = None
-    for _ in range(12):
-        b = negative_box(s.mask, rng)
-        if b is not None and (best is None or (b[2] - b[0]) * (b[3] - b[1]) > (best[2] - best[0]) * (best[3] - best[1])):
-            best = b
+    # the first of equally large boxes wins, as max() keeps it
+    best = max(negative_boxes(s.mask, rng, 12), key=lambda b: (b[2] - b[0]) * (b[3] - b[1]), default=None)
     if best is None or (best[2] - best[0]) < min_side * w or (best[3] - best[1]) < min_side * h:
         return s
     x0, y0, x1, y1 = (int(v) for v in best)

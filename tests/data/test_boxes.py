@@ -168,3 +168,17 @@ def test_negative_box_holds_no_crack_and_none_when_there_is_no_room():
     full = np.ones((50, 50), bool)
     assert negative_box(full, np.random.default_rng(0)) is None
     assert negative_box(np.zeros((50, 50), bool), np.random.default_rng(0)) is not None
+
+
+def test_negative_boxes_share_one_dilation_and_the_draws_of_single_calls():
+    from crackess.data.boxes import negative_box, negative_boxes
+
+    m = np.zeros((100, 120), bool)
+    m[40:44, :60] = True
+    r1, r2 = np.random.default_rng(4), np.random.default_rng(4)
+    many = negative_boxes(m, r1, 5)
+    singles = [negative_box(m, r2) for _ in range(5)]
+    assert 0 < len(many) <= 5
+    assert [b.tolist() for b in many] == [b.tolist() for b in singles if b is not None]
+    assert r1.random() == r2.random()
+    assert negative_boxes(np.ones((50, 50), bool), np.random.default_rng(0), 3) == []
