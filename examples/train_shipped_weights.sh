@@ -78,7 +78,8 @@ $PY -m crackess train kernel-head --segmenter $RUNS/segpts/best.pt --data uav_cr
 #    detector's confidence threshold and sliced-detection tile (448 px: the scale of its training images at
 #    its 320 px input), and the mask threshold (a logit; 1.0 was chosen by one sweep on the full validation frames,
 #    which are never trained on). The shipped segmenter and head are the best box-only val epoch of step 3b.
-#    The confidence threshold 0.1 was chosen among 0.05, 0.08, 0.1 and 0.15 on the same validation frames.
+#    The confidence threshold 0.1 was chosen among 0.05, 0.08, 0.1 and 0.15 on the same validation frames: the
+#    highest Dice whose component recall stays at or above 0.90.
 $PY -m crackess weights pack --segmenter $RUNS/seg_pm/best.pt --hr-head $RUNS/seg_pm/hr_head_best.pt \
     --detector $RUNS/det_neg2/best.pt --kernel-head $RUNS/kh/kernel_head_huber.pt --conf 0.1 --tile 448 \
     --mask-threshold 1.0 --out crackess/weights
