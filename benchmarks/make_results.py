@@ -101,6 +101,10 @@ def main(argv=None) -> int:
             t = sp["tensor_cmrm_over_reference"]
             lines.append(f"| tensor CMRM over reference CMRM (CPU) | **{t['ratio']:.4f}** | point extraction only, "
                          f"batch {t['batch']}, agreement {t['agreement_rate']:.3f} (`crackess bench cmrm`) |")
+        if "cmrm_engine_over_reference" in sp:
+            t = sp["cmrm_engine_over_reference"]
+            lines.append(f"| pipeline CMRM engine (`auto` = {t['engine']}) over reference CMRM | **{t['ratio']:.3f}** | "
+                         f"point extraction only, batch {t['batch']}, agreement {t['agreement_rate']:.3f} |")
         if "segmenter_over_sam_vit_b" in sp:
             s = sp["segmenter_over_sam_vit_b"]
             lines.append(f"| EdgeSAM over SAM ViT-B (encoder + decoder, {s['img_size']} px) | **{s['ratio']:.2f}** "

@@ -14,11 +14,19 @@ What is measured
   :func:`~crackess.refine.cmrm.extract_prompts` in deterministic mode equals
   :func:`~crackess.refine.reference.reference_cmrm_points`; also whether the
   eroded maps are identical.
+* **Engines.** The pipeline extracts points with the engine that
+  ``cmrm_engine="auto"`` picks on the benchmark's device
+  (:mod:`crackess.refine.engines`: OpenCV on a CPU, the tensor code on CUDA).
+  ``engine`` names it; ``agreement_rate`` is that engine's agreement with the
+  reference, ``tensor_agreement_rate`` the tensor code's.
 * **Time.** Per variant, side by side in one process: the tensor version on
-  the whole batch (one call) and the reference as a Python loop over the
-  crops (OpenCV), each warmed up and repeated; medians and IQR.
-  ``speedup_vs_reference`` = reference median / tensor median for 4 points
-  (> 1 means the tensor version is faster).
+  the whole batch (one call), the auto engine on the whole batch (one call,
+  tensors in and out, as the pipeline calls it) and the reference as a
+  Python loop over the crops (OpenCV, on arrays prepared outside the clock),
+  each warmed up and repeated; medians and IQR.
+  ``speedup_vs_reference`` = reference median / auto-engine median and
+  ``tensor_speedup_vs_reference`` = reference median / tensor median, for 4
+  points (> 1 means faster than the reference).
 * **Steps.** The tensor version's steps timed alone on the same batch:
   erosion, connected components, component table (which labels the maps
   itself, so ``component_table_only`` is the difference of the two
@@ -40,6 +48,7 @@ import torch
 
 from ..refine.cmrm import (POINTS_PER_SET, component_table, connected_components, erode_ellipse, extract_prompts,
                            select_candidates, slice_candidates)
+from ..refine.engines import extract_prompts_opencv, resolve_engine
 from ..refine.reference import KERNEL_SIZES, reference_cmrm_points
 from .common import (check_json_path, check_positive, describe_machine, fmt_ms, format_table, load_crack_masks,
                      parse_device, set_threads, time_call, write_json)
@@ -147,48 +156,60 @@ def run(batch: int | None = None, size: int = 256, device: str = "cpu", quick: b
     m_u8 = [a.astype(np.uint8) for a in m_np]
     m2_u8 = [b.astype(np.uint8) for b in m2_np]
 
+    engine = resolve_engine("auto", dev)
+    engines = {"tensor": lambda p: extract_prompts(m, m2, k, p, deterministic=True),
+               "opencv": lambda p: extract_prompts_opencv(m, m2, k, p, deterministic=True)}
     variants = {}
-    agree_total = 0
+    agree_total = {"tensor": 0, "auto": 0}
     disagreements = []
     for pts in VARIANTS:
         per = POINTS_PER_SET[pts]
-        out = extract_prompts(m, m2, k, pts, deterministic=True)
         refs = [reference_cmrm_points(a, b, KERNEL_SIZES[ki], per) for a, b, ki in zip(m_u8, m2_u8, kidx)]
-        pts_cpu, lab_cpu = out.points.cpu().numpy(), out.labels.cpu().numpy()
-        diff_cpu, inter_cpu = out.diff.cpu().numpy(), out.inter.cpu().numpy()
-        same_pts = same_maps = 0
-        n_points = []
-        for i, ref in enumerate(refs):
-            a, b = _point_set(pts_cpu[i], lab_cpu[i]), _point_set(ref.points, ref.labels)
-            n_points.append(len(b))
-            if a == b:
-                same_pts += 1
-            else:
-                disagreements.append({"variant": pts, "crop": i, "source": data["sources"][i],
-                                      "kernel_size": KERNEL_SIZES[kidx[i]], "tensor": a, "reference": b})
-            same_maps += bool(np.array_equal(diff_cpu[i], ref.diff_eroded > 0)
-                              and np.array_equal(inter_cpu[i], ref.inter_eroded > 0))
-        agree_total += same_pts
+        row = {"points": pts}
+        for name, fn in (("tensor", engines["tensor"]), ("auto", engines[engine])):
+            out = fn(pts)
+            pts_cpu, lab_cpu = out.points.cpu().numpy(), out.labels.cpu().numpy()
+            diff_cpu, inter_cpu = out.diff.cpu().numpy(), out.inter.cpu().numpy()
+            same_pts = same_maps = 0
+            n_points = []
+            for i, ref in enumerate(refs):
+                a, b = _point_set(pts_cpu[i], lab_cpu[i]), _point_set(ref.points, ref.labels)
+                n_points.append(len(b))
+                if a == b:
+                    same_pts += 1
+                else:
+                    disagreements.append({"variant": pts, "engine": engine if name == "auto" else "tensor",
+                                          "crop": i, "source": data["sources"][i],
+                                          "kernel_size": KERNEL_SIZES[kidx[i]], "engine_points": a, "reference": b})
+                same_maps += bool(np.array_equal(diff_cpu[i], ref.diff_eroded > 0)
+                                  and np.array_equal(inter_cpu[i], ref.inter_eroded > 0))
+            agree_total[name] += same_pts
+            prefix = "" if name == "auto" else "tensor_"
+            row[f"{prefix}agreement_rate"] = same_pts / bsz
+            row[f"{prefix}eroded_maps_identical_rate"] = same_maps / bsz
+            row["crops_with_points"] = int(sum(1 for c in n_points if c > 0))
+            row["mean_points_per_crop"] = float(np.mean(n_points))
 
-        say(f"[cmrm] {pts} points: timing tensor ({cfg['repeats']} repeats) ...", flush=True)
-        t_tensor = time_call(lambda: extract_prompts(m, m2, k, pts, deterministic=True), dev,
-                             cfg["repeats"], cfg["warmup"])
+        say(f"[cmrm] {pts} points: timing tensor, {engine} and the reference ({cfg['repeats']} repeats) ...",
+            flush=True)
+        t_tensor = time_call(lambda: engines["tensor"](pts), dev, cfg["repeats"], cfg["warmup"])
+        t_auto = t_tensor if engine == "tensor" else time_call(lambda: engines[engine](pts), dev, cfg["repeats"],
+                                                                 cfg["warmup"])
 
         def ref_loop():
             for a, b, ki in zip(m_u8, m2_u8, kidx):
                 reference_cmrm_points(a, b, KERNEL_SIZES[ki], per)
 
         t_ref = time_call(ref_loop, torch.device("cpu"), cfg["repeats"], cfg["warmup"])
-        variants[str(pts)] = {
-            "points": pts,
-            "agreement_rate": same_pts / bsz,
-            "eroded_maps_identical_rate": same_maps / bsz,
-            "crops_with_points": int(sum(1 for c in n_points if c > 0)),
-            "mean_points_per_crop": float(np.mean(n_points)),
+        row.update({
+            "engine": engine,
             "tensor": t_tensor.to_dict(),
+            "auto_engine": t_auto.to_dict(),
             "reference": t_ref.to_dict(),
-            "speedup_vs_reference": t_ref.median / t_tensor.median,
-        }
+            "speedup_vs_reference": t_ref.median / t_auto.median,
+            "tensor_speedup_vs_reference": t_ref.median / t_tensor.median,
+        })
+        variants[str(pts)] = row
 
     # Steps of the tensor version, 4-point variant, same inputs as extract_prompts receives.
     say(f"[cmrm] per-step timings ({cfg['step_repeats']} repeats) ...", flush=True)
@@ -225,9 +246,12 @@ def run(batch: int | None = None, size: int = 256, device: str = "cpu", quick: b
     n_checked = len(VARIANTS) * bsz
     report = {
         "benchmark": "cmrm",
-        "agreement_rate": agree_total / n_checked,
+        "engine": engine,
+        "agreement_rate": agree_total["auto"] / n_checked,
+        "tensor_agreement_rate": agree_total["tensor"] / n_checked,
         "agreement_checked_crops": n_checked,
         "speedup_vs_reference": variants["4"]["speedup_vs_reference"],
+        "tensor_speedup_vs_reference": variants["4"]["tensor_speedup_vs_reference"],
         "batch": bsz,
         "size": size,
         "quick": bool(quick),
@@ -256,16 +280,16 @@ def table(report: dict) -> str:
     """The report as the text tables the command prints."""
     rows = []
     for key, v in report["variants"].items():
-        rows.append([f"{key} points", fmt_ms(v["tensor"]), fmt_ms(v["reference"]),
-                     f"{v['speedup_vs_reference']:.4f}", f"{1 / v['speedup_vs_reference']:.1f}x",
-                     f"{v['agreement_rate']:.3f}"])
+        rows.append([f"{key} points", fmt_ms(v["auto_engine"]), fmt_ms(v["tensor"]), fmt_ms(v["reference"]),
+                     f"{v['speedup_vs_reference']:.3f}", f"{v['tensor_speedup_vs_reference']:.4f}",
+                     f"{v['agreement_rate']:.3f}", f"{v['tensor_agreement_rate']:.3f}"])
     meta = report["machine"]
     head = (f"CMRM point extraction, batch {report['batch']} x {report['size']}^2 real crops, "
             f"device {meta['device']}, {report['threads']} thread(s), {report['repeats']} repeats "
             f"after {report['warmup']} warm-up ({'quick' if report['quick'] else 'full'})\n"
             f"CPU: {meta['cpu_model']} ({meta['cpu_cores_usable']} usable cores, load {meta['load_average_1_5_15']})")
-    t1 = format_table(["variant", "tensor ms (med ± IQR/2)", "reference ms (med ± IQR/2)", "speedup",
-                       "tensor/ref", "agreement"], rows)
+    t1 = format_table(["variant", f"auto = {report['engine']} ms (med ± IQR/2)", "tensor ms", "reference ms",
+                       "auto speedup", "tensor speedup", "auto agreement", "tensor agreement"], rows)
     st = report["steps_4_points"]
     srows = [[name, fmt_ms(st[name])] for name in ("erosion", "connected_components", "component_table_incl_cc",
                                                    "slices", "selection")]
@@ -274,9 +298,11 @@ def table(report: dict) -> str:
     cc = report["cc_rounds"]
     tail = (f"connected-component rounds per map: max {cc['max']}, median {cc['median_nonempty']} over "
             f"{cc['nonempty_maps']} non-empty maps (eager loop: {cc['eager_rounds_for_batch']} rounds for the batch)\n"
-            f"agreement_rate {report['agreement_rate']:.4f} over {report['agreement_checked_crops']} crop-variants; "
-            f"speedup_vs_reference (4 points) {report['speedup_vs_reference']:.4f} "
-            f"({'tensor faster' if report['speedup_vs_reference'] > 1 else 'reference faster'})")
+            f"engine picked by cmrm_engine='auto' on {meta['device']}: {report['engine']}\n"
+            f"agreement_rate {report['agreement_rate']:.4f} (tensor {report['tensor_agreement_rate']:.4f}) over "
+            f"{report['agreement_checked_crops']} crop-variants; speedup_vs_reference (4 points) "
+            f"{report['speedup_vs_reference']:.3f}, tensor_speedup_vs_reference "
+            f"{report['tensor_speedup_vs_reference']:.4f} (> 1: faster than the reference)")
     return "\n\n".join([head, t1, t2, tail])
 
 

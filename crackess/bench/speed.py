@@ -4,7 +4,9 @@
   (the paper reports 0.43), ground-truth boxes, same images;
 * ``ort_over_eager``: the exported single graph in onnxruntime over the eager
   PyTorch pipeline on the same frame (detector boxes);
-* ``tensor_cmrm_over_reference``: from ``crackess bench cmrm`` (point extraction only);
+* ``tensor_cmrm_over_reference`` and ``cmrm_engine_over_reference`` (the engine
+  ``cmrm_engine="auto"`` runs on this device): from ``crackess bench cmrm``
+  (point extraction only);
 * ``segmenter_over_sam_vit_b``: EdgeSAM (encoder + decoder, 1024 input) over
   SAM ViT-B with the same box prompts, random weights;
 * ``boxes``: pipeline time with 1, 4 and 16 boxes on one frame.
@@ -146,8 +148,10 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
         from .cmrm import run as cmrm_run
 
         c = cmrm_run(quick=True, threads=threads, data_root=data_root, progress=False)
-        rep["tensor_cmrm_over_reference"] = {"ratio": c["speedup_vs_reference"], "batch": c["batch"],
-                                             "agreement_rate": c["agreement_rate"]}
+        rep["tensor_cmrm_over_reference"] = {"ratio": c["tensor_speedup_vs_reference"], "batch": c["batch"],
+                                             "agreement_rate": c["tensor_agreement_rate"]}
+        rep["cmrm_engine_over_reference"] = {"engine": c["engine"], "ratio": c["speedup_vs_reference"],
+                                             "batch": c["batch"], "agreement_rate": c["agreement_rate"]}
     if "sam" not in skip:
         rep["segmenter_over_sam_vit_b"] = _sam_ratio(cfg["sam_repeats"], 1, dev, sam_package, cfg["sam_size"])
     if "boxes" not in skip:
@@ -173,6 +177,10 @@ def table(rep: dict) -> str:
         t = rep["tensor_cmrm_over_reference"]
         lines.append(f"  tensor CMRM / reference speed: {t['ratio']:.4f}x (batch {t['batch']}, "
                      f"agreement {t['agreement_rate']:.3f})")
+    if "cmrm_engine_over_reference" in rep:
+        t = rep["cmrm_engine_over_reference"]
+        lines.append(f"  pipeline CMRM engine ({t['engine']}) / reference speed: {t['ratio']:.3f}x "
+                     f"(batch {t['batch']}, agreement {t['agreement_rate']:.3f})")
     if "segmenter_over_sam_vit_b" in rep:
         s = rep["segmenter_over_sam_vit_b"]
         lines.append(f"  EdgeSAM / SAM ViT-B speed at {s['img_size']}: {s['ratio']:.2f}x (ViT-B {fmt_ms(s['sam_vit_b'])} ms, "

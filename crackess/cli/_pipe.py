@@ -34,6 +34,9 @@ def add_pipeline_args(p) -> None:
     p.add_argument("--conf", type=float,
                    help="detector confidence threshold (default: the shipped detector's, else 0.25)")
     p.add_argument("--mm-per-px", type=float, help="ground sampling distance, for lengths and widths in mm")
+    p.add_argument("--cmrm-engine", default="auto", choices=["auto", "tensor", "opencv"],
+                   help="code that extracts CMRM's points: OpenCV on a CPU, the tensor code on CUDA (auto); "
+                        "both give the same points")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-progress", action="store_true")
 
@@ -41,7 +44,8 @@ def add_pipeline_args(p) -> None:
 def build_pipeline(args):
     from ..pipeline import Pipeline
 
-    kw = dict(max_boxes=args.max_boxes, device=args.device, max_downscale=args.max_downscale)
+    kw = dict(max_boxes=args.max_boxes, device=args.device, max_downscale=args.max_downscale,
+              cmrm_engine=getattr(args, "cmrm_engine", "auto"))
     if args.conf is not None:
         kw["conf"] = args.conf
     if args.det_tile is not None:

@@ -29,9 +29,13 @@ def register(sub) -> None:
 
 
 def run_onnx(args) -> int:
+    from ..errors import InputError
     from ..export.pipeline_graph import export_pipeline
     from ..export.trt_ops import check_trt_compatible
 
+    if args.cmrm_engine == "opencv":
+        raise InputError("--cmrm-engine opencv cannot be exported: a graph holds the tensor CMRM code "
+                         "(leave the flag out, or pass auto or tensor)")
     pipe = build_pipeline(args)
     print(f"exporting {args.height}x{args.width}, points={args.points}, max_boxes={args.max_boxes} "
           "(tracing takes a minute or two) ...", flush=True)

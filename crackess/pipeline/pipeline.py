@@ -71,6 +71,10 @@ class Pipeline:
         hr_head: a :class:`~crackess.segment.HRMaskHead` that predicts each tile's mask at full
             tile resolution; without one, masks are the decoder's ``img_size / 4`` grid
             upsampled. Used with ``max_downscale`` only.
+        cmrm_engine: the code that extracts CMRM's points: ``"auto"`` (default: OpenCV on a
+            CPU, the batched tensor code on CUDA; an exported graph always holds the tensor
+            code), ``"tensor"`` or ``"opencv"``. Both give the same points
+            (:mod:`crackess.refine.engines`); :attr:`active_cmrm_engine` says which one runs.
     """
 
     def __init__(self, segmenter: EdgeSAM, detector=None, kernel_head: KernelHead | None = None, points: int = 4, *,
@@ -78,7 +82,7 @@ class Pipeline:
                  fixed_kernel: int = 5, device: str | torch.device = "cpu", paste_chunk: int = 8,
                  min_crack_area: int = 16, merge_gap: int = 0, fallback: str | None = None,
                  max_downscale: float | None = 1.0, det_tile: int | None = None, hr_head=None,
-                 mask_threshold: float = 0.0):
+                 mask_threshold: float = 0.0, cmrm_engine: str = "auto"):
         if not isinstance(segmenter, EdgeSAM):
             raise InputError(f"segmenter must be an EdgeSAM, got {type(segmenter).__name__}")
         if points not in (0, 2, 4, 6):
@@ -94,7 +98,8 @@ class Pipeline:
         if fallback is None:
             fallback = "initial" if max_downscale is None else "recrop"
         self.refiner = CrackMaskRefiner(self.segmenter, points=points, kernel_head=self.kernel_head,
-                                        fixed_kernel=fixed_kernel, fallback=fallback)
+                                        fixed_kernel=fixed_kernel, fallback=fallback, engine=cmrm_engine)
+        self.cmrm_engine = cmrm_engine
         self.fallback = fallback
         post = None
         if self.detector is not None:
@@ -123,6 +128,11 @@ class Pipeline:
                                  seg_tile=seg_tile, hr_head=hr_head)
         self.max_boxes, self.conf, self.iou, self.det_imgsz = max_boxes, conf, iou, det_imgsz
         self.paste_chunk, self.min_crack_area, self.merge_gap = max(1, paste_chunk), min_crack_area, merge_gap
+
+    @property
+    def active_cmrm_engine(self) -> str:
+        """``"tensor"`` or ``"opencv"``: the CMRM engine this pipeline runs on its device."""
+        return self.refiner.active_engine(self.device)
 
     # ------------------------------------------------------------------ construction
     @classmethod

@@ -17,6 +17,7 @@ from torch import nn
 from ..errors import InputError
 from ..segment.edge_sam import EdgeSAM
 from .cmrm import CMRMPrompts, extract_prompts
+from .engines import check_engine, extract_prompts_opencv, resolve_engine
 from .kernel_head import KernelHead
 from .reference import KERNEL_SIZES
 
@@ -57,6 +58,9 @@ class CrackMaskRefiner(nn.Module):
             (the paper: ``M``) or ``"recrop"`` (``M'``, the crop re-segmented at
             the segmenter's full input size, often the sharper of the two on
             large frames).
+        engine: which code extracts the points (:mod:`crackess.refine.engines`): ``"auto"``
+            (OpenCV on a CPU in eager mode, the tensor code on CUDA and in traced graphs),
+            ``"tensor"`` or ``"opencv"``. Both give the same points; see :attr:`active_engine`.
         work_size: CMRM works on masks of this side. The decoder's masks
             (``img_size / 4``) are resized to it first: kernel sizes 3..31
             and the area threshold 50 are in its pixels, and a 64 x 64 mask
@@ -66,7 +70,7 @@ class CrackMaskRefiner(nn.Module):
     def __init__(self, segmenter: EdgeSAM, points: int = 4, kernel_head: KernelHead | None = None,
                  fixed_kernel: int = DEFAULT_KERNEL, deterministic: bool = True, soft: bool | str = False,
                  temperature: float = 1.0, capacity: int = 32, cc_iterations: int | None = None,
-                 work_size: int = 256, fallback: str = "initial"):
+                 work_size: int = 256, fallback: str = "initial", engine: str = "auto"):
         super().__init__()
         if points not in (0, 2, 4, 6):
             raise InputError(f"points must be 0, 2, 4 or 6, got {points!r}")
@@ -87,8 +91,18 @@ class CrackMaskRefiner(nn.Module):
         if fallback not in ("initial", "recrop"):
             raise InputError(f"fallback must be 'initial' or 'recrop', got {fallback!r}")
         self.fallback = fallback
+        self.engine = check_engine(engine)
+        if self.engine == "opencv" and self.soft:
+            raise InputError("the soft kernel selection needs differentiable points: use engine='tensor' or 'auto'")
         # crackess' point maps (HRMaskHead.point_prompt), set by the pipeline when its head has one
         self.point_prompt: nn.Module | None = None
+
+    def active_engine(self, device: torch.device | str | None = None) -> str:
+        """The engine that extracts the points for masks on ``device`` (default: the
+        segmenter's): ``"tensor"`` or ``"opencv"``."""
+        if device is None:
+            device = next(self.segmenter.parameters()).device
+        return resolve_engine(self.engine, device, soft=bool(self.soft and self.kernel_head is not None))
 
     def _dense(self, points: torch.Tensor, labels: torch.Tensor) -> torch.Tensor | None:
         if self.point_prompt is None:
@@ -136,11 +150,16 @@ class CrackMaskRefiner(nn.Module):
         if self.soft == "mixture" and logits is not None:
             return self._mixture(crop_embeddings, crop_boxes, m_low, m, m2, logits, generator)
         kernel_arg = kernel_index
-        if self.soft and logits is not None:
+        soft = bool(self.soft and logits is not None)
+        if soft:
             kernel_arg = torch.softmax(logits / self.temperature, dim=-1)
-        prompts = extract_prompts(m, m2, kernel_arg, self.points, capacity=self.capacity,
-                                  deterministic=self.deterministic, generator=generator,
-                                  cc_iterations=self.cc_iterations)
+        if resolve_engine(self.engine, m.device, soft) == "opencv":
+            prompts = extract_prompts_opencv(m, m2, kernel_arg, self.points, deterministic=self.deterministic,
+                                             generator=generator)
+        else:
+            prompts = extract_prompts(m, m2, kernel_arg, self.points, capacity=self.capacity,
+                                      deterministic=self.deterministic, generator=generator,
+                                      cc_iterations=self.cc_iterations)
         pts = prompts.soft_points if (self.soft and prompts.soft_points is not None) else prompts.points.float()
         scale = self.segmenter.img_size / low
         # Centre of low-res pixel p in model pixels (the prompt encoder adds the other 0.5 itself).

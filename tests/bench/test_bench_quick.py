@@ -21,16 +21,20 @@ def test_bench_cmrm_quick_json(tmp_path, data_dir, restore_threads, capsys):
                "--data-root", str(data_dir), "--json", str(out)])
     assert rc == 0
     rep = json.loads(out.read_text())
-    for key in ("agreement_rate", "speedup_vs_reference", "batch", "variants", "steps_4_points", "cc_rounds",
-                "machine", "quick", "repeats", "kernel_sizes"):
+    for key in ("agreement_rate", "tensor_agreement_rate", "speedup_vs_reference", "tensor_speedup_vs_reference",
+                "engine", "batch", "variants", "steps_4_points", "cc_rounds", "machine", "quick", "repeats",
+                "kernel_sizes"):
         assert key in rep, key
     assert rep["batch"] == 2 and rep["quick"] is True and rep["size"] == 128
-    assert rep["agreement_rate"] == 1.0, rep["disagreements"]
+    assert rep["engine"] == "opencv"                    # what cmrm_engine="auto" runs on a CPU
+    assert rep["agreement_rate"] == 1.0 and rep["tensor_agreement_rate"] == 1.0, rep["disagreements"]
     assert set(rep["variants"]) == {"2", "4", "6"}
     for v in rep["variants"].values():
-        assert v["tensor"]["median_s"] > 0 and v["reference"]["median_s"] > 0
-    assert rep["speedup_vs_reference"] == pytest.approx(
-        rep["variants"]["4"]["reference"]["median_s"] / rep["variants"]["4"]["tensor"]["median_s"])
+        assert v["tensor"]["median_s"] > 0 and v["reference"]["median_s"] > 0 and v["auto_engine"]["median_s"] > 0
+    v4 = rep["variants"]["4"]
+    assert rep["speedup_vs_reference"] == pytest.approx(v4["reference"]["median_s"] / v4["auto_engine"]["median_s"])
+    assert rep["tensor_speedup_vs_reference"] == pytest.approx(
+        v4["reference"]["median_s"] / v4["tensor"]["median_s"])
     for step in ("erosion", "connected_components", "component_table_incl_cc", "slices", "selection"):
         assert rep["steps_4_points"][step]["median_s"] > 0
     assert len(rep["cc_rounds"]["per_map"]) == 4 and rep["cc_rounds"]["max"] >= 0

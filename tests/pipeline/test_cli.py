@@ -117,3 +117,21 @@ def test_inspect_into_an_unwritable_place_fails_clearly(tmp_path, ckpts, folder,
     assert main(["inspect", str(folder), "--out", str(blocker / "out"), *_args(ckpts)]) == 1
     err = capsys.readouterr().err
     assert "cannot write to output folder" in err
+
+
+def test_cmrm_engine_flag_gives_the_same_masks_and_export_refuses_opencv(tmp_path, ckpts, folder, capsys):
+    img = sorted(str(p) for p in folder.glob("*.jpg"))[0]
+    stem = os.path.splitext(os.path.basename(img))[0]
+    masks = {}
+    for engine in ("tensor", "opencv"):
+        out = tmp_path / engine
+        assert main(["segment", img, "--out", str(out), "--cmrm-engine", engine, *_args(ckpts)]) == 0
+        masks[engine] = cv2.imread(str(out / f"{stem}_mask.png"), cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(masks["tensor"], masks["opencv"])
+    with pytest.raises(SystemExit):
+        main(["segment", img, "--out", str(tmp_path / "x"), "--cmrm-engine", "gpu", *_args(ckpts)])
+    capsys.readouterr()
+    rc = main(["export", "onnx", "--out", str(tmp_path / "g.onnx"), "--height", "64", "--width", "64",
+               "--cmrm-engine", "opencv", *_args(ckpts)])
+    assert rc != 0 and not (tmp_path / "g.onnx").exists()
+    assert "cannot be exported" in capsys.readouterr().err

@@ -1,0 +1,122 @@
+"""The OpenCV and tensor CMRM engines give the same prompts; ``auto`` picks by device; bad settings fail."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import crackess
+from crackess.refine import CrackMaskRefiner, KernelHead
+from crackess.refine.cmrm import extract_prompts
+from crackess.refine.engines import check_engine, extract_prompts_opencv, resolve_engine
+from crackess.refine.reference import KERNEL_SIZES, reference_cmrm_points
+from crackess.segment import EdgeSAM
+
+
+def _batch(mask_pairs):
+    """The real mask pairs with kernels 3 and 5 (larger ones erase most of these thin cracks at
+    128 px, and a crop without points would prove nothing)."""
+    m = torch.from_numpy(np.stack([a for a, _, _ in mask_pairs]))[:, None]
+    m2 = torch.from_numpy(np.stack([b for _, b, _ in mask_pairs]))[:, None]
+    k = torch.tensor([i % 2 for _, _, i in mask_pairs])
+    return m, m2, k
+
+
+@pytest.mark.parametrize("points", [2, 4, 6])
+@pytest.mark.parametrize("kernels", ["small", "mixed"])
+def test_engines_give_identical_prompts_on_real_masks(mask_pairs, points, kernels):
+    m, m2, k = _batch(mask_pairs)
+    if kernels == "mixed":
+        k = torch.tensor([i for _, _, i in mask_pairs])    # sizes 3..17
+    t = extract_prompts(m, m2, k, points)
+    o = extract_prompts_opencv(m, m2, k, points)
+    assert int(t.refine.sum()) >= (len(mask_pairs) // 2 if kernels == "small" else 5)   # the masks give points
+    assert torch.equal(t.labels, o.labels)
+    assert torch.equal(t.points, o.points)                        # same slots, same order
+    assert torch.equal(t.refine, o.refine)
+    assert torch.equal(t.diff, o.diff) and torch.equal(t.inter, o.inter)
+    assert o.points.dtype == t.points.dtype and o.labels.dtype == t.labels.dtype
+    for i, (a, b, _) in enumerate(mask_pairs):                   # and both equal the paper's algorithm
+        ref = reference_cmrm_points(a, b, KERNEL_SIZES[int(k[i])], points // 2)
+        got = sorted((int(x), int(y), int(lab)) for (x, y), lab in zip(o.points[i].tolist(), o.labels[i].tolist())
+                     if lab >= 0)
+        assert got == sorted((int(x), int(y), int(lab)) for (x, y), lab in zip(ref.points, ref.labels))
+        assert np.array_equal(o.diff[i].numpy(), ref.diff_eroded > 0)
+
+
+def test_opencv_engine_accepts_logit_like_floats_and_rejects_soft_weights(mask_pairs):
+    m, m2, k = _batch(mask_pairs[:3])
+    hard = extract_prompts_opencv(m, m2, k, 4)
+    soft = extract_prompts_opencv(m.float(), m2.float(), k, 4)
+    assert torch.equal(hard.points, soft.points)
+    with pytest.raises(crackess.InputError, match="integer kernel indices"):
+        extract_prompts_opencv(m, m2, torch.full((3, 15), 1 / 15), 4)
+    with pytest.raises(crackess.InputError, match="0..14"):
+        extract_prompts_opencv(m, m2, torch.tensor([0, 1, 15]), 4)
+    with pytest.raises(crackess.InputError, match="2, 4 or 6"):
+        extract_prompts_opencv(m, m2, k, 3)
+    with pytest.raises(crackess.InputError, match=r"\(B, 1, H, W\)"):
+        extract_prompts_opencv(m[:, 0], m2[:, 0], k, 4)
+
+
+def test_random_mode_draws_points_from_the_candidates(mask_pairs):
+    m, m2, k = _batch(mask_pairs)
+    det = extract_prompts_opencv(m, m2, k, 2)
+    g = torch.Generator().manual_seed(3)
+    rnd = extract_prompts_opencv(m, m2, k, 2, deterministic=False, generator=g)
+    assert torch.equal(det.labels, rnd.labels)                  # the same maps give points
+    on = rnd.labels >= 0
+    assert not torch.equal(det.points[on], rnd.points[on])      # but not always the same ones
+    for i, j in zip(*torch.nonzero(on, as_tuple=True)):
+        x, y = rnd.points[i, j].long().tolist()
+        eroded = rnd.diff[i] if rnd.labels[i, j] == 0 else rnd.inter[i]
+        assert bool(eroded[y, x])                                # a point lies on its eroded map
+
+
+def test_auto_picks_opencv_on_cpu_and_the_tensor_code_elsewhere():
+    assert resolve_engine("auto", "cpu") == "opencv"
+    assert resolve_engine("auto", torch.device("cuda", 0)) == "tensor"
+    assert resolve_engine("auto", "cpu", soft=True) == "tensor"
+    assert resolve_engine("tensor", "cpu") == "tensor"
+    assert resolve_engine("opencv", "cpu") == "opencv"
+    for bad in ("banana", "", None, 3):
+        with pytest.raises(crackess.InputError, match="cmrm_engine must be one of"):
+            check_engine(bad)
+
+
+@pytest.fixture(scope="module")
+def seg():
+    torch.manual_seed(0)
+    return EdgeSAM(img_size=256).eval()
+
+
+def test_refiner_output_is_the_same_with_either_engine(seg, mask_pairs):
+    m, m2, k = _batch(mask_pairs[:6])
+    logit = lambda x: torch.nn.functional.interpolate(x.float() * 10 - 5, size=(64, 64))  # noqa: E731
+    emb = torch.randn(6, 256, 16, 16)
+    boxes = torch.tensor([[10.0, 10.0, 240.0, 240.0]] * 6)
+    outs = {}
+    for engine in ("tensor", "opencv", "auto"):
+        ref = CrackMaskRefiner(seg, points=4, work_size=128, engine=engine)
+        with torch.no_grad():
+            outs[engine] = ref(emb, boxes, logit(m), logit(m2))
+        assert ref.active_engine("cpu") == ("tensor" if engine == "tensor" else "opencv")
+    assert bool(outs["tensor"].prompts.refine.any())
+    for engine in ("opencv", "auto"):
+        assert torch.equal(outs[engine].prompts.points, outs["tensor"].prompts.points)
+        assert torch.equal(outs[engine].low_res, outs["tensor"].low_res)
+
+
+def test_soft_training_refuses_the_opencv_engine(seg):
+    with pytest.raises(crackess.InputError, match="soft kernel selection"):
+        CrackMaskRefiner(seg, points=4, kernel_head=KernelHead(), soft=True, engine="opencv")
+    ref = CrackMaskRefiner(seg, points=4, kernel_head=KernelHead(), soft=True, engine="auto")
+    assert ref.active_engine("cpu") == "tensor"
+
+
+def test_pipeline_reports_and_checks_its_engine(seg):
+    assert crackess.Pipeline(seg, points=4).active_cmrm_engine == "opencv"
+    assert crackess.Pipeline(seg, points=4, cmrm_engine="tensor").active_cmrm_engine == "tensor"
+    with pytest.raises(crackess.InputError, match="cmrm_engine must be one of"):
+        crackess.Pipeline(seg, points=4, cmrm_engine="gpu")
