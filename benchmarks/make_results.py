@@ -120,10 +120,26 @@ def main(argv=None) -> int:
     ef = _load(folder, "efficiency")
     if ef:
         lines += ["## Efficiency", "", f"Machine: {_machine(ef)}.", "",
-                  f"EdgeSAM encoder at {ef['img_size']} px ({'fused' if ef['fused'] else 'unfused'}): "
-                  f"{ef['encoder_gflop']:.1f} GFLOP in {ef['encoder']['median_s'] * 1e3:.0f} ms = "
-                  f"**{ef['encoder_gflops']:.1f} GFLOP/s**, against a measured fp32 matmul peak of "
-                  f"{ef['matmul']['peak_gflops']:.1f} GFLOP/s: **{ef['fraction_of_peak']:.2f} of peak**.", ""]
+                  f"EdgeSAM encoder at {ef['img_size']} px ({'fused' if ef['fused'] else 'unfused'}), "
+                  f"{ef['encoder_gflop']:.1f} GFLOP per pass, {ef['threads']} threads:", "",
+                  "| layout and precision | time | GFLOP/s | fraction of the matmul peak |", "|---|---|---|---|"]
+        rows = [("fp32, NCHW", ef["encoder"], ef["encoder_gflops"], ef.get("fraction_of_peak_contiguous"),
+                 ef["matmul"]["peak_gflops"])]
+        if "encoder_channels_last" in ef:
+            rows.append(("fp32, channels-last (the pipeline)", ef["encoder_channels_last"],
+                         ef["encoder_channels_last_gflops"], ef["fraction_of_peak"], ef["matmul"]["peak_gflops"]))
+        if ef.get("encoder_bf16"):
+            rows.append(("bf16 autocast, channels-last (`precision=\"bf16\"`)", ef["encoder_bf16"],
+                         ef["encoder_bf16_gflops"], ef["fraction_of_bf16_peak"], ef["matmul_bf16"]["peak_gflops"]))
+        for name, t, g, frac, pk in rows:
+            frac_s = f"**{frac:.2f}** of {pk:.0f}" if frac is not None else "-"
+            lines.append(f"| {name} | {t['median_s'] * 1e3:.0f} ms | {g:.1f} | {frac_s} |")
+        lines.append("")
+        if ef.get("bf16_speedup_over_fp32"):
+            lines += [f"bf16 over fp32 (both channels-last): **{ef['bf16_speedup_over_fp32']:.2f}x**, relative "
+                      f"error of the embedding {ef['bf16_relative_error']:.4f}.", ""]
+        elif ef.get("bf16_skipped"):
+            lines += [f"bf16 not measured: {ef['bf16_skipped']}.", ""]
     me = _load(folder, "memory")
     if me:
         lines += ["## Memory", "", f"Machine: {_machine(me)}. Fresh subprocess per variant.", "",

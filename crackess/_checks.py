@@ -14,6 +14,28 @@ ALLOWED_POINT_LABELS = (-1, 0, 1)
 MASK_THRESHOLD_LIMIT = 20.0  # a logit beyond this is a probability of 0 or 1 in fp32 terms
 
 
+def check_device(device, name: str = "device"):
+    """``cpu``, ``cuda`` or ``cuda:N`` (a string or a ``torch.device``) as a ``torch.device``; an
+    unknown name or a CUDA device this torch build cannot see is refused before any work starts."""
+    import torch
+
+    if isinstance(device, torch.device):
+        dev = device
+    else:
+        try:
+            dev = torch.device(device)
+        except (RuntimeError, TypeError, ValueError) as exc:
+            raise InputError(f"{name} must be cpu, cuda or cuda:N, got {device!r}") from exc
+    if dev.type not in ("cpu", "cuda"):
+        raise InputError(f"{name} must be cpu, cuda or cuda:N, got {device!r}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError(f"{name} {str(device)!r} was asked for, but this torch build sees no CUDA device")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise InputError(f"{name} {str(device)!r}: only {torch.cuda.device_count()} CUDA device(s) visible")
+    return dev
+
+
 def check_mask_threshold(value, name: str = "mask_threshold") -> float:
     """A mask threshold as a float logit in ``(-20, 20)``; :class:`InputError` naming ``name`` otherwise."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or \

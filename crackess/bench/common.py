@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 import torch
 
+from .._checks import check_device
 from ..errors import DataError, InputError
 
 # ----------------------------------------------------------------------------- arguments
@@ -24,18 +25,7 @@ from ..errors import DataError, InputError
 
 def parse_device(text: str) -> torch.device:
     """``cpu``, ``cuda`` or ``cuda:N``; an unavailable CUDA device is refused before any work starts."""
-    try:
-        dev = torch.device(text)
-    except (RuntimeError, TypeError) as exc:
-        raise InputError(f"--device must be cpu, cuda or cuda:N, got {text!r}") from exc
-    if dev.type not in ("cpu", "cuda"):
-        raise InputError(f"--device must be cpu, cuda or cuda:N, got {text!r}")
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise InputError("--device cuda was asked for, but this torch build sees no CUDA device")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise InputError(f"--device {text}: only {torch.cuda.device_count()} CUDA device(s) visible")
-    return dev
+    return check_device(text, "--device")
 
 
 def check_positive(name: str, value: int, low: int = 1, high: int | None = None) -> int:

@@ -1,13 +1,25 @@
-"""``crackess bench efficiency``: EdgeSAM encoder GFLOP/s against the machine's measured fp32 matmul peak.
+"""``crackess bench efficiency``: EdgeSAM encoder GFLOP/s against the machine's measured matmul peak,
+in each layout and precision the pipeline can run it, side by side in one process.
 
 FLOPs are counted with ``torch.utils.flop_counter`` on one forward pass
 (multiply and add counted as two). The peak is the best of several large
-square fp32 matmuls on the same threads. Their ratio says how much of the
-machine the encoder's convolutions use.
+square matmuls on the same threads (fp32, and bf16 where the CPU has native
+bf16). Rows:
+
+* ``encoder``: fp32, contiguous (NCHW) tensors: a plain module call;
+* ``encoder_channels_last``: fp32, channels-last weights and input: what
+  :class:`~crackess.Pipeline` runs (``fraction_of_peak`` is this row's);
+* ``encoder_bf16``: bf16 autocast, channels-last: ``precision="bf16"``
+  (``None`` with ``bf16_skipped`` where the CPU lacks native bf16).
+
+``bf16_speedup_over_fp32`` = channels-last fp32 median / bf16 median.
+``--profile`` adds the profiler's operator table for the fp32 pipeline
+layout (``profile_table``), to see where the encoder loses time.
 """
 
 from __future__ import annotations
 
+import copy
 import time
 
 import torch
@@ -27,18 +39,31 @@ def count_flops(module, x) -> int:
     return int(fc.get_total_flops())
 
 
-def matmul_peak(sizes, repeats: int, dev) -> dict:
+def matmul_peak(sizes, repeats: int, dev, dtype=torch.float32) -> dict:
     best, rows = 0.0, {}
     for n in sizes:
-        a, b = torch.randn(n, n, device=dev), torch.randn(n, n, device=dev)
+        a, b = torch.randn(n, n, device=dev, dtype=dtype), torch.randn(n, n, device=dev, dtype=dtype)
         t = time_call(lambda: a @ b, dev, repeats, 1).to_dict()
         gf = 2 * n ** 3 / t["median_s"] / 1e9
         rows[str(n)] = {"gflops": gf, **t}
         best = max(best, gf)
-    return {"peak_gflops": best, "sizes": rows}
+    return {"peak_gflops": best, "dtype": str(dtype).replace("torch.", ""), "sizes": rows}
 
 
-def run(quick: bool = False, threads: int = 2, img_size: int | None = None, fused: bool = True) -> dict:
+def profile_table(module, x, rows: int = 15) -> str:
+    """The profiler's operator table (self CPU time) of one forward pass."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with torch.inference_mode():
+        module(x)
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            module(x)
+    return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
+
+
+def run(quick: bool = False, threads: int = 2, img_size: int | None = None, fused: bool = True,
+        profile: bool = False) -> dict:
+    from ..pipeline.precision import bf16_support
     from ..segment import EdgeSAM
 
     cfg = dict(QUICK if quick else FULL)
@@ -52,32 +77,76 @@ def run(quick: bool = False, threads: int = 2, img_size: int | None = None, fuse
         enc.fuse()
     x = torch.randn(1, 3, s, s)
     flops = count_flops(enc, x)
+    enc_cl = copy.deepcopy(enc).to(memory_format=torch.channels_last)
+    x_cl = x.contiguous(memory_format=torch.channels_last)
+    bf16_ok, bf16_why = bf16_support(dev)
+
+    def bf16_call():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return enc_cl(x_cl)
+
     with torch.inference_mode():
         t = time_call(lambda: enc(x), dev, cfg["repeats"], cfg["warmup"]).to_dict()
+        t_cl = time_call(lambda: enc_cl(x_cl), dev, cfg["repeats"], cfg["warmup"]).to_dict()
+        t_bf = time_call(bf16_call, dev, cfg["repeats"], cfg["warmup"]).to_dict() if bf16_ok else None
+        err = None
+        if bf16_ok:
+            ref = enc_cl(x_cl)
+            err = float((bf16_call().float() - ref).norm() / ref.norm())
     peak = matmul_peak(cfg["matmul_n"], cfg["repeats"], dev)
-    achieved = flops / t["median_s"] / 1e9
-    return {"benchmark": "efficiency", "quick": bool(quick), "img_size": s, "fused": fused, "threads": threads,
-            "encoder_gflop": flops / 1e9, "encoder": t, "encoder_gflops": achieved, "matmul": peak,
-            "fraction_of_peak": achieved / peak["peak_gflops"], "machine": describe_machine(dev),
-            "wall_s": time.perf_counter() - t0}
+    peak_bf = matmul_peak(cfg["matmul_n"], cfg["repeats"], dev, torch.bfloat16) if bf16_ok else None
+    gf = lambda tt: flops / tt["median_s"] / 1e9  # noqa: E731
+    rep = {"benchmark": "efficiency", "quick": bool(quick), "img_size": s, "fused": fused, "threads": threads,
+           "encoder_gflop": flops / 1e9,
+           "encoder": t, "encoder_gflops": gf(t),
+           "encoder_channels_last": t_cl, "encoder_channels_last_gflops": gf(t_cl),
+           "encoder_bf16": t_bf, "encoder_bf16_gflops": gf(t_bf) if t_bf else None,
+           "bf16_skipped": None if bf16_ok else bf16_why,
+           "bf16_relative_error": err,
+           "channels_last_speedup": t["median_s"] / t_cl["median_s"],
+           "bf16_speedup_over_fp32": t_cl["median_s"] / t_bf["median_s"] if t_bf else None,
+           "matmul": peak, "matmul_bf16": peak_bf,
+           "fraction_of_peak": gf(t_cl) / peak["peak_gflops"],
+           "fraction_of_peak_contiguous": gf(t) / peak["peak_gflops"],
+           "fraction_of_bf16_peak": gf(t_bf) / peak_bf["peak_gflops"] if t_bf else None,
+           "profile_table": profile_table(enc_cl, x_cl) if profile else None,
+           "machine": describe_machine(dev), "wall_s": None}
+    rep["wall_s"] = time.perf_counter() - t0
+    return rep
 
 
 def table(rep: dict) -> str:
-    return (f"EdgeSAM encoder at {rep['img_size']} ({'fused' if rep['fused'] else 'unfused'}, {rep['threads']} "
-            f"threads): {rep['encoder_gflop']:.1f} GFLOP in {rep['encoder']['median_s'] * 1e3:.0f} ms = "
-            f"{rep['encoder_gflops']:.1f} GFLOP/s; fp32 matmul peak {rep['matmul']['peak_gflops']:.1f} GFLOP/s; "
-            f"fraction of peak {rep['fraction_of_peak']:.3f}")
+    ms = lambda t: f"{t['median_s'] * 1e3:.0f} ms"  # noqa: E731
+    lines = [f"EdgeSAM encoder at {rep['img_size']} ({'fused' if rep['fused'] else 'unfused'}, {rep['threads']} "
+             f"threads): {rep['encoder_gflop']:.1f} GFLOP",
+             f"  fp32 contiguous     {ms(rep['encoder'])} = {rep['encoder_gflops']:.1f} GFLOP/s "
+             f"({rep['fraction_of_peak_contiguous']:.3f} of the fp32 matmul peak {rep['matmul']['peak_gflops']:.1f})",
+             f"  fp32 channels-last  {ms(rep['encoder_channels_last'])} = {rep['encoder_channels_last_gflops']:.1f} "
+             f"GFLOP/s ({rep['fraction_of_peak']:.3f} of peak; {rep['channels_last_speedup']:.2f}x contiguous)"]
+    if rep["encoder_bf16"]:
+        lines.append(f"  bf16 channels-last  {ms(rep['encoder_bf16'])} = {rep['encoder_bf16_gflops']:.1f} GFLOP/s "
+                     f"({rep['fraction_of_bf16_peak']:.3f} of the bf16 matmul peak "
+                     f"{rep['matmul_bf16']['peak_gflops']:.1f}); {rep['bf16_speedup_over_fp32']:.2f}x fp32, "
+                     f"relative error {rep['bf16_relative_error']:.4f}")
+    else:
+        lines.append(f"  bf16: not measured ({rep['bf16_skipped']})")
+    if rep.get("profile_table"):
+        lines += ["", "profile of the fp32 channels-last pass (self CPU time):", rep["profile_table"]]
+    return "\n".join(lines)
 
 
 def plot(rep: dict, path: str) -> str:
-    return bar_chart_png(path, "encoder GFLOP/s vs fp32 matmul peak",
-                         {"GFLOP/s": {"encoder": rep["encoder_gflops"], "matmul peak": rep["matmul"]["peak_gflops"]}},
-                         "GFLOP/s")
+    bars = {"fp32 NCHW": rep["encoder_gflops"], "fp32 channels-last": rep["encoder_channels_last_gflops"],
+            "fp32 matmul peak": rep["matmul"]["peak_gflops"]}
+    if rep["encoder_bf16"]:
+        bars.update({"bf16 channels-last": rep["encoder_bf16_gflops"],
+                     "bf16 matmul peak": rep["matmul_bf16"]["peak_gflops"]})
+    return bar_chart_png(path, f"encoder at {rep['img_size']} px: GFLOP/s", {"GFLOP/s": bars}, "GFLOP/s")
 
 
 def run_from_args(args) -> int:
     check_json_path(args.json)
-    rep = run(args.quick, args.threads, args.img_size, not args.unfused)
+    rep = run(args.quick, args.threads, args.img_size, not args.unfused, profile=args.profile)
     return finish(args, rep, table, plot)
 
 
@@ -85,4 +154,4 @@ def main(argv=None) -> int:
     return script_main("efficiency", argv)
 
 
-__all__ = ["run", "table", "plot", "count_flops", "matmul_peak", "run_from_args", "main"]
+__all__ = ["run", "table", "plot", "count_flops", "matmul_peak", "profile_table", "run_from_args", "main"]

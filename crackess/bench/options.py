@@ -95,6 +95,8 @@ def add_variants_arguments(p: argparse.ArgumentParser) -> None:
                    help="mask thresholds (logits) to compare side by side (default: the weights' own)")
     p.add_argument("--weights", metavar="DIR", type=_existing_dir,
                    help="a packed weights folder (crackess weights pack) instead of the shipped one")
+    p.add_argument("--precision", nargs="+", choices=["fp32", "bf16"], default=["fp32"],
+                   help="segmenter precisions to compare side by side (bf16 needs native bf16 hardware)")
 
 
 def add_oracle_arguments(p: argparse.ArgumentParser) -> None:
@@ -120,6 +122,7 @@ def add_efficiency_arguments(p: argparse.ArgumentParser) -> None:
     _system_common(p, data=False)
     p.add_argument("--img-size", type=int, help="encoder input side (default 1024, quick 256)")
     p.add_argument("--unfused", action="store_true", help="time the encoder without conv+BN folding")
+    p.add_argument("--profile", action="store_true", help="add the profiler's operator table of one pass")
 
 
 def add_memory_arguments(p: argparse.ArgumentParser) -> None:

@@ -28,9 +28,11 @@ QUICK = {"max_images": 3, "points": (0, 4)}
 def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detector"), max_images: int | None = None,
         quick: bool = False, random_weights: bool = False, threads: int = 2, data_root=None,
         progress: bool = True, fallback: str | None = None, layouts=("native",), thresholds=None,
-        weights_dir=None) -> dict:
+        weights_dir=None, precisions=("fp32",)) -> dict:
     """``thresholds``: mask thresholds (logits) to run side by side (default: the weights' own);
-    ``weights_dir``: a packed weights folder instead of the shipped one."""
+    ``weights_dir``: a packed weights folder instead of the shipped one; ``precisions``: segmenter
+    precisions (``"fp32"``, ``"bf16"``) to run side by side."""
+    from ..pipeline.precision import check_precision
     from ..data.datasets import open_dataset
 
     cfg = dict(QUICK if quick else FULL)
@@ -39,6 +41,9 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
     set_threads(threads)
     for t in thresholds or ():
         check_mask_threshold(t, "each of the mask thresholds")
+    precisions = tuple(dict.fromkeys(precisions or ("fp32",)))
+    for pr in precisions:
+        check_precision(pr, "cpu")      # before loading models: bf16 is refused without native bf16
     models = build_models(random_weights, weights_dir=weights_dir)
     thresholds = tuple(thresholds) if thresholds else (models[8],)
     ds = open_dataset(data, data_root=data_root)
@@ -46,10 +51,11 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
     samples = [ds[i] for i in range(n)]
     results: dict[str, dict] = {}
     t_start = time.perf_counter()
-    runs = [(lay, src, p, thr) for lay in layouts for thr in thresholds for src in prompts for p in points]
-    for lay, src, p, thr in runs:
+    runs = [(pr, lay, src, p, thr) for pr in precisions for lay in layouts for thr in thresholds
+            for src in prompts for p in points]
+    for pr, lay, src, p, thr in runs:
         kw = {"max_downscale": None, "det_tile": 0} if lay == "paper" else {}
-        pipe = make_pipeline(models, p, fallback=fallback, mask_threshold=thr, **kw)
+        pipe = make_pipeline(models, p, fallback=fallback, mask_threshold=thr, precision=pr, **kw)
         met = SegMetrics()
         thin = ThinCrackMetrics()
         stages: dict[str, float] = {}
@@ -69,15 +75,18 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
         key = f"{src}/{p}" if len(layouts) == 1 else f"{lay}/{src}/{p}"
         if len(thresholds) > 1:
             key = f"t{thr:g}/{key}"
+        if len(precisions) > 1:
+            key = f"{pr}/{key}"
         results[key] = {"layout": lay, "prompts": src, "points": p, "mask_threshold": float(thr), "images": n,
                         "boxes": boxes_used,
                         "fps": n / elapsed if elapsed > 0 else float("inf"),
                         "stage_s": {k: v / max(n, 1) for k, v in stages.items()},
                         **thin.compute(),
-                        **{k: float(v) for k, v in _flat(scores).items()}}
+                        **{k: float(v) for k, v in _flat(scores).items()},
+                        "dtype": pr}
     return {"benchmark": "variants", "data": data, "quick": bool(quick), "weights": models[4],
             "img_size": models[0].img_size, "threads": threads, "fallback": fallback, "mask_threshold": models[8],
-            "mask_thresholds": [float(t) for t in thresholds], "variants": results,
+            "mask_thresholds": [float(t) for t in thresholds], "precisions": list(precisions), "variants": results,
             "layouts": list(layouts), "machine": describe_machine(torch.device("cpu")), "wall_s": time.perf_counter() - t_start}
 
 
@@ -97,7 +106,8 @@ def _flat(scores) -> dict[str, float]:
 def table(report: dict) -> str:
     rows = []
     for v in report["variants"].values():
-        rows.append([v.get("layout", "paper"), f"{v.get('mask_threshold', report.get('mask_threshold', 0.0)):g}",
+        rows.append([v.get("layout", "paper"), v.get("dtype", "fp32"),
+                     f"{v.get('mask_threshold', report.get('mask_threshold', 0.0)):g}",
                      v["prompts"], v["points"], v["images"], v["boxes"], f"{v.get('precision_per_image', float('nan')):.4f}",
                      f"{v.get('recall_per_image', float('nan')):.4f}", f"{v.get('iou_per_image', float('nan')):.4f}",
                      f"{v.get('dice_per_image', float('nan')):.4f}", f"{v.get('dice_pooled', float('nan')):.4f}",
@@ -105,7 +115,7 @@ def table(report: dict) -> str:
                      f"{v['fps']:.3f}", " ".join(f"{k} {t:.2f}" for k, t in v.get("stage_s", {}).items())])
     head = (f"variants on {report['data']} ({report['weights']} weights, segmenter {report['img_size']} px, "
             f"{report['threads']} threads)")
-    return head + "\n" + format_table(["layout", "thr", "prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
+    return head + "\n" + format_table(["layout", "dtype", "thr", "prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
                                        "comp. recall", "width ratio", "FPS", "s per stage"], rows)
 
 
@@ -113,6 +123,8 @@ def plot(report: dict, path: str) -> str:
     groups: dict[str, dict[str, float]] = {}
     for v in report["variants"].values():
         thr = f" t{v['mask_threshold']:g}" if len(report.get("mask_thresholds", [])) > 1 else ""
+        if len(report.get("precisions", [])) > 1:
+            thr += f" {v.get('dtype', 'fp32')}"
         groups.setdefault(f"{v.get('layout', 'paper')}{thr} {v['prompts']} boxes", {})[f"{v['points']} pts"] = v.get("dice_per_image", float("nan"))
     return bar_chart_png(path, f"Dice per variant, {report['data']}", groups, "Dice")
 
@@ -121,7 +133,7 @@ def run_from_args(args) -> int:
     check_json_path(args.json)
     rep = run(args.data, args.points, args.prompts, args.max_images, args.quick, args.random_weights, args.threads,
               args.data_root, progress=not args.no_progress, fallback=args.fallback, layouts=tuple(args.layout),
-              thresholds=args.mask_threshold, weights_dir=args.weights)
+              thresholds=args.mask_threshold, weights_dir=args.weights, precisions=tuple(args.precision))
     return finish(args, rep, table, plot)
 
 

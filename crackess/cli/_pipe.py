@@ -37,6 +37,9 @@ def add_pipeline_args(p) -> None:
     p.add_argument("--cmrm-engine", default="auto", choices=["auto", "tensor", "opencv"],
                    help="code that extracts CMRM's points: OpenCV on a CPU, the tensor code on CUDA (auto); "
                         "both give the same points")
+    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
+                   help="segmenter arithmetic: bf16 autocast is about twice as fast on CPUs with AVX512-BF16/AMX "
+                        "and on recent GPUs, and refused elsewhere (default fp32)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-progress", action="store_true")
 
@@ -45,7 +48,7 @@ def build_pipeline(args):
     from ..pipeline import Pipeline
 
     kw = dict(max_boxes=args.max_boxes, device=args.device, max_downscale=args.max_downscale,
-              cmrm_engine=getattr(args, "cmrm_engine", "auto"))
+              cmrm_engine=getattr(args, "cmrm_engine", "auto"), precision=getattr(args, "precision", "fp32"))
     if args.conf is not None:
         kw["conf"] = args.conf
     if args.det_tile is not None:

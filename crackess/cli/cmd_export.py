@@ -36,6 +36,9 @@ def run_onnx(args) -> int:
     if args.cmrm_engine == "opencv":
         raise InputError("--cmrm-engine opencv cannot be exported: a graph holds the tensor CMRM code "
                          "(leave the flag out, or pass auto or tensor)")
+    if args.precision != "fp32":
+        raise InputError("--precision bf16 applies to eager runs; an exported graph is fp32 (use --fp16 for half "
+                         "the file, and let TensorRT choose its precision)")
     pipe = build_pipeline(args)
     print(f"exporting {args.height}x{args.width}, points={args.points}, max_boxes={args.max_boxes} "
           "(tracing takes a minute or two) ...", flush=True)

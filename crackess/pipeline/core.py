@@ -15,7 +15,7 @@ frames are the decoder's ``S / 4`` grids.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -34,6 +34,7 @@ from ..refine.crops import (
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from ..segment.transforms import get_preprocess_shape, postprocess_masks
+from .precision import autocast
 
 FILL_LOGIT = -20.0  # logit of "certainly background" outside every box
 
@@ -236,6 +237,12 @@ class Segmented:
         """Segmented in native-scale tiles (:meth:`PipelineCore.segment_tiles`)."""
         return self.tiles is not None
 
+    def float(self) -> "Segmented":
+        """The same, with every mask tensor in fp32 (after a bf16 segmenter)."""
+        f = lambda t: t.float() if t is not None and t.is_floating_point() else t  # noqa: E731
+        return replace(self, low_full=f(self.low_full), crop_logits=f(self.crop_logits),
+                       tile_initial=f(self.tile_initial), tile_final=f(self.tile_final))
+
 
 class PipelineCore(nn.Module):
     """Detector, segmenter and CMRM on one image tensor, static shapes throughout.
@@ -246,12 +253,16 @@ class PipelineCore(nn.Module):
         detector: a YOLOv8, or ``None`` when boxes always come from the caller.
         postprocess: the detector's fixed-``K`` NMS.
         det_imgsz: the detector's letterbox size.
+        precision: ``"fp32"`` or ``"bf16"``: the segmenter's autocast in eager calls
+            (:mod:`crackess.pipeline.precision`; checked by :class:`~crackess.Pipeline`).
     """
 
     def __init__(self, segmenter: EdgeSAM, refiner: CrackMaskRefiner, detector: nn.Module | None = None,
                  postprocess: nn.Module | None = None, det_imgsz: int = 640, det_tile: int = 0,
-                 seg_tile: int = 0, hr_head: nn.Module | None = None, tile_batch: int = 8):
+                 seg_tile: int = 0, hr_head: nn.Module | None = None, tile_batch: int = 8,
+                 precision: str = "fp32"):
         super().__init__()
+        self.precision = precision
         self.segmenter = segmenter
         self.refiner = refiner
         self.detector = detector
@@ -314,6 +325,15 @@ class PipelineCore(nn.Module):
         return boxes * valid[:, None].to(boxes.dtype), scores[0], valid
 
     def segment(self, image: torch.Tensor, boxes: torch.Tensor, valid: torch.Tensor | None = None) -> Segmented:
+        """Segment ``K`` boxes ``(K, 4)`` (original pixels) of ``image (1, 3, H, W)``, in the
+        core's ``precision`` (masks come back fp32 either way); see :meth:`_segment`."""
+        if self.precision == "fp32":
+            return self._segment(image, boxes, valid)
+        with autocast(self.precision, image.device):
+            segd = self._segment(image, boxes, valid)
+        return segd.float()
+
+    def _segment(self, image: torch.Tensor, boxes: torch.Tensor, valid: torch.Tensor | None = None) -> Segmented:
         """Segment ``K`` boxes ``(K, 4)`` (original pixels) of ``image (1, 3, H, W)``.
 
         The full image goes through the encoder once and all boxes through

@@ -24,13 +24,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .._checks import check_boxes, check_mask_threshold
+from .._checks import check_boxes, check_device, check_mask_threshold
 from ..data.io import as_rgb_uint8
 from ..errors import CheckpointError, ImageError, InputError, PromptError
 from ..refine.kernel_head import KernelHead
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from .core import PipelineCore
+from .precision import check_precision
 from .result import Crack, CrackResult, measure_mask
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
@@ -75,6 +76,10 @@ class Pipeline:
             CPU, the batched tensor code on CUDA; an exported graph always holds the tensor
             code), ``"tensor"`` or ``"opencv"``. Both give the same points
             (:mod:`crackess.refine.engines`); :attr:`active_cmrm_engine` says which one runs.
+        precision: ``"fp32"`` (default) or ``"bf16"``: the segmenter under bf16 autocast, about
+            twice as fast on CPUs with AVX512-BF16/AMX and on recent GPUs; refused where the
+            hardware lacks native bf16 (:mod:`crackess.pipeline.precision`). The detector and
+            CMRM's point extraction stay fp32.
     """
 
     def __init__(self, segmenter: EdgeSAM, detector=None, kernel_head: KernelHead | None = None, points: int = 4, *,
@@ -82,15 +87,19 @@ class Pipeline:
                  fixed_kernel: int = 5, device: str | torch.device = "cpu", paste_chunk: int = 8,
                  min_crack_area: int = 16, merge_gap: int = 0, fallback: str | None = None,
                  max_downscale: float | None = 1.0, det_tile: int | None = None, hr_head=None,
-                 mask_threshold: float = 0.0, cmrm_engine: str = "auto"):
+                 mask_threshold: float = 0.0, cmrm_engine: str = "auto", precision: str = "fp32"):
         if not isinstance(segmenter, EdgeSAM):
             raise InputError(f"segmenter must be an EdgeSAM, got {type(segmenter).__name__}")
         if points not in (0, 2, 4, 6):
             raise InputError(f"points must be 0, 2, 4 or 6, got {points!r}")
         if max_boxes < 1:
             raise InputError(f"max_boxes must be >= 1, got {max_boxes}")
-        self.device = torch.device(device)
+        self.device = check_device(device)
+        self.precision = check_precision(precision, self.device)
         self.segmenter = segmenter.to(self.device).eval()
+        # oneDNN and cuDNN run these convolutions faster channels-last (about 1.25x for the 1024 px
+        # encoder on a CPU, `crackess bench efficiency`); the weights' values are unchanged
+        self.segmenter.image_encoder.to(memory_format=torch.channels_last)
         self.detector = detector.to(self.device).eval() if detector is not None else None
         self.kernel_head = kernel_head.to(self.device).eval() if kernel_head is not None else None
         self.points = points
@@ -119,13 +128,13 @@ class Pipeline:
 
             if not isinstance(hr_head, HRMaskHead):
                 raise InputError(f"hr_head must be an HRMaskHead, got {type(hr_head).__name__}")
-            hr_head = hr_head.to(self.device).eval()
+            hr_head = hr_head.to(self.device).eval().to(memory_format=torch.channels_last)
         self.mask_threshold = check_mask_threshold(mask_threshold)
         self.hr_head, self.max_downscale, self.det_tile = hr_head, max_downscale, det_tile
         if hr_head is not None and hr_head.point_prompt is not None:
             self.refiner.point_prompt = hr_head.point_prompt
         self.core = PipelineCore(self.segmenter, self.refiner, self.detector, post, imgsz, det_tile=det_tile,
-                                 seg_tile=seg_tile, hr_head=hr_head)
+                                 seg_tile=seg_tile, hr_head=hr_head, precision=self.precision)
         self.max_boxes, self.conf, self.iou, self.det_imgsz = max_boxes, conf, iou, det_imgsz
         self.paste_chunk, self.min_crack_area, self.merge_gap = max(1, paste_chunk), min_crack_area, merge_gap
 

@@ -157,9 +157,11 @@ class CrackMaskRefiner(nn.Module):
             prompts = extract_prompts_opencv(m, m2, kernel_arg, self.points, deterministic=self.deterministic,
                                              generator=generator)
         else:
-            prompts = extract_prompts(m, m2, kernel_arg, self.points, capacity=self.capacity,
-                                      deterministic=self.deterministic, generator=generator,
-                                      cc_iterations=self.cc_iterations)
+            # exact integer work (run lengths, label sums by matmul): never in a bf16 autocast region
+            with torch.autocast(device_type=m.device.type, enabled=False):
+                prompts = extract_prompts(m, m2, kernel_arg.float() if soft else kernel_arg, self.points,
+                                          capacity=self.capacity, deterministic=self.deterministic,
+                                          generator=generator, cc_iterations=self.cc_iterations)
         pts = prompts.soft_points if (self.soft and prompts.soft_points is not None) else prompts.points.float()
         scale = self.segmenter.img_size / low
         # Centre of low-res pixel p in model pixels (the prompt encoder adds the other 0.5 itself).

@@ -87,9 +87,19 @@ def test_speed_quick(tmp_path, data_dir, restore_threads):
 
 def test_efficiency_quick(tmp_path, restore_threads):
     out = tmp_path / "eff.json"
-    assert main(["bench", "efficiency", "--quick", "--threads", "1", "--json", str(out)]) == 0
+    assert main(["bench", "efficiency", "--quick", "--threads", "1", "--profile", "--json", str(out)]) == 0
     rep = _report(out)
-    assert rep["encoder_gflop"] > 1 and 0 < rep["fraction_of_peak"] < 5
+    assert rep["encoder_gflop"] > 1 and 0 < rep["fraction_of_peak"] < 5 and 0 < rep["fraction_of_peak_contiguous"] < 5
+    assert rep["encoder_channels_last"]["median_s"] > 0
+    assert "aten::" in rep["profile_table"]                         # the operator table of one pass
+    from crackess.pipeline.precision import cpu_has_bf16
+
+    if cpu_has_bf16():
+        assert rep["encoder_bf16"]["median_s"] > 0 and rep["bf16_skipped"] is None
+        assert rep["bf16_speedup_over_fp32"] == rep["encoder_channels_last"]["median_s"] / rep["encoder_bf16"]["median_s"]
+        assert 0 < rep["bf16_relative_error"] < 0.05                 # bf16 ran, and stayed close
+    else:
+        assert rep["encoder_bf16"] is None and "bf16" in rep["bf16_skipped"]
 
 
 def test_memory_quick(tmp_path, restore_threads):
@@ -103,3 +113,22 @@ def test_memory_quick(tmp_path, restore_threads):
 def test_bad_json_folder_is_refused_before_work(tmp_path, capsys):
     rc = main(["bench", "efficiency", "--quick", "--json", str(tmp_path / "missing" / "x.json")])
     assert rc != 0
+
+
+def test_variants_precisions_side_by_side(tmp_path, data_dir, restore_threads, capsys, monkeypatch):
+    from crackess.pipeline import precision as prec
+
+    out = tmp_path / "p.json"
+    args = ["bench", "variants", "--quick", "--random-weights", "--threads", "1", "--max-images", "2", "--prompts",
+            "gt", "--points", "0", "--precision", "fp32", "bf16", "--data-root", str(data_dir), "--no-progress"]
+    if prec.cpu_has_bf16():
+        assert main([*args, "--json", str(out)]) == 0
+        rep = _report(out)
+        assert set(rep["variants"]) == {"fp32/gt/0", "bf16/gt/0"} and rep["precisions"] == ["fp32", "bf16"]
+        a, b = rep["variants"]["fp32/gt/0"], rep["variants"]["bf16/gt/0"]
+        assert a["dtype"] == "fp32" and b["dtype"] == "bf16"
+        assert abs(a["dice_per_image"] - b["dice_per_image"]) < 0.05
+    monkeypatch.setattr(prec, "_cpu_flags", lambda: frozenset({"avx2"}))
+    capsys.readouterr()
+    assert main(args) == 1
+    assert "precision='bf16' refused" in capsys.readouterr().err
