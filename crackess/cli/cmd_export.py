@@ -21,6 +21,9 @@ def register(sub) -> None:
     o.add_argument("--upsample", default="bilinear", choices=["bilinear", "bicubic"],
                    help="encoder fusion upsampling in the graph (TensorRT has no cubic resize)")
     o.add_argument("--no-check", action="store_true", help="skip onnx.checker and the TensorRT op check")
+    o.add_argument("--static-tiles", action="store_true",
+                   help="segment every tile of the grid (static shapes) instead of only the tiles that hold a "
+                        "box (NonZero, data-dependent batch; TensorRT 8.5+)")
     add_pipeline_args(o)
     o.set_defaults(func=run_onnx)
     c = kinds.add_parser("check", help="list what would stop TensorRT 8.6 / 10.x from building a graph")
@@ -43,7 +46,8 @@ def run_onnx(args) -> int:
     print(f"exporting {args.height}x{args.width}, points={args.points}, max_boxes={args.max_boxes} "
           "(tracing takes a minute or two) ...", flush=True)
     rep = export_pipeline(pipe, args.out, args.height, args.width, points=args.points, max_boxes=args.max_boxes,
-                          fp16=args.fp16, opset=args.opset, upsample=args.upsample, check=not args.no_check)
+                          fp16=args.fp16, opset=args.opset, upsample=args.upsample, check=not args.no_check,
+                          dynamic_tiles=not args.static_tiles)
     print(rep.summary())
     if not args.no_check:
         problems = check_trt_compatible(rep.path)

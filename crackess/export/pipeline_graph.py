@@ -91,11 +91,13 @@ class ExportReport:
     fp16: bool
     nodes: int
     op_counts: dict[str, int] = field(default_factory=dict)
+    dynamic_tiles: bool = False
 
     def summary(self) -> str:
         return (f"{self.path}: {self.bytes / 1e6:.1f} MB, {self.nodes} nodes, {len(self.op_counts)} op types, "
                 f"{self.height}x{self.width}, points={self.points}, max_boxes={self.max_boxes}, "
-                f"fp16 weights={self.fp16}, exported in {self.seconds:.1f} s")
+                f"tiles={'dynamic' if self.dynamic_tiles else 'static'}, fp16 weights={self.fp16}, "
+                f"exported in {self.seconds:.1f} s")
 
 
 @contextlib.contextmanager
@@ -161,7 +163,7 @@ def weights_to_fp16(path: str | os.PathLike, min_elements: int = 64) -> int:
 
 def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, *, points: int | None = None,
                     max_boxes: int | None = None, fp16: bool = False, opset: int = 16,
-                    upsample: str = "bilinear", check: bool = True) -> ExportReport:
+                    upsample: str = "bilinear", check: bool = True, dynamic_tiles: bool = True) -> ExportReport:
     """Export ``pipeline`` as one ONNX graph for ``height x width`` images.
 
     Args:
@@ -178,6 +180,10 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
             gives slightly different numbers in the graph than in eager code.
             The shipped weights are configured bilinear, so the two agree.
         check: run ``onnx.checker`` with ``full_check=True``.
+        dynamic_tiles: with native-scale tiles, segment only the tiles that hold a detector box
+            (NonZero, then a batch of data-dependent size: TensorRT 8.5 or later, ONNX Runtime).
+            ``False``: every tile of the grid, static shapes throughout, for runtimes without
+            data-dependent shapes (the graph then costs the same on every frame).
 
     The file is written next to its final name and renamed into place, so a
     crash never leaves a half-written graph at ``path``.
@@ -208,6 +214,7 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
                     fixed_kernel=pipeline.fixed_kernel, device="cpu", fallback=pipeline.fallback,
                     max_downscale=pipeline.max_downscale, det_tile=pipeline.det_tile, hr_head=pipeline.hr_head,
                     mask_threshold=pipeline.mask_threshold)
+    pipe.core.dynamic_tiles = bool(dynamic_tiles)
     graph = PipelineGraph(pipe, height, width).eval()
     example = torch.full((1, 3, height, width), 114.0)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -235,7 +242,8 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
     seconds = time.perf_counter() - t0
     ops = graph_op_types(path)
     return ExportReport(os.fspath(path), path.stat().st_size, seconds, height, width, points, max_boxes, fp16,
-                        sum(ops.values()), dict(sorted(ops.items())))
+                        sum(ops.values()), dict(sorted(ops.items())),
+                        dynamic_tiles=bool(dynamic_tiles and pipe.core.seg_tile > 0))
 
 
 __all__ = ["PipelineGraph", "export_pipeline", "weights_to_fp16", "ExportReport", "PIPELINE_IO"]

@@ -14,14 +14,20 @@ restrictions the matrices state for ops we use are checked too:
 * ScatterND / ScatterElements: not at all (TensorRT 8.6 ignores their
   ``reduction`` attribute, which would silently change results);
 * LayerNormalization: not in 8.5's matrix, so graphs are exported at opset
-  16, where LayerNorm is plain arithmetic.
+  16, where LayerNorm is plain arithmetic;
+* NonZero (the dynamic-tile graphs' one data-dependent op): added in
+  TensorRT 8.5 together with GridSample (onnx-tensorrt changelog, 8.5 GA),
+  and supported in 10.x, so it raises no version floor; the batch of tiles
+  after it has a data-dependent size, which TensorRT 8.5+ builds without an
+  optimisation profile. Static graphs (``--static-tiles``) have no NonZero.
 """
 
 from __future__ import annotations
 
 import os
 
-# Supported (Y) in both the 8.5 and the 10.x matrices, minus data-dependent and control-flow ops.
+# Supported (Y) in both the 8.5 and the 10.x matrices, minus control flow and the data-dependent ops
+# other than NonZero.
 TRT_ALLOWED_OPS = frozenset("""
 Abs Acos Acosh Add And ArgMax ArgMin Asin Asinh Atan Atanh AveragePool BatchNormalization Cast Ceil Celu Clip
 Concat Constant ConstantOfShape Conv ConvTranspose Cos Cosh CumSum DepthToSpace Div Dropout Einsum Elu Equal Erf
@@ -31,10 +37,11 @@ LogSoftmax LRN LpNormalization MatMul Max MaxPool Mean Min Mod Mul Neg Not Or Pa
 ReduceL1 ReduceL2 ReduceLogSum ReduceLogSumExp ReduceMax ReduceMean ReduceMin ReduceProd ReduceSum
 ReduceSumSquare Relu Reshape Resize Round Selu Shape Sigmoid Sign Sin Sinh Size Slice Softmax Softplus Softsign
 SpaceToDepth Split Sqrt Squeeze Sub Sum Tan Tanh ThresholdedRelu Tile TopK Transpose Unsqueeze Where Xor
+NonZero
 """.split())
 
 # Never in an exported crackess graph, whatever a matrix says.
-TRT_FORBIDDEN_OPS = frozenset({"OneHot", "NonZero", "Unique", "Compress", "Loop", "If", "Scan", "NonMaxSuppression",
+TRT_FORBIDDEN_OPS = frozenset({"OneHot", "Unique", "Compress", "Loop", "If", "Scan", "NonMaxSuppression",
                                "ScatterND", "ScatterElements", "Scatter", "SequenceConstruct", "SequenceAt",
                                "LayerNormalization", "RandomUniform", "RandomNormal", "RandomUniformLike",
                                "RandomNormalLike"})

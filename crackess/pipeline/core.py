@@ -74,6 +74,8 @@ def tile_prompts(boxes: torch.Tensor, tiles: torch.Tensor, box_valid: torch.Tens
         ``prompts (N, 4)`` original pixels (the tile itself where nothing overlaps) and
         ``active (N,)`` bool: the tile holds part of some box.
     """
+    if boxes.shape[0] == 0:      # no box (eager calls only: a graph always has K rows)
+        return tiles.clone(), torch.zeros(tiles.shape[0], dtype=torch.bool, device=tiles.device)
     b, t = boxes[None], tiles[:, None]                                           # (1, K, 4), (N, 1, 4)
     x0 = torch.maximum(b[..., 0], t[..., 0])
     y0 = torch.maximum(b[..., 1], t[..., 1])
@@ -255,14 +257,17 @@ class PipelineCore(nn.Module):
         det_imgsz: the detector's letterbox size.
         precision: ``"fp32"`` or ``"bf16"``: the segmenter's autocast in eager calls
             (:mod:`crackess.pipeline.precision`; checked by :class:`~crackess.Pipeline`).
+        dynamic_tiles: traced graphs segment only the tiles that hold a box (a data-dependent
+            batch, NonZero); ``False`` runs every tile of the grid (static shapes throughout).
     """
 
     def __init__(self, segmenter: EdgeSAM, refiner: CrackMaskRefiner, detector: nn.Module | None = None,
                  postprocess: nn.Module | None = None, det_imgsz: int = 640, det_tile: int = 0,
                  seg_tile: int = 0, hr_head: nn.Module | None = None, tile_batch: int = 8,
-                 precision: str = "fp32"):
+                 precision: str = "fp32", dynamic_tiles: bool = True):
         super().__init__()
         self.precision = precision
+        self.dynamic_tiles = bool(dynamic_tiles)
         self.segmenter = segmenter
         self.refiner = refiner
         self.detector = detector
@@ -410,9 +415,28 @@ class PipelineCore(nn.Module):
                 low_full_k = torch.where(box_valid[:, None, None, None], low_full_k,
                                          low_full_k.new_tensor(FILL_LOGIT))
             full_map = low_full_k.amax(0, keepdim=True)                                    # M of the frame
+        if not active_only and self.dynamic_tiles:
+            # The graph gathers the tiles that hold a box (NonZero: a data-dependent batch), runs
+            # only those, and gathers their outputs back into the fixed grid (no ScatterND, which
+            # TensorRT 8.6 mishandles): its cost follows the cracks, not the frame size. One tile
+            # always runs, so no batch is ever empty; ``active`` masks it out of the paste.
+            first = torch.arange(n, device=active.device) == 0
+            pick = active | (first & ~active.any())
+            idx = torch.nonzero(pick)[:, 0]
+            sub = self._tiles_forward(image, tiles[idx], prompts[idx], full_map, (nh, nw), (h, w))
+            slot = (torch.cumsum(pick.long(), 0) - 1).clamp(min=0)          # grid tile -> row of sub
+
+            def back(t, fill):
+                keep = pick.reshape(n, *([1] * (t.dim() - 1)))
+                return torch.where(keep, t[slot], t.new_tensor(fill))
+
+            fills = (FILL_LOGIT, FILL_LOGIT, FILL_LOGIT, FILL_LOGIT, 0.0, -1)
+            low_full, final_low, initial, final, pts, labels = (back(t, f) for t, f in zip(sub, fills))
+            return Segmented(low_full, final_low if p > 0 else None, tiles, pts, labels, (nh, nw), tiles, active,
+                             initial, final, box_rois, box_valid)
         # Eager calls bound memory by running tiles in chunks (a 3500 x 2000 frame has up to 144
         # tiles, and the head's full-resolution features of all of them at once take gigabytes);
-        # the traced graph runs them as one batch.
+        # a static graph runs them as one batch.
         step = self.tile_batch if active_only else n
         parts = [self._tiles_forward(image, tiles[i:i + step], prompts[i:i + step], full_map, (nh, nw), (h, w))
                  for i in range(0, n, step)]

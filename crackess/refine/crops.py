@@ -118,7 +118,8 @@ def sample_into_crops(full: torch.Tensor, rois: torch.Tensor, size: int, out: in
     result is ``fill`` (use a negative logit for masks).
     """
     grid = _grid(rois, size, out, full.shape[-2:], src_scale)
-    if full.shape[0] == 1 and rois.shape[0] != 1:
+    if full.shape[0] == 1:
+        # (also for one ROI: a traced graph must not depend on how many ROIs it was traced with)
         return _sample_stacked(full - fill, grid, mode) + fill
     vals = F.grid_sample(full - fill, grid, mode=mode, padding_mode="zeros", align_corners=False)
     return vals + fill
@@ -183,10 +184,12 @@ def paste_crops_max(crop_maps: torch.Tensor, rois: torch.Tensor, size: int, imag
         vals = rows.index_select(1, x0) * (1 - fx)[None] + rows.index_select(1, x1) * fx[None]   # (H, W)
         inside_y = (ys >= rois[i, 1]) & (ys < rois[i, 3])
         inside_x = (xs >= rois[i, 0]) & (xs < rois[i, 2])
-        inside = inside_y[:, None] & inside_x[None, :]
         if valid is not None:
-            inside = inside & valid[i]
-        out = torch.maximum(out, torch.where(inside, vals, fill_t))
+            inside_x = inside_x & valid[i]
+        # Two 1-D masks, never their (H, W) product: with fixed tiles as ROIs an exporter would fold
+        # that product into one frame-sized constant per tile (95 MB for a 1920 x 1080 grid).
+        vals = torch.where(inside_y[:, None], torch.where(inside_x[None, :], vals, fill_t), fill_t)
+        out = torch.maximum(out, vals)
     return out.expand(h, w)
 
 

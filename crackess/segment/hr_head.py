@@ -52,8 +52,25 @@ def _cbr(cin: int, cout: int, dilation: int = 1) -> nn.Sequential:
 
 def hr_head_forward(image_feats: torch.Tensor, early_feats: torch.Tensor, up_logits: torch.Tensor,
                     fuse: nn.Module, out: nn.Conv2d) -> torch.Tensor:
-    """The head's tensor core: concatenate and predict the residual (used by :class:`HRMaskHead`)."""
-    return up_logits + out(fuse(torch.cat([image_feats, early_feats, up_logits], dim=1)))
+    """The head's tensor core: fuse the three inputs and predict the residual (used by :class:`HRMaskHead`).
+
+    ``fuse[0]``'s convolution reads the channel concatenation ``[image, early, up]``; it runs as
+    the sum of one convolution per part with the matching slice of its weight, which is the same
+    sum of products without writing the ``(B, 2 * width + 1, S, S)`` concatenation (at full crop
+    resolution that copy cost more than the convolution itself, in PyTorch and in ONNX Runtime).
+    """
+    first = fuse[0]
+    conv = first[0]
+    parts = (image_feats, early_feats, up_logits)
+    weights = conv.weight.split([t.shape[1] for t in parts], dim=1)
+    y = sum(F.conv2d(t, wt, None, conv.stride, conv.padding, conv.dilation) for t, wt in zip(parts, weights))
+    if conv.bias is not None:
+        y = y + conv.bias[None, :, None, None]
+    for layer in list(first)[1:]:
+        y = layer(y)
+    for block in list(fuse)[1:]:
+        y = block(y)
+    return up_logits + out(y)
 
 
 def render_point_maps(points: torch.Tensor, labels: torch.Tensor, size: int, img_size: int,

@@ -76,10 +76,11 @@ class MaskDecoder(nn.Module):
         tokens = torch.cat((output_tokens, sparse_prompt_embeddings), dim=1)
 
         # expand, not repeat_interleave: the latter exports as OneHot/Tile, which TensorRT rejects.
-        if image_embeddings.shape[0] == 1:
-            src = image_embeddings.expand(b, -1, -1, -1)
-        elif image_embeddings.shape[0] == b:
+        # Equal batches first: a graph traced with one tile must stay right for any tile count.
+        if image_embeddings.shape[0] == b:
             src = image_embeddings
+        elif image_embeddings.shape[0] == 1:
+            src = image_embeddings.expand(b, -1, -1, -1)
         else:
             raise ValueError(
                 f"image_embeddings batch {image_embeddings.shape[0]} must be 1 or equal the prompt batch {b}"

@@ -100,12 +100,12 @@ def test_trt_check_flags_what_tensorrt_cannot_build(tmp_path):
     z = helper.make_tensor_value_info("z", TensorProto.INT64, [4, 2])
     scales = helper.make_tensor("scales", TensorProto.FLOAT, [4], [1, 1, 2, 2])
     nodes = [helper.make_node("Resize", ["x", "", "scales"], ["y"], mode="cubic"),
-             helper.make_node("NonZero", ["x"], ["z"])]
+             helper.make_node("Unique", ["x"], ["z"])]
     g = helper.make_graph(nodes, "bad", [x], [y, z], [scales])
     p = tmp_path / "bad.onnx"
     onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 16)]), str(p))
     problems = check_trt_compatible(p)
-    assert any("cubic" in s for s in problems) and any("NonZero" in s for s in problems)
+    assert any("cubic" in s for s in problems) and any("Unique" in s for s in problems)
 
 
 def test_onnxruntime_matches_pytorch_with_merged_lora(exported, images):

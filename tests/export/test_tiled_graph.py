@@ -34,9 +34,10 @@ def tiled(tmp_path_factory, data_dir):
     stem = (data_dir / "uav_crack_kaggle" / "splits" / "val.txt").read_text().split()[0]
     img = cv2.resize(read_image(data_dir / "uav_crack_kaggle" / "images" / f"{stem}.jpg"), (W, H),
                      interpolation=cv2.INTER_AREA)
-    path = tmp_path_factory.mktemp("tiled") / "tiled.onnx"
-    report = export_pipeline(pipe, path, H, W)
-    return pipe, img, path, report
+    folder = tmp_path_factory.mktemp("tiled")
+    report = export_pipeline(pipe, folder / "tiled.onnx", H, W)
+    static = export_pipeline(pipe, folder / "static.onnx", H, W, dynamic_tiles=False)
+    return pipe, img, report.path, report, static
 
 
 def _eager_probability(pipe, img):
@@ -49,8 +50,11 @@ def _eager_probability(pipe, img):
         return prob, boxes[valid].numpy(), segd
 
 
-def test_graph_matches_eager_tile_for_tile(tiled):
-    pipe, img, path, report = tiled
+@pytest.mark.parametrize("tiles", ["dynamic", "static"])
+def test_graph_matches_eager_tile_for_tile(tiled, tiles):
+    pipe, img, path, report, static = tiled
+    if tiles == "static":
+        path = static.path
     prob, boxes, segd = _eager_probability(pipe, img)
     assert segd.tiled and len(boxes) > 0 and len(segd.tiles) > 1
     raw = OrtPipeline(path).run_raw(img)
@@ -67,10 +71,35 @@ def test_graph_matches_eager_tile_for_tile(tiled):
     assert raw["points"].shape[1:] == (4, 2) and raw["point_labels"].shape == raw["points"].shape[:2]
 
 
+def test_dynamic_tiles_run_only_the_tiles_with_boxes(tiled):
+    """A frame where the detector finds nothing, one where it boxes one corner, and the real
+    image: the dynamic graph agrees with eager code on each (its batch of tiles changes size)."""
+    pipe, img, path, report, static = tiled
+    assert report.dynamic_tiles and not static.dynamic_tiles
+    assert report.op_counts.get("NonZero", 0) >= 1 and "NonZero" not in static.op_counts
+    ort = OrtPipeline(path)
+    blank = np.full((H, W, 3), 128, np.uint8)
+    corner = blank.copy()
+    corner[20:60, 20:90] = img[20:60, 20:90]
+    seen = set()
+    for frame in (blank, corner, img):
+        prob, boxes, segd = _eager_probability(pipe, frame)
+        raw = ort.run_raw(frame)
+        assert int(raw["num_boxes"][0]) == len(boxes)
+        got = raw["mask"][0, 0]
+        assert np.abs(got - prob).max() < 1e-3
+        seen.add(len(segd.tiles))              # eager code ran only the tiles with a box
+        # the graph's labels cover the whole grid; a tile without a box has none
+        labelled = (raw["point_labels"] >= 0).any(1)
+        assert labelled.sum() <= len(segd.tiles)
+    assert (ort.run_raw(blank)["mask"] < 0.5).all()
+    assert len(seen) >= 2                      # the frames did need different numbers of tiles
+
+
 def test_the_tiled_graph_holds_the_head_and_no_frame_sized_constant(tiled):
     import onnx
 
-    _, _, path, report = tiled
+    _, _, path, report, _ = tiled
     m = onnx.load(str(path))
     for init in m.graph.initializer:
         assert tuple(init.dims[-2:]) != (H, W), init.name
@@ -80,6 +109,6 @@ def test_the_tiled_graph_holds_the_head_and_no_frame_sized_constant(tiled):
     from crackess.export.trt_ops import TRT_ALLOWED_OPS, check_trt_compatible
 
     ops = graph_op_types(path)
-    assert not set(ops) & FORBIDDEN_OPS
+    assert not set(ops) & (FORBIDDEN_OPS - {"NonZero"})      # NonZero picks the tiles to segment
     assert set(ops) <= TRT_ALLOWED_OPS, sorted(set(ops) - TRT_ALLOWED_OPS)
     assert check_trt_compatible(path) == []
