@@ -35,7 +35,8 @@ def _variants(rep, title) -> list[str]:
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for v in rep["variants"].values():
         stages = ", ".join(f"{k} {t:.2f}" for k, t in v.get("stage_s", {}).items())
-        out.append(f"| {v.get('layout', 'paper')} | {v['prompts']} | {v['points']} | {v['images']} | {v['boxes']} | "
+        layout = v.get('layout', 'paper') + (f" ({v['dtype']})" if len(rep.get("precisions", [])) > 1 else "")
+        out.append(f"| {layout} | {v['prompts']} | {v['points']} | {v['images']} | {v['boxes']} | "
                    f"{v['precision_per_image']:.3f} | {v['recall_per_image']:.3f} | {v['iou_per_image']:.3f} | "
                    f"**{v['dice_per_image']:.3f}** | {v['dice_pooled']:.3f} | "
                    f"{v.get('component_recall', float('nan')):.3f} | {v.get('width_ratio', float('nan')):.2f} | "
@@ -90,12 +91,11 @@ def main(argv=None) -> int:
             c = sp["cmrm4_over_none"]
             lines.append(f"| CMRM-4 over no-CMRM throughput | **{c['ratio']:.3f}** (paper: 0.43) | "
                          f"{c['fps_cmrm4']:.2f} vs {c['fps_no_cmrm']:.2f} images/s, {c['images']} val images, GT boxes |")
-        if "ort_over_eager" in sp:
-            o = sp["ort_over_eager"]
-            lines.append(f"| onnxruntime single graph over PyTorch eager | **{o['ratio']:.3f}** | "
-                         f"{o['frame_hw'][0]}x{o['frame_hw'][1]} frame, eager {o['eager']['median_s']:.2f} s, "
-                         f"ORT {o['ort']['median_s']:.2f} s; {o['boxes_found_eager']} boxes found, the graph "
-                         f"always runs K = {o['max_boxes']}; mask IoU ORT vs eager {o['mask_iou_ort_vs_eager']:.4f}; "
+        for o in sp.get("ort_over_eager_runs", [sp["ort_over_eager"]] if "ort_over_eager" in sp else []):
+            lines.append(f"| onnxruntime single graph over PyTorch eager, {o['frame_hw'][0]}x{o['frame_hw'][1]}, "
+                         f"{o.get('points', 4)} points | **{o['ratio']:.3f}** | eager {o['eager']['median_s']:.2f} s, "
+                         f"ORT {o['ort']['median_s']:.2f} s; {o['boxes_found_eager']} boxes found, "
+                         f"{o.get('tiles', 'static')} tiles; mask IoU ORT vs eager {o['mask_iou_ort_vs_eager']:.4f}; "
                          f"export {o['export_s']:.0f} s, {o['graph_mb']:.1f} MB, {o['graph_nodes']} nodes |")
         if "tensor_cmrm_over_reference" in sp:
             t = sp["tensor_cmrm_over_reference"]
@@ -116,6 +116,20 @@ def main(argv=None) -> int:
             parts = ", ".join(f"{k}: {v['median_s']:.2f} s" for k, v in b["times"].items())
             lines.append(f"| pipeline time by box count | {parts} | {b['frame_hw'][0]}x{b['frame_hw'][1]} frame, "
                          f"4 points, about {b['per_box_s']:.2f} s per extra box |")
+        lines.append("")
+    cm = _load(folder, "cmrm")
+    if cm:
+        lines += ["## CMRM point extraction", "", f"Machine: {_machine(cm)}. Batch {cm['batch']} real crack crops of "
+                  f"{cm['size']} px (`crackess bench cmrm`); `cmrm_engine=\"auto\"` runs **{cm.get('engine', 'tensor')}** "
+                  "here.", "",
+                  "| points | auto engine | tensor code | reference (OpenCV loop) | auto / reference | tensor / reference | "
+                  "agreement (auto, tensor) |", "|---|---|---|---|---|---|---|"]
+        for k, v in cm["variants"].items():
+            auto = v.get("auto_engine", v["tensor"])
+            lines.append(f"| {k} | {auto['median_s'] * 1e3:.2f} ms | {v['tensor']['median_s'] * 1e3:.1f} ms | "
+                         f"{v['reference']['median_s'] * 1e3:.2f} ms | **{v['speedup_vs_reference']:.2f}** | "
+                         f"{v.get('tensor_speedup_vs_reference', v['speedup_vs_reference']):.4f} | "
+                         f"{v['agreement_rate']:.3f}, {v.get('tensor_agreement_rate', v['agreement_rate']):.3f} |")
         lines.append("")
     ef = _load(folder, "efficiency")
     if ef:

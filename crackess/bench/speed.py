@@ -2,8 +2,10 @@
 
 * ``cmrm4_over_none``: pipeline throughput with 4-point CMRM over no refinement
   (the paper reports 0.43), ground-truth boxes, same images;
-* ``ort_over_eager``: the exported single graph in onnxruntime over the eager
-  PyTorch pipeline on the same frame (detector boxes);
+* ``ort_over_eager_runs``: the exported single graph in onnxruntime over the
+  eager PyTorch pipeline on the same frame (detector boxes), at 0 and 4
+  points, on a real 1920 x 1080 frame and the stitched 2000 x 3500 one;
+  ``ort_over_eager`` is the stitched frame's 4-point row;
 * ``tensor_cmrm_over_reference`` and ``cmrm_engine_over_reference`` (the engine
   ``cmrm_engine="auto"`` runs on this device): from ``crackess bench cmrm``
   (point extraction only);
@@ -28,9 +30,9 @@ from .common import check_json_path, describe_machine, fmt_ms, set_threads, time
 from .system import bar_chart_png, build_models, finish, make_pipeline, script_main, stitched_frame
 
 FULL = {"images": 8, "repeats": 3, "warmup": 1, "graph_hw": (2000, 3500), "box_counts": (1, 4, 16),
-        "sam_repeats": 2, "sam_size": 1024}
+        "sam_repeats": 2, "sam_size": 1024, "ort_points": (0, 4), "ort_repeats": 2, "ort_real": True}
 QUICK = {"images": 2, "repeats": 1, "warmup": 1, "graph_hw": (192, 256), "box_counts": (1, 4), "sam_repeats": 1,
-         "sam_size": 256}
+         "sam_size": 256, "ort_points": (0,), "ort_repeats": 1, "ort_real": False}
 
 
 def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
@@ -50,16 +52,18 @@ def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
             "ratio": out[0]["median_s"] / out[4]["median_s"]}
 
 
-def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | None) -> dict:
+def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | None, points: int = 4,
+               dynamic_tiles: bool = True) -> dict:
+    """ONNX Runtime on the exported single graph over the eager pipeline, same frame, detector boxes."""
     from ..export.ort import OrtPipeline
     from ..export.pipeline_graph import export_pipeline
 
-    pipe = make_pipeline(models, 4)
+    pipe = make_pipeline(models, points)
     h, w = frame.shape[:2]
     folder = tempfile.mkdtemp(prefix="crackess-bench-")
     path = keep_graph or os.path.join(folder, "pipeline.onnx")
     t0 = time.perf_counter()
-    rep = export_pipeline(pipe, path, h, w)
+    rep = export_pipeline(pipe, path, h, w, dynamic_tiles=dynamic_tiles)
     export_s = time.perf_counter() - t0
     ort_pipe = OrtPipeline(path, threads=threads)
     eager = time_call(lambda: pipe(frame), dev, repeats, warmup).to_dict()
@@ -67,12 +71,30 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
     a, b = pipe(frame), ort_pipe(frame)
     u = (a.mask | b.mask).sum()
     iou = 1.0 if u == 0 else float((a.mask & b.mask).sum() / u)
+    del ort_pipe
     if not keep_graph:
         os.unlink(path)
         os.rmdir(folder)
-    return {"frame_hw": [h, w], "export_s": export_s, "graph_mb": rep.bytes / 1e6, "graph_nodes": rep.nodes,
+    return {"frame_hw": [h, w], "points": points, "tiles": "dynamic" if rep.dynamic_tiles else "static",
+            "export_s": export_s, "graph_mb": rep.bytes / 1e6, "graph_nodes": rep.nodes,
             "max_boxes": rep.max_boxes, "boxes_found_eager": len(a.boxes), "boxes_found_ort": len(b.boxes),
             "mask_iou_ort_vs_eager": iou, "eager": eager, "ort": ort, "ratio": eager["median_s"] / ort["median_s"]}
+
+
+def _ort_frames(cfg, data_root, frame, gt) -> list[tuple[str, np.ndarray]]:
+    """The frames the graph is timed on: a real 1920 x 1080 validation frame (when the set is
+    there) and the stitched inspection-sized frame."""
+    out = []
+    if cfg["ort_real"]:
+        from ..data.datasets import open_dataset
+        from ..errors import DataError
+
+        try:
+            out.append(("nha12d_dev", open_dataset("nha12d_dev:val", data_root=data_root)[0].image))
+        except (DataError, FileNotFoundError, IndexError):
+            pass
+    out.append(("stitched", frame))
+    return out
 
 
 def _sam_ratio(repeats, warmup, dev, use_package: bool, size: int = 1024) -> dict:
@@ -143,7 +165,14 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
     if "cmrm" not in skip:
         rep["cmrm4_over_none"] = _cmrm_ratio(models, samples, cfg["repeats"], cfg["warmup"], dev)
     if "ort" not in skip:
-        rep["ort_over_eager"] = _ort_ratio(models, frame, cfg["repeats"], cfg["warmup"], dev, threads, keep_graph)
+        runs = []
+        for name, f in _ort_frames(cfg, data_root, frame, gt):
+            for p in cfg["ort_points"]:
+                r = _ort_ratio(models, f, cfg["ort_repeats"], cfg["warmup"], dev, threads, keep_graph, p)
+                runs.append({"frame": name, **r})
+        rep["ort_over_eager_runs"] = runs
+        # the headline row: the inspection-sized frame with the most points timed
+        rep["ort_over_eager"] = [r for r in runs if r["frame"] == "stitched"][-1]
     if "reference" not in skip:
         from .cmrm import run as cmrm_run
 
@@ -168,10 +197,10 @@ def table(rep: dict) -> str:
         c = rep["cmrm4_over_none"]
         lines.append(f"  CMRM-4 / no CMRM throughput: {c['ratio']:.3f}  ({c['fps_cmrm4']:.3f} vs "
                      f"{c['fps_no_cmrm']:.3f} img/s, {c['images']} images, GT boxes; paper: 0.43)")
-    if "ort_over_eager" in rep:
-        o = rep["ort_over_eager"]
-        lines.append(f"  ORT single graph / eager: {o['ratio']:.3f}x  (eager {fmt_ms(o['eager'])} ms, ORT "
-                     f"{fmt_ms(o['ort'])} ms, {o['frame_hw'][0]}x{o['frame_hw'][1]}, export {o['export_s']:.0f} s, "
+    for o in rep.get("ort_over_eager_runs", [rep["ort_over_eager"]] if "ort_over_eager" in rep else []):
+        lines.append(f"  ORT single graph / eager, {o['frame_hw'][0]}x{o['frame_hw'][1]}, {o.get('points', 4)} points: "
+                     f"{o['ratio']:.3f}x  (eager {fmt_ms(o['eager'])} ms, ORT {fmt_ms(o['ort'])} ms, "
+                     f"{o['boxes_found_eager']} boxes, {o.get('tiles', 'static')} tiles, export {o['export_s']:.0f} s, "
                      f"{o['graph_mb']:.1f} MB, mask IoU {o['mask_iou_ort_vs_eager']:.4f})")
     if "tensor_cmrm_over_reference" in rep:
         t = rep["tensor_cmrm_over_reference"]

@@ -251,9 +251,11 @@ def _component_stats_dense(lab, qlab, qval, root_id, valid):
     b, h, w = lab.shape
     eq_q = (qlab.reshape(b, 1, -1) == root_id[:, :, None]).float()                  # (B, C, (H-1)(W-1))
     area = (eq_q @ qval.reshape(b, -1, 1))[..., 0]
-    eq = (lab[:, None] == root_id[:, :, None, None]) & valid[:, :, None, None]      # (B, C, H, W)
-    rows = eq.any(3).float()                                                         # (B, C, H)
-    cols = eq.any(2).float()                                                         # (B, C, W)
+    eq = ((lab[:, None] == root_id[:, :, None, None]) & valid[:, :, None, None]).float()   # (B, C, H, W)
+    # max of floats, not any(): ONNX has no boolean reduction, and any() exports as an int64 cast
+    # and sum over B x C x H x W elements (8 bytes each, seconds in ONNX Runtime)
+    rows = eq.amax(3)                                                                # (B, C, H)
+    cols = eq.amax(2)                                                                # (B, C, W)
     ys = torch.arange(h, device=lab.device).float()
     xs = torch.arange(w, device=lab.device).float()
     y1 = (rows * ys).amax(2)
