@@ -91,6 +91,10 @@ def main(argv=None) -> int:
             c = sp["cmrm4_over_none"]
             lines.append(f"| CMRM-4 over no-CMRM throughput | **{c['ratio']:.3f}** (paper: 0.43) | "
                          f"{c['fps_cmrm4']:.2f} vs {c['fps_no_cmrm']:.2f} images/s, {c['images']} val images, GT boxes |")
+            if "ratio_final_only" in c:
+                lines.append(f"| CMRM-4 over no-CMRM throughput, `initial_mask=False` (the CLI, the graph) | "
+                             f"**{c['ratio_final_only']:.3f}** | {c['fps_cmrm4_final_only']:.2f} images/s: no head "
+                             "pass for the mask before CMRM |")
         for o in sp.get("ort_over_eager_runs", [sp["ort_over_eager"]] if "ort_over_eager" in sp else []):
             lines.append(f"| onnxruntime single graph over PyTorch eager, {o['frame_hw'][0]}x{o['frame_hw'][1]}, "
                          f"{o.get('points', 4)} points | **{o['ratio']:.3f}** | eager {o['eager']['median_s']:.2f} s, "

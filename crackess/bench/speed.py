@@ -36,20 +36,24 @@ QUICK = {"images": 2, "repeats": 1, "warmup": 1, "graph_hw": (192, 256), "box_co
 
 
 def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
+    """Throughput with 4-point CMRM over none, GT boxes; ``ratio`` with ``result.initial_mask`` filled
+    (the default), ``ratio_final_only`` with ``initial_mask=False`` (what the CLI and the graph run)."""
     out = {}
-    for p in (0, 4):
-        pipe = make_pipeline(models, p)
-        boxes = [gt_box_prompts(s.mask) for s in samples]
+    boxes = [gt_box_prompts(s.mask) for s in samples]
+    for key, p, kw in (("none", 0, {}), ("cmrm4", 4, {}), ("cmrm4_final", 4, {"initial_mask": False})):
+        pipe = make_pipeline(models, p, **kw)
 
-        def go(pipe=pipe, boxes=boxes):
+        def go(pipe=pipe):
             for s, b in zip(samples, boxes):
                 pipe(s.image, boxes=b)
 
-        out[p] = time_call(go, dev, repeats, warmup).to_dict()
+        out[key] = time_call(go, dev, repeats, warmup).to_dict()
     n = len(samples)
-    return {"images": n, "no_cmrm": out[0], "cmrm4": out[4],
-            "fps_no_cmrm": n / out[0]["median_s"], "fps_cmrm4": n / out[4]["median_s"],
-            "ratio": out[0]["median_s"] / out[4]["median_s"]}
+    return {"images": n, "no_cmrm": out["none"], "cmrm4": out["cmrm4"], "cmrm4_final_only": out["cmrm4_final"],
+            "fps_no_cmrm": n / out["none"]["median_s"], "fps_cmrm4": n / out["cmrm4"]["median_s"],
+            "fps_cmrm4_final_only": n / out["cmrm4_final"]["median_s"],
+            "ratio": out["none"]["median_s"] / out["cmrm4"]["median_s"],
+            "ratio_final_only": out["none"]["median_s"] / out["cmrm4_final"]["median_s"]}
 
 
 def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | None, points: int = 4,
@@ -197,6 +201,9 @@ def table(rep: dict) -> str:
         c = rep["cmrm4_over_none"]
         lines.append(f"  CMRM-4 / no CMRM throughput: {c['ratio']:.3f}  ({c['fps_cmrm4']:.3f} vs "
                      f"{c['fps_no_cmrm']:.3f} img/s, {c['images']} images, GT boxes; paper: 0.43)")
+        if "ratio_final_only" in c:
+            lines.append(f"  CMRM-4 / no CMRM throughput, initial_mask=False: {c['ratio_final_only']:.3f}  "
+                         f"({c['fps_cmrm4_final_only']:.3f} img/s)")
     for o in rep.get("ort_over_eager_runs", [rep["ort_over_eager"]] if "ort_over_eager" in rep else []):
         lines.append(f"  ORT single graph / eager, {o['frame_hw'][0]}x{o['frame_hw'][1]}, {o.get('points', 4)} points: "
                      f"{o['ratio']:.3f}x  (eager {fmt_ms(o['eager'])} ms, ORT {fmt_ms(o['ort'])} ms, "

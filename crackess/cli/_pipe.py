@@ -48,7 +48,8 @@ def build_pipeline(args):
     from ..pipeline import Pipeline
 
     kw = dict(max_boxes=args.max_boxes, device=args.device, max_downscale=args.max_downscale,
-              cmrm_engine=getattr(args, "cmrm_engine", "auto"), precision=getattr(args, "precision", "fp32"))
+              cmrm_engine=getattr(args, "cmrm_engine", "auto"), precision=getattr(args, "precision", "fp32"),
+              initial_mask=False)   # the commands write the final mask only: skip the pre-CMRM head pass
     if args.conf is not None:
         kw["conf"] = args.conf
     if args.det_tile is not None:

@@ -215,6 +215,7 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
                     max_downscale=pipeline.max_downscale, det_tile=pipeline.det_tile, hr_head=pipeline.hr_head,
                     mask_threshold=pipeline.mask_threshold)
     pipe.core.dynamic_tiles = bool(dynamic_tiles)
+    pipe.core.keep_initial = False          # the graph returns the final mask only
     graph = PipelineGraph(pipe, height, width).eval()
     example = torch.full((1, 3, height, width), 114.0)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")

@@ -259,14 +259,17 @@ class PipelineCore(nn.Module):
             (:mod:`crackess.pipeline.precision`; checked by :class:`~crackess.Pipeline`).
         dynamic_tiles: traced graphs segment only the tiles that hold a box (a data-dependent
             batch, NonZero); ``False`` runs every tile of the grid (static shapes throughout).
+        keep_initial: with CMRM and the high-resolution head, also give each tile's mask before
+            CMRM at full resolution (a second head pass); ``False`` gives the refined one there.
     """
 
     def __init__(self, segmenter: EdgeSAM, refiner: CrackMaskRefiner, detector: nn.Module | None = None,
                  postprocess: nn.Module | None = None, det_imgsz: int = 640, det_tile: int = 0,
                  seg_tile: int = 0, hr_head: nn.Module | None = None, tile_batch: int = 8,
-                 precision: str = "fp32", dynamic_tiles: bool = True):
+                 precision: str = "fp32", dynamic_tiles: bool = True, keep_initial: bool = True):
         super().__init__()
         self.precision = precision
+        self.keep_initial = bool(keep_initial)
         self.dynamic_tiles = bool(dynamic_tiles)
         self.segmenter = segmenter
         self.refiner = refiner
@@ -467,9 +470,12 @@ class PipelineCore(nn.Module):
             pts = out.points_model / cs + tiles[:, None, :2]
             pts = torch.where(labels[..., None] >= 0, pts, torch.zeros_like(pts))
         if self.hr_head is not None:
-            if p > 0:
+            if p > 0 and self.keep_initial:
                 hr = self.hr_head(torch.cat([x, x], 0), torch.cat([early, early], 0), torch.cat([m2, final_low], 0))
                 initial, final = hr[:n], hr[n:]
+            elif p > 0:
+                # the mask before CMRM is not wanted: one head pass, on the refined logits only
+                initial = final = self.hr_head(x, early, final_low)
             else:
                 initial = final = self.hr_head(x, early, m2)
         else:

@@ -76,6 +76,9 @@ class Pipeline:
             CPU, the batched tensor code on CUDA; an exported graph always holds the tensor
             code), ``"tensor"`` or ``"opencv"``. Both give the same points
             (:mod:`crackess.refine.engines`); :attr:`active_cmrm_engine` says which one runs.
+        initial_mask: fill ``result.initial_mask`` with the mask before CMRM (default). With
+            CMRM and the high-resolution head that costs one more head pass per tile; ``False``
+            skips it, and ``initial_mask`` is then the final mask (as from the exported graph).
         precision: ``"fp32"`` (default) or ``"bf16"``: the segmenter under bf16 autocast, about
             twice as fast on CPUs with AVX512-BF16/AMX and on recent GPUs; refused where the
             hardware lacks native bf16 (:mod:`crackess.pipeline.precision`). The detector and
@@ -87,7 +90,8 @@ class Pipeline:
                  fixed_kernel: int = 5, device: str | torch.device = "cpu", paste_chunk: int = 8,
                  min_crack_area: int = 16, merge_gap: int = 0, fallback: str | None = None,
                  max_downscale: float | None = 1.0, det_tile: int | None = None, hr_head=None,
-                 mask_threshold: float = 0.0, cmrm_engine: str = "auto", precision: str = "fp32"):
+                 mask_threshold: float = 0.0, cmrm_engine: str = "auto", precision: str = "fp32",
+                 initial_mask: bool = True):
         if not isinstance(segmenter, EdgeSAM):
             raise InputError(f"segmenter must be an EdgeSAM, got {type(segmenter).__name__}")
         if points not in (0, 2, 4, 6):
@@ -134,7 +138,9 @@ class Pipeline:
         if hr_head is not None and hr_head.point_prompt is not None:
             self.refiner.point_prompt = hr_head.point_prompt
         self.core = PipelineCore(self.segmenter, self.refiner, self.detector, post, imgsz, det_tile=det_tile,
-                                 seg_tile=seg_tile, hr_head=hr_head, precision=self.precision)
+                                 seg_tile=seg_tile, hr_head=hr_head, precision=self.precision,
+                                 keep_initial=bool(initial_mask))
+        self.initial_mask = bool(initial_mask)
         self.max_boxes, self.conf, self.iou, self.det_imgsz = max_boxes, conf, iou, det_imgsz
         self.paste_chunk, self.min_crack_area, self.merge_gap = max(1, paste_chunk), min_crack_area, merge_gap
 
@@ -283,10 +289,14 @@ class Pipeline:
         timings["segment"] = time.perf_counter() - t
         t = time.perf_counter()
         thr = self.mask_threshold
-        initial = (self.core.paste(segd, (h, w), refined=False, chunk=self.paste_chunk) > thr).cpu().numpy()
-        mask = initial.copy()
-        if self.points:
+        if self.points and not self.initial_mask:
             mask = (self.core.paste(segd, (h, w)) > thr).cpu().numpy()
+            initial = mask.copy()
+        else:
+            initial = (self.core.paste(segd, (h, w), refined=False, chunk=self.paste_chunk) > thr).cpu().numpy()
+            mask = initial.copy()
+            if self.points:
+                mask = (self.core.paste(segd, (h, w)) > thr).cpu().numpy()
         timings["paste"] = time.perf_counter() - t
         pts = segd.points.cpu().numpy().astype(np.float32)
         labs = segd.labels.cpu().numpy().astype(np.int64)

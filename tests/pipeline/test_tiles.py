@@ -193,3 +193,30 @@ def test_mask_threshold_trades_pixels_and_is_checked(models, sample, one_thread)
     for bad in (float("nan"), 25.0, "1", True):
         with pytest.raises(crackess.InputError, match="mask_threshold"):
             Pipeline(seg, det, mask_threshold=bad)
+
+
+def test_skipping_the_initial_mask_runs_the_head_once_and_keeps_the_final_mask(models, sample, one_thread):
+    from crackess.segment import HRMaskHead
+
+    seg, det = models
+    img, gt = sample
+    boxes = gt_box_prompts(gt)
+    torch.manual_seed(1)
+    head = HRMaskHead().eval()
+    with torch.no_grad():
+        for p in head.out.parameters():
+            p.normal_(0, 0.05)
+    calls = []
+    hook = head.register_forward_hook(lambda m, args, out: calls.append(args[0].shape[0]))
+    try:
+        full = Pipeline(seg, det, points=4, hr_head=head)(img, boxes=boxes)
+        n_full = sum(calls)
+        calls.clear()
+        fast = Pipeline(seg, det, points=4, hr_head=head, initial_mask=False)(img, boxes=boxes)
+        n_fast = sum(calls)
+    finally:
+        hook.remove()
+    assert n_fast * 2 == n_full                      # half the head's batch: refined tiles only
+    assert np.array_equal(fast.mask, full.mask)
+    assert np.array_equal(fast.initial_mask, fast.mask)
+    assert not np.array_equal(full.initial_mask, full.mask) or full.mask.sum() == 0
