@@ -165,16 +165,16 @@ def run(batch: int | None = None, size: int = 256, device: str = "cpu", quick: b
     for pts in VARIANTS:
         per = POINTS_PER_SET[pts]
         refs = [reference_cmrm_points(a, b, KERNEL_SIZES[ki], per) for a, b, ki in zip(m_u8, m2_u8, kidx)]
-        row = {"points": pts}
+        ref_sets = [_point_set(ref.points, ref.labels) for ref in refs]
+        row = {"points": pts, "crops_with_points": sum(1 for r in ref_sets if r),
+               "mean_points_per_crop": float(np.mean([len(r) for r in ref_sets]))}
         for name, fn in (("tensor", engines["tensor"]), ("auto", engines[engine])):
             out = fn(pts)
             pts_cpu, lab_cpu = out.points.cpu().numpy(), out.labels.cpu().numpy()
             diff_cpu, inter_cpu = out.diff.cpu().numpy(), out.inter.cpu().numpy()
             same_pts = same_maps = 0
-            n_points = []
-            for i, ref in enumerate(refs):
-                a, b = _point_set(pts_cpu[i], lab_cpu[i]), _point_set(ref.points, ref.labels)
-                n_points.append(len(b))
+            for i, (ref, b) in enumerate(zip(refs, ref_sets)):
+                a = _point_set(pts_cpu[i], lab_cpu[i])
                 if a == b:
                     same_pts += 1
                 else:
@@ -187,8 +187,6 @@ def run(batch: int | None = None, size: int = 256, device: str = "cpu", quick: b
             prefix = "" if name == "auto" else "tensor_"
             row[f"{prefix}agreement_rate"] = same_pts / bsz
             row[f"{prefix}eroded_maps_identical_rate"] = same_maps / bsz
-            row["crops_with_points"] = int(sum(1 for c in n_points if c > 0))
-            row["mean_points_per_crop"] = float(np.mean(n_points))
 
         say(f"[cmrm] {pts} points: timing tensor, {engine} and the reference ({cfg['repeats']} repeats) ...",
             flush=True)

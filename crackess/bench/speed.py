@@ -85,7 +85,7 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
             "mask_iou_ort_vs_eager": iou, "eager": eager, "ort": ort, "ratio": eager["median_s"] / ort["median_s"]}
 
 
-def _ort_frames(cfg, data_root, frame, gt) -> list[tuple[str, np.ndarray]]:
+def _ort_frames(cfg, data_root, frame) -> list[tuple[str, np.ndarray]]:
     """The frames the graph is timed on: a real 1920 x 1080 validation frame (when the set is
     there) and the stitched inspection-sized frame."""
     out = []
@@ -170,7 +170,7 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
         rep["cmrm4_over_none"] = _cmrm_ratio(models, samples, cfg["repeats"], cfg["warmup"], dev)
     if "ort" not in skip:
         runs = []
-        for name, f in _ort_frames(cfg, data_root, frame, gt):
+        for name, f in _ort_frames(cfg, data_root, frame):
             for p in cfg["ort_points"]:
                 r = _ort_ratio(models, f, cfg["ort_repeats"], cfg["warmup"], dev, threads, keep_graph, p)
                 runs.append({"frame": name, **r})

@@ -112,7 +112,6 @@ class Pipeline:
             fallback = "initial" if max_downscale is None else "recrop"
         self.refiner = CrackMaskRefiner(self.segmenter, points=points, kernel_head=self.kernel_head,
                                         fixed_kernel=fixed_kernel, fallback=fallback, engine=cmrm_engine)
-        self.cmrm_engine = cmrm_engine
         self.fallback = fallback
         post = None
         if self.detector is not None:
@@ -140,7 +139,6 @@ class Pipeline:
         self.core = PipelineCore(self.segmenter, self.refiner, self.detector, post, imgsz, det_tile=det_tile,
                                  seg_tile=seg_tile, hr_head=hr_head, precision=self.precision,
                                  keep_initial=bool(initial_mask))
-        self.initial_mask = bool(initial_mask)
         self.max_boxes, self.conf, self.iou, self.det_imgsz = max_boxes, conf, iou, det_imgsz
         self.paste_chunk, self.min_crack_area, self.merge_gap = max(1, paste_chunk), min_crack_area, merge_gap
 
@@ -289,14 +287,12 @@ class Pipeline:
         timings["segment"] = time.perf_counter() - t
         t = time.perf_counter()
         thr = self.mask_threshold
-        if self.points and not self.initial_mask:
-            mask = (self.core.paste(segd, (h, w)) > thr).cpu().numpy()
-            initial = mask.copy()
+        refined = (self.core.paste(segd, (h, w)) > thr).cpu().numpy() if self.points else None
+        if refined is not None and not self.core.keep_initial:
+            initial = refined.copy()      # the mask before CMRM was not computed
         else:
             initial = (self.core.paste(segd, (h, w), refined=False, chunk=self.paste_chunk) > thr).cpu().numpy()
-            mask = initial.copy()
-            if self.points:
-                mask = (self.core.paste(segd, (h, w)) > thr).cpu().numpy()
+        mask = initial.copy() if refined is None else refined
         timings["paste"] = time.perf_counter() - t
         pts = segd.points.cpu().numpy().astype(np.float32)
         labs = segd.labels.cpu().numpy().astype(np.int64)

@@ -7,9 +7,10 @@ choices listed in :mod:`crackess.refine.reference`):
   no Python loop; the only form an exported graph can hold, and the fast one
   on a GPU. On a CPU its run-length and label-propagation passes cost tens of
   milliseconds per 256 px crop.
-* ``"opencv"`` (:func:`extract_prompts_opencv`): the reference, run crop by
-  crop. ``cv2.erode`` and ``cv2.findContours`` take well under a millisecond
-  per crop on a CPU, so on a CPU this is the fast engine.
+* ``"opencv"`` (:func:`extract_prompts_opencv`): the reference's OpenCV
+  steps, one erosion per map and one contour search per batch.
+  ``cv2.erode`` and ``cv2.findContours`` take well under a millisecond per
+  crop on a CPU, so on a CPU this is the fast engine.
 * ``"auto"``: OpenCV for hard kernel choices on a CPU tensor in eager mode,
   the tensor code everywhere else (CUDA, tracing and ONNX export, and the
   soft kernel selection of training, which needs differentiable centroids).
@@ -23,15 +24,13 @@ contours skip.
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import cv2
 import numpy as np
 import torch
 
 from ..errors import InputError
 from .cmrm import POINTS_PER_SET, CMRMPrompts
-from .reference import DEFAULT_MIN_AREA, DEFAULT_SLICES, KERNEL_SIZES, ellipse_kernel, select_points
+from .reference import DEFAULT_MIN_AREA, DEFAULT_SLICES, KERNEL_SIZES, erode_ellipse, select_points
 
 ENGINES = ("auto", "tensor", "opencv")
 
@@ -61,22 +60,6 @@ def resolve_engine(engine: str, device: torch.device | str, soft: bool = False) 
     if engine == "auto":
         return "opencv" if torch.device(device).type == "cpu" else "tensor"
     return engine
-
-
-@lru_cache(maxsize=None)
-def _kernel(size: int) -> np.ndarray:
-    return ellipse_kernel(size)
-
-
-def erode_map(mask: np.ndarray, size: int, out: np.ndarray | None = None) -> np.ndarray:
-    """Erode one ``(H, W)`` uint8 0/1 map by the elliptical kernel ``size`` as
-    :func:`~crackess.refine.reference.erode_ellipse` does (OpenCV's non-eroding border), into
-    ``out`` (an ``(H, W)`` uint8 view) when given."""
-    eroded = cv2.erode(mask, _kernel(size))
-    if out is None:
-        return eroded
-    out[...] = eroded
-    return out
 
 
 def _slice_centres(lines: np.ndarray) -> list[int | None]:
@@ -118,25 +101,17 @@ def _contour_points(eroded: np.ndarray, c: np.ndarray, y_off: int, min_area: flo
                 pts.append((x + cx, cy))
 
 
-def candidates_batch(eroded: np.ndarray, min_area: float = DEFAULT_MIN_AREA,
+def candidates_batch(tall: np.ndarray, min_area: float = DEFAULT_MIN_AREA,
                      n: int = DEFAULT_SLICES) -> list[list[tuple[int, int]]]:
-    """Lines 6-14 of Algorithm 1 (:func:`~crackess.refine.reference.candidate_points`) for
-    every map of ``eroded (N, H, W)`` uint8 0/1.
+    """Lines 6-14 of Algorithm 1 (:func:`~crackess.refine.reference.candidate_points`) for every
+    map of a batch stacked as ``tall (N, H + 1, W)`` uint8 0/1, the last row of each map 0.
 
-    One ``cv2.findContours`` call covers the batch: the maps are stacked into one tall image
-    with a zero row between them, so no 8-connected component and no external contour can
-    reach from one map into the next, and each contour goes back to its map by its rows. The
-    order of a map's candidates may differ from the reference's; the deterministic point
-    selection sorts them by linear index first, so the chosen points do not depend on it.
+    One ``cv2.findContours`` call covers the batch: the zero row between maps keeps every
+    8-connected component and external contour inside its own map, and each contour goes back
+    to its map by its rows. The order of a map's candidates may differ from the reference's;
+    the deterministic point selection sorts them by linear index first, so the chosen points
+    do not depend on it.
     """
-    num, h, w = eroded.shape
-    tall = np.zeros((num, h + 1, w), np.uint8)
-    tall[:, :h] = eroded
-    return _candidates_tall(tall, min_area, n)
-
-
-def _candidates_tall(tall: np.ndarray, min_area: float, n: int) -> list[list[tuple[int, int]]]:
-    """:func:`candidates_batch` on maps already stacked as ``tall (N, H + 1, W)``, last row 0."""
     num, h1, w = tall.shape
     out: list[list[tuple[int, int]]] = [[] for _ in range(num)]
     if num == 0:
@@ -194,14 +169,14 @@ def extract_prompts_opencv(m: torch.Tensor, m2: torch.Tensor, kernel: torch.Tens
     tall = np.zeros((2 * bsz, h + 1, w), np.uint8)
     for i in range(bsz):
         size = sizes[kidx[i]]
-        erode_map(a[i] & (1 - b[i]), size, tall[i, :h])
-        erode_map(a[i] & b[i], size, tall[bsz + i, :h])
+        tall[i, :h] = erode_ellipse(a[i] & (1 - b[i]), size)
+        tall[bsz + i, :h] = erode_ellipse(a[i] & b[i], size)
     rng = None
     if not deterministic:
         rng = np.random.default_rng(int(torch.randint(0, 2 ** 62, (1,), generator=generator)))
     pts = np.zeros((bsz, 2 * per, 2), np.float32)
     labels = np.full((bsz, 2 * per), -1, np.int64)
-    cands = _candidates_tall(tall, min_area, n)
+    cands = candidates_batch(tall, min_area, n)
     for j in range(2 * bsz):
         chosen = select_points(cands[j], per, w, rng)
         if chosen:
@@ -217,4 +192,4 @@ def extract_prompts_opencv(m: torch.Tensor, m2: torch.Tensor, kernel: torch.Tens
                        overflow=torch.zeros(bsz, 2, dtype=torch.long, device=dev))
 
 
-__all__ = ["ENGINES", "check_engine", "resolve_engine", "extract_prompts_opencv", "erode_map", "candidates_batch", "tracing"]
+__all__ = ["ENGINES", "check_engine", "resolve_engine", "extract_prompts_opencv", "candidates_batch", "tracing"]

@@ -28,6 +28,7 @@ listed in ``docs/cmrm.md``):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -42,9 +43,15 @@ def ellipse_kernel(size: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (int(size), int(size)))
 
 
+@lru_cache(maxsize=None)
+def _kernel(size: int) -> np.ndarray:
+    # built once per size: the OpenCV engine erodes every crop of every frame
+    return ellipse_kernel(size)
+
+
 def erode_ellipse(mask: np.ndarray, size: int) -> np.ndarray:
     """Erode a 0/1 uint8 map; pixels outside the image never erode (OpenCV's default border)."""
-    return cv2.erode(mask.astype(np.uint8), ellipse_kernel(size))
+    return cv2.erode(np.asarray(mask, dtype=np.uint8), _kernel(int(size)))
 
 
 def find_centers(values: np.ndarray) -> list[int]:
