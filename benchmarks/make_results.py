@@ -117,9 +117,13 @@ def main(argv=None) -> int:
                          f"{s['vit_b_source']} ({s['params_vit_b_encoder'] / 1e6:.1f} M parameters) |")
         if "boxes" in sp:
             b = sp["boxes"]
-            parts = ", ".join(f"{k}: {v['median_s']:.2f} s" for k, v in b["times"].items())
+            tiles = b.get("active_tiles", {})
+            parts = ", ".join(f"{k}: {v['median_s']:.2f} s" + (f" ({tiles[k]} tiles)" if k in tiles else "")
+                              for k, v in b["times"].items())
+            extra = (f"; {b['ratio']:.1f}x the time for {b['tile_ratio']:.1f}x the tiles encoded, about "
+                     f"{b['per_tile_s']:.3f} s per extra tile" if "per_tile_s" in b else "")
             lines.append(f"| pipeline time by box count | {parts} | {b['frame_hw'][0]}x{b['frame_hw'][1]} frame, "
-                         f"4 points, about {b['per_box_s']:.2f} s per extra box |")
+                         f"4 points, about {b['per_box_s']:.2f} s per extra box{extra} |")
         lines.append("")
     cm = _load(folder, "cmrm")
     if cm:

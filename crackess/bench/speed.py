@@ -138,12 +138,33 @@ def _box_counts(models, frame, gt, counts, repeats, warmup, dev) -> dict:
         x0, y0 = rng.uniform(0, w - side), rng.uniform(0, h - side)
         bw, bh = rng.uniform(side / 4, side, size=2)
         boxes = np.concatenate([np.reshape(boxes, (-1, 4)), [[x0, y0, x0 + bw, y0 + bh]]])
-    out = {}
+    out, tiles = {}, {}
     for k in counts:
         out[str(k)] = time_call(lambda k=k: pipe(frame, boxes=boxes[:k]), dev, repeats, warmup).to_dict()
-    return {"frame_hw": [h, w], "times": out,
-            "per_box_s": (out[str(counts[-1])]["median_s"] - out[str(counts[0])]["median_s"])
-            / max(counts[-1] - counts[0], 1)}
+        tiles[str(k)] = _active_tiles(pipe, boxes[:k], (h, w))
+    first, last = str(counts[0]), str(counts[-1])
+    dt = out[last]["median_s"] - out[first]["median_s"]
+    # the eager pipeline encodes only the tiles that hold part of a box, so its cost follows the
+    # boxes' area: the time per extra tile says more than the time per extra box
+    return {"frame_hw": [h, w], "times": out, "active_tiles": tiles, "grid_tiles": _active_tiles(pipe, None, (h, w)),
+            "ratio": out[last]["median_s"] / out[first]["median_s"],
+            "tile_ratio": tiles[last] / max(tiles[first], 1),
+            "per_box_s": dt / max(counts[-1] - counts[0], 1),
+            "per_tile_s": dt / max(tiles[last] - tiles[first], 1)}
+
+
+def _active_tiles(pipe, boxes, hw) -> int:
+    """How many native-scale tiles the eager pipeline encodes for ``boxes`` (all of them: ``None``)."""
+    from ..pipeline.core import frame_tiles, tile_prompts
+
+    tile = pipe.core.seg_tile
+    if tile <= 0:
+        return 1
+    grid = torch.tensor(frame_tiles(hw, tile, max(tile // 8, 1)), dtype=torch.float32)
+    if boxes is None:
+        return len(grid)
+    _, active = tile_prompts(torch.as_tensor(np.asarray(boxes), dtype=torch.float32), grid)
+    return int(active.sum())
 
 
 def run(quick: bool = False, random_weights: bool = False, threads: int = 2, data: str = "uav_crack_kaggle:val",
@@ -223,8 +244,10 @@ def table(rep: dict) -> str:
                      f"EdgeSAM {fmt_ms(s['edgesam'])} ms; {s['vit_b_source']}; paper: 4.3x on a GPU)")
     if "boxes" in rep:
         b = rep["boxes"]
-        parts = ", ".join(f"{k} box(es) {v['median_s']:.2f} s" for k, v in b["times"].items())
-        lines.append(f"  pipeline time by boxes ({b['frame_hw'][0]}x{b['frame_hw'][1]}): {parts}")
+        tiles = b.get("active_tiles", {})
+        parts = ", ".join(f"{k} box(es) {v['median_s']:.2f} s ({tiles.get(k, '?')} tiles)" for k, v in b["times"].items())
+        lines.append(f"  pipeline time by boxes ({b['frame_hw'][0]}x{b['frame_hw'][1]}): {parts}; "
+                     f"{b['per_tile_s']:.3f} s per extra tile")
     return "\n".join(lines)
 
 

@@ -104,7 +104,7 @@ class ExportReport:
 def _export_mode(pipeline, upsample: str):
     """Fixed connected-component rounds while tracing (the eager loop runs to convergence), and
     the encoder's fusion upsampling in a mode TensorRT has."""
-    ref, enc = pipeline.refiner, pipeline.segmenter.image_encoder
+    ref, enc = pipeline.refiner, pipeline.core.segmenter.image_encoder   # the pipeline's own inference copy
     old_cc, old_up = ref.cc_iterations, enc.upsample_mode
     ref.cc_iterations = EXPORT_CC_ROUNDS
     enc.upsample_mode = upsample
@@ -113,15 +113,6 @@ def _export_mode(pipeline, upsample: str):
     finally:
         ref.cc_iterations = old_cc
         enc.upsample_mode = old_up
-
-
-def _merge_adapters(pipeline) -> int:
-    from ..layers.lora import lora_layers, merge_conv_lora
-
-    enc = pipeline.segmenter.image_encoder
-    if any(not m.merged for _, m in lora_layers(enc)):
-        return merge_conv_lora(enc)
-    return 0
 
 
 def weights_to_fp16(path: str | os.PathLike, min_elements: int = 64) -> int:
@@ -167,8 +158,9 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
     """Export ``pipeline`` as one ONNX graph for ``height x width`` images.
 
     Args:
-        pipeline: a :class:`~crackess.Pipeline` with a detector. ConvLoRA
-            adapters still unmerged are merged into the encoder first.
+        pipeline: a :class:`~crackess.Pipeline` with a detector. The graph holds its
+            inference copy of the segmenter (ConvLoRA merged, conv+BN folded); the caller's
+            modules are not changed.
         points: the CMRM variant (0, 2, 4, 6); default: the pipeline's.
         max_boxes: ``K``, the fixed number of detector rows; default: the pipeline's.
         fp16: store weights as float16 (see :func:`weights_to_fp16`).
@@ -208,7 +200,6 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
         raise InputError(f"the output file must end in .onnx, got {path.name!r}")
     ensure_writable_dir(path.parent if str(path.parent) else Path("."))
 
-    _merge_adapters(pipeline)
     pipe = Pipeline(pipeline.segmenter, pipeline.detector, pipeline.kernel_head, points, max_boxes=max_boxes,
                     conf=pipeline.conf, iou=pipeline.iou, det_imgsz=pipeline.core.det_imgsz,
                     fixed_kernel=pipeline.fixed_kernel, device="cpu", fallback=pipeline.fallback,

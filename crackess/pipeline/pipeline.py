@@ -100,17 +100,17 @@ class Pipeline:
             raise InputError(f"max_boxes must be >= 1, got {max_boxes}")
         self.device = check_device(device)
         self.precision = check_precision(precision, self.device)
-        self.segmenter = segmenter.to(self.device).eval()
-        # oneDNN and cuDNN run these convolutions faster channels-last (about 1.25x for the 1024 px
-        # encoder on a CPU, `crackess bench efficiency`); the weights' values are unchanged
-        self.segmenter.image_encoder.to(memory_format=torch.channels_last)
+        # The caller's segmenter stays as it is (training mode, adapters, device); the pipeline runs
+        # an inference copy with LoRA merged and conv+BN folded (`EdgeSAM.inference_copy`).
+        self.segmenter = segmenter
+        infer = segmenter.inference_copy().to(self.device)
         self.detector = detector.to(self.device).eval() if detector is not None else None
         self.kernel_head = kernel_head.to(self.device).eval() if kernel_head is not None else None
         self.points = points
         self.fixed_kernel = fixed_kernel
         if fallback is None:
             fallback = "initial" if max_downscale is None else "recrop"
-        self.refiner = CrackMaskRefiner(self.segmenter, points=points, kernel_head=self.kernel_head,
+        self.refiner = CrackMaskRefiner(infer, points=points, kernel_head=self.kernel_head,
                                         fixed_kernel=fixed_kernel, fallback=fallback, engine=cmrm_engine)
         self.fallback = fallback
         post = None
@@ -131,13 +131,16 @@ class Pipeline:
 
             if not isinstance(hr_head, HRMaskHead):
                 raise InputError(f"hr_head must be an HRMaskHead, got {type(hr_head).__name__}")
-            hr_head = hr_head.to(self.device).eval().to(memory_format=torch.channels_last)
         self.mask_threshold = check_mask_threshold(mask_threshold)
         self.hr_head, self.max_downscale, self.det_tile = hr_head, max_downscale, det_tile
-        if hr_head is not None and hr_head.point_prompt is not None:
-            self.refiner.point_prompt = hr_head.point_prompt
-        self.core = PipelineCore(self.segmenter, self.refiner, self.detector, post, imgsz, det_tile=det_tile,
-                                 seg_tile=seg_tile, hr_head=hr_head, precision=self.precision,
+        hr_infer = None
+        if hr_head is not None:
+            # BatchNorm folded: at full crop resolution it was a seventh of the pipeline's time
+            hr_infer = hr_head.fused().to(self.device).to(memory_format=torch.channels_last)
+            if hr_infer.point_prompt is not None:
+                self.refiner.point_prompt = hr_infer.point_prompt
+        self.core = PipelineCore(infer, self.refiner, self.detector, post, imgsz, det_tile=det_tile,
+                                 seg_tile=seg_tile, hr_head=hr_infer, precision=self.precision,
                                  keep_initial=bool(initial_mask))
         self.max_boxes, self.conf, self.iou, self.det_imgsz = max_boxes, conf, iou, det_imgsz
         self.paste_chunk, self.min_crack_area, self.merge_gap = max(1, paste_chunk), min_crack_area, merge_gap

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import os
 from typing import Any
 
@@ -147,6 +148,27 @@ class EdgeSAM(nn.Module):
         model.eval()
         if fuse:
             model.image_encoder.fuse()
+        return model
+
+    @torch.no_grad()
+    def inference_copy(self) -> "EdgeSAM":
+        """An eval-mode copy for inference: ConvLoRA merged, conv+BN folded, RepVGG branches merged,
+        encoder weights channels-last. ``self`` is left unchanged (it can still train and save).
+
+        The copy computes the same function to float rounding; it skips the encoder's 60-odd
+        separate BatchNorm passes and its RepVGG additions. Its state-dict keys differ from
+        EdgeSAM checkpoints, so it cannot be saved.
+        """
+        from ..layers.lora import merge_conv_lora  # layers.lora imports the encoder module
+
+        model = copy.deepcopy(self).eval()
+        merge_conv_lora(model.image_encoder, strip=True)
+        model.image_encoder.fuse()
+        # oneDNN and cuDNN run these convolutions faster channels-last (about 1.25x for the 1024 px
+        # encoder on a CPU, `crackess bench efficiency`)
+        model.image_encoder.to(memory_format=torch.channels_last)
+        for p in model.parameters():
+            p.requires_grad_(False)
         return model
 
     def save(self, path: str | os.PathLike, *, half: bool = False, meta: dict | None = None) -> None:

@@ -30,6 +30,7 @@ All ops are plain convolutions, ReLU, bilinear resizes and concatenation
 
 from __future__ import annotations
 
+import copy
 import os
 from typing import Any
 
@@ -38,7 +39,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import CheckpointError, InputError
-from ..layers.common import LayerNorm2d
+from ..layers.common import LayerNorm2d, fold_bn
 from ..weights import extract_state_dict, is_crackess_checkpoint, load_state_dict_checked, make_checkpoint, \
     read_checkpoint
 
@@ -63,9 +64,10 @@ def hr_head_forward(image_feats: torch.Tensor, early_feats: torch.Tensor, up_log
     conv = first[0]
     parts = (image_feats, early_feats, up_logits)
     weights = conv.weight.split([t.shape[1] for t in parts], dim=1)
-    y = sum(F.conv2d(t, wt, None, conv.stride, conv.padding, conv.dilation) for t, wt in zip(parts, weights))
-    if conv.bias is not None:
-        y = y + conv.bias[None, :, None, None]
+    # the bias (a folded BatchNorm's) rides on the first part's convolution: no extra full-size add
+    y = F.conv2d(parts[0], weights[0], conv.bias, conv.stride, conv.padding, conv.dilation)
+    for t, wt in zip(parts[1:], weights[1:]):
+        y = y + F.conv2d(t, wt, None, conv.stride, conv.padding, conv.dilation)
     for layer in list(first)[1:]:
         y = layer(y)
     for block in list(fuse)[1:]:
@@ -160,6 +162,33 @@ class HRMaskHead(nn.Module):
         if low_res.dim() != 4 or low_res.shape[1] != 1 or low_res.shape[0] != image.shape[0]:
             raise InputError(f"low_res must be (B={image.shape[0]}, 1, L, L), got {tuple(low_res.shape)}")
 
+    @property
+    def is_fused(self) -> bool:
+        """True for a copy made by :meth:`fused` (BatchNorm folded into the convolutions)."""
+        return not any(isinstance(m, nn.BatchNorm2d) for m in self.modules())
+
+    @torch.no_grad()
+    def fused(self) -> "HRMaskHead":
+        """An inference copy with every BatchNorm folded into the convolution before it.
+
+        The head runs at full crop resolution, where eval-mode BatchNorm is a separate pass over
+        ``(B, width, S, S)`` maps that costs about half as much as the convolution it follows.
+        The copy computes the same function (to float rounding) in eval mode, but its state-dict
+        keys differ, so it cannot be saved; ``self`` is left unchanged.
+        """
+        head = copy.deepcopy(self).eval()
+        for seq in [*head.image_branch, head.early_proj, *head.fuse]:
+            conv, bn = seq[0], seq[1]
+            if not isinstance(bn, nn.BatchNorm2d):
+                continue
+            w, b = fold_bn(conv.weight, conv.bias, bn)
+            new = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                            dilation=conv.dilation, groups=conv.groups, bias=True).to(w.device, w.dtype)
+            new.weight.copy_(w)
+            new.bias.copy_(b)
+            seq[0], seq[1] = new, nn.Identity()
+        return head
+
     # ------------------------------------------------------------------ weights
     def config(self) -> dict[str, int]:
         return {"early_channels": self.early_channels, "width": self.width,
@@ -168,6 +197,9 @@ class HRMaskHead(nn.Module):
     def save(self, path: str | os.PathLike, *, half: bool = False, meta: dict | None = None) -> None:
         from ..weights import atomic_save
 
+        if self.is_fused:
+            raise CheckpointError("cannot save a fused HRMaskHead: its keys no longer match hr_head.pt files; "
+                                  "save the head it was made from")
         atomic_save(make_checkpoint(ARCH, self.state_dict(), self.config(), meta, half=half), path)
 
     @classmethod

@@ -82,7 +82,10 @@ def test_speed_quick(tmp_path, data_dir, restore_threads):
     rep = _report(out)
     assert rep["cmrm4_over_none"]["ratio"] > 0 and rep["segmenter_over_sam_vit_b"]["ratio"] > 0
     assert rep["segmenter_over_sam_vit_b"]["params_vit_b_encoder"] > 80e6
-    assert set(rep["boxes"]["times"]) == {"1", "4"}
+    b = rep["boxes"]
+    assert set(b["times"]) == set(b["active_tiles"]) == {"1", "4"}
+    assert 1 <= b["active_tiles"]["1"] <= b["active_tiles"]["4"] <= b["grid_tiles"]
+    assert b["ratio"] == b["times"]["4"]["median_s"] / b["times"]["1"]["median_s"]
 
 
 def test_efficiency_quick(tmp_path, restore_threads):

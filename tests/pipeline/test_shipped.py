@@ -69,7 +69,7 @@ def test_shipped_pipeline_segments_real_cracks(data_dir, one_thread):
 def test_shipped_set_is_native_scale_with_a_head_and_sliced_detection():
     pipe = crackess.Pipeline.from_pretrained(points=4)
     assert pipe.hr_head is not None and pipe.hr_head.point_prompt is not None
-    assert pipe.refiner.point_prompt is pipe.hr_head.point_prompt
+    assert pipe.refiner.point_prompt is pipe.core.hr_head.point_prompt
     assert pipe.max_downscale == 1.0 and pipe.core.seg_tile == pipe.segmenter.img_size
     assert pipe.det_tile == read_checkpoint(WEIGHTS_DIR / "detector.pt")["meta"]["tile"] > pipe.core.det_imgsz
 
