@@ -4,6 +4,9 @@ The chain is YOLOv8 boxes -> EdgeSAM masks -> CMRM point refinement; see
 ``docs/architecture.md``.
 """
 
+from typing import TYPE_CHECKING
+
+from ._version import __version__
 from .errors import (
     CheckpointError,
     CheckpointMismatchError,
@@ -18,13 +21,14 @@ from .errors import (
     UnsafeCheckpointError,
 )
 
-__version__ = "0.1.0"
+if TYPE_CHECKING:  # editors and type checkers see the lazily exported names
+    from .pipeline import Crack, CrackResult, Pipeline, PipelineConfig
 
 
 def __getattr__(name: str):
     # Lazy, so `import crackess` (and the CLI's start-up) does not pay for torch until needed.
-    if name in ("Pipeline", "CrackResult", "Crack"):
-        from . import pipeline
+    if name in ("Pipeline", "PipelineConfig", "CrackResult", "Crack"):
+        from . import pipeline  # lazy: importing crackess must not pay for torch
 
         return getattr(pipeline, name)
     raise AttributeError(f"module 'crackess' has no attribute {name!r}")
@@ -33,6 +37,7 @@ def __getattr__(name: str):
 __all__ = [
     "__version__",
     "Pipeline",
+    "PipelineConfig",
     "CrackResult",
     "Crack",
     "CrackessError",

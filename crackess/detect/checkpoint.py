@@ -1,6 +1,6 @@
 """Loading YOLOv8 weights without running anything the file names.
 
-Three kinds of file are accepted by :func:`load_yolov8`:
+Three kinds of file are accepted by :func:`read_detector_file`, which returns\ndata; :meth:`crackess.detect.YOLOv8.from_checkpoint` builds the model from it:
 
 * plain state dicts (fp32 or fp16) and crackess files (``make_checkpoint``):
   read by :func:`crackess.weights.read_checkpoint` (``weights_only=True``);
@@ -39,8 +39,9 @@ from typing import Any, Mapping
 
 import torch
 
-from ..errors import CheckpointError, CheckpointMismatchError, UnsafeCheckpointError
-from ..weights import extract_state_dict, is_crackess_checkpoint, load_state_dict_checked, read_checkpoint
+from .._files import check_input_file
+from ..errors import CheckpointError, UnsafeCheckpointError
+from ..weights import extract_state_dict, is_crackess_checkpoint, read_checkpoint
 
 ARCH = "yolov8"
 # A v8 model's object pickle is ~100 KB; the tensors live in separate members.
@@ -333,12 +334,7 @@ class TrainerCheckpoint:
 
 
 def _open_zip(p: Path) -> tuple[zipfile.ZipFile, str]:
-    if not p.exists():
-        raise CheckpointError(f"checkpoint file not found: {p}")
-    if p.is_dir():
-        raise CheckpointError(f"checkpoint path is a directory, not a file: {p}")
-    if p.stat().st_size == 0:
-        raise CheckpointError(f"checkpoint file is empty (0 bytes): {p}")
+    check_input_file(p, "checkpoint", CheckpointError)
     if not zipfile.is_zipfile(p):
         raise CheckpointError(f"{p.name} is not a zip-format torch checkpoint (legacy or corrupt file)")
     try:
@@ -448,7 +444,8 @@ def read_trainer_checkpoint(path: str | os.PathLike) -> TrainerCheckpoint:
     st = root.state
     sd = _stub_state_dict(root)
     names_raw = st.get("names")
-    yaml = st.get("yaml") if isinstance(st.get("yaml"), Mapping) else {}
+    yaml_raw = st.get("yaml")
+    yaml: Mapping[str, Any] = yaml_raw if isinstance(yaml_raw, Mapping) else {}
     nc = st.get("nc", yaml.get("nc"))
     if isinstance(names_raw, Mapping):
         names = {int(k): str(v) for k, v in names_raw.items()}
@@ -469,66 +466,57 @@ def read_trainer_checkpoint(path: str | os.PathLike) -> TrainerCheckpoint:
 # --------------------------------------------------------------------------- one entry point
 
 
-def load_yolov8(path: str | os.PathLike):
-    """Build a :class:`~crackess.detect.YOLOv8` from any supported file (eval mode, fp32, CPU)."""
-    from .model import YOLOv8, infer_config, SCALES
+@dataclass
+class DetectorFile:
+    """What a detector file holds, read without building any model.
 
+    ``format`` is ``"ultralytics"`` (a trainer file), ``"crackess"`` or ``"state_dict"``;
+    ``names``, ``imgsz``, ``nc``, ``scale`` and ``stride`` are the file's own metadata
+    (``None`` where it has none), for :meth:`crackess.detect.YOLOv8.from_checkpoint` to check
+    against the weights; ``info`` becomes the model's ``checkpoint_info``.
+    """
+
+    state_dict: Mapping[str, torch.Tensor]
+    format: str
+    names: dict[int, str] | None = None
+    imgsz: int | None = None
+    nc: int | None = None
+    scale: str | None = None
+    stride: list[float] | None = None
+    info: dict = field(default_factory=dict)
+
+
+def read_detector_file(path: str | os.PathLike) -> DetectorFile:
+    """Read any supported YOLOv8 file into a :class:`DetectorFile` (tensors on the CPU)."""
+    name = Path(path).name
     try:
         obj = read_checkpoint(path)
     except (IndexError, TypeError, struct.error, MemoryError, RecursionError, UnicodeDecodeError) as exc:
         # read_checkpoint does not map every way a garbage legacy pickle can fail
-        raise CheckpointError(f"{Path(path).name} is corrupt or not a torch checkpoint "
+        raise CheckpointError(f"{name} is corrupt or not a torch checkpoint "
                               f"({type(exc).__name__}: {str(exc)[:200]})") from None
     except UnsafeCheckpointError:
         # torch's weights-only loader refused a global; trainer files always need that.
         # The restricted unpickler re-reads the file and refuses anything off its own list.
         ck = read_trainer_checkpoint(path)
-        scale, nc = infer_config(ck.state_dict)
-        if ck.nc != nc:
-            raise CheckpointError(f"{Path(path).name}: metadata says nc={ck.nc} but the class head has {nc} outputs")
-        if ck.scale is not None and ck.scale in SCALES and ck.scale != scale:
-            raise CheckpointError(f"{Path(path).name}: metadata says scale {ck.scale!r} but the weights are "
-                                  f"scale {scale!r}")
-        if [round(s) for s in ck.stride] != [8, 16, 32]:
-            raise CheckpointError(f"{Path(path).name}: strides {ck.stride} are not YOLOv8's [8, 16, 32]")
-        names = ck.names or None
-        model = YOLOv8(scale, nc, names=names, imgsz=ck.imgsz or 640)
-        _load(model, ck.state_dict, path)
-        model.checkpoint_info = {"format": "ultralytics", "version": ck.version, "epoch": ck.epoch,
-                                 "weights": ck.source}
-        return model.eval()
-
+        return DetectorFile(ck.state_dict, "ultralytics", names=ck.names or None, imgsz=ck.imgsz, nc=ck.nc,
+                            scale=ck.scale, stride=list(ck.stride),
+                            info={"format": "ultralytics", "version": ck.version, "epoch": ck.epoch,
+                                  "weights": ck.source})
     if is_crackess_checkpoint(obj):
         arch = obj.get("arch")
         if arch != ARCH:
-            raise CheckpointError(f"{Path(path).name} is a crackess {arch!r} checkpoint, not a YOLOv8 detector")
-        sd = extract_state_dict(obj, source=Path(path).name)
-        scale, nc = infer_config(sd)
+            raise CheckpointError(f"{name} is a crackess {arch!r} checkpoint, not a YOLOv8 detector")
         cfg = obj.get("config") or {}
+        if not isinstance(cfg, Mapping):
+            raise CheckpointError(f"{name}: config must be a mapping, got {type(cfg).__name__}")
         names = cfg.get("names")
         names = {int(k): str(v) for k, v in names.items()} if isinstance(names, Mapping) else None
-        model = YOLOv8(scale, nc, names=names, imgsz=int(cfg.get("imgsz") or 640))
-        _load(model, sd, path)
-        model.checkpoint_info = {"format": "crackess", "meta": dict(obj.get("meta") or {})}
-        return model.eval()
-
-    sd = extract_state_dict(obj, source=Path(path).name)
-    scale, nc = infer_config(sd)
-    model = YOLOv8(scale, nc)
-    _load(model, sd, path)
-    model.checkpoint_info = {"format": "state_dict"}
-    return model.eval()
+        return DetectorFile(extract_state_dict(obj, source=name), "crackess", names=names,
+                            imgsz=int(cfg.get("imgsz") or 640),
+                            info={"format": "crackess", "meta": dict(obj.get("meta") or {})})
+    return DetectorFile(extract_state_dict(obj, source=name), "state_dict", info={"format": "state_dict"})
 
 
-def _load(model, sd: Mapping[str, torch.Tensor], path) -> None:
-    try:
-        load_state_dict_checked(model, sd, model_name=f"YOLOv8{model.scale} (nc={model.nc})",
-                                hint="Is this a YOLOv8 detection checkpoint?")
-    except CheckpointMismatchError:
-        raise
-    except (RuntimeError, ValueError) as exc:
-        raise CheckpointError(f"{Path(path).name}: cannot load weights: {str(exc)[:200]}") from None
-
-
-__all__ = ["load_yolov8", "read_trainer_checkpoint", "unpickle_trainer_file", "TrainerUnpickler",
+__all__ = ["DetectorFile", "read_detector_file", "read_trainer_checkpoint", "unpickle_trainer_file", "TrainerUnpickler",
            "TrainerCheckpoint", "ALLOWED_GLOBALS"]

@@ -14,13 +14,16 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from pathlib import Path
+from typing import Mapping, Sequence, cast
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import CheckpointError, InputError
+from ..errors import CheckpointError, CheckpointMismatchError, InputError
+from ..weights import load_state_dict_checked
+from .checkpoint import read_detector_file
 
 REG_MAX = 16
 STRIDES = (8, 16, 32)
@@ -217,12 +220,21 @@ def decode_boxes(dist: torch.Tensor, anchors: torch.Tensor, xywh: bool) -> torch
     return torch.cat((p1, p2), 1)
 
 
+def _out_bias(branch: nn.Module) -> torch.Tensor:
+    """Bias of a head branch's last layer, the ``nn.Conv2d`` (bias on) that ends each ``cv2.i`` / ``cv3.i``."""
+    conv = cast(nn.Conv2d, cast(nn.Sequential, branch)[-1])
+    assert conv.bias is not None  # internal invariant: Detect builds these convs with nn.Conv2d's default bias=True
+    return conv.bias
+
+
 class Detect(nn.Module):
     """Decoupled anchor-free head over P3, P4, P5.
 
     Per level: box branch ``cv2.i`` (Conv3, Conv3, 1×1 → 64) and class branch
     ``cv3.i`` (Conv3, Conv3, 1×1 → nc).
     """
+
+    stride: torch.Tensor
 
     def __init__(self, nc: int, ch: Sequence[int]):
         super().__init__()
@@ -241,8 +253,8 @@ class Detect(nn.Module):
     def init_biases(self) -> None:
         """Training-from-scratch priors: box bias 2.0, class bias ≈ 0.01 objects per cell at 640."""
         for box, cls, s in zip(self.cv2, self.cv3, STRIDES):
-            box[-1].bias.fill_(2.0)
-            cls[-1].bias.fill_(math.log(5 / self.nc / (640 / s) ** 2))
+            _out_bias(box).fill_(2.0)
+            _out_bias(cls).fill_(math.log(5 / self.nc / (640 / s) ** 2))
 
     def head(self, feats: Sequence[torch.Tensor]) -> HeadOutput:
         b = feats[0].shape[0]
@@ -279,6 +291,8 @@ class YOLOv8(nn.Module):
     ``stride`` (``[8, 16, 32]``) and ``imgsz`` (the training input size, the
     default inference size).
     """
+
+    stride: torch.Tensor
 
     def __init__(self, scale: str = "n", nc: int = 1, names: Mapping[int, str] | None = None, imgsz: int = 640):
         super().__init__()
@@ -378,15 +392,31 @@ class YOLOv8(nn.Module):
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike) -> "YOLOv8":
-        """Load any supported YOLOv8 file; see :func:`crackess.detect.checkpoint.load_yolov8`.
+        """Load any supported YOLOv8 file (read by :func:`crackess.detect.checkpoint.read_detector_file`).
 
         Accepts ultralytics trainer files (``best.pt``/``last.pt``, final or
         mid-training), plain state dicts (fp32/fp16) and crackess files.
         Returns the model in eval mode, float32, on the CPU.
         """
-        from .checkpoint import load_yolov8
-
-        return load_yolov8(path)
+        f = read_detector_file(path)
+        name = Path(path).name
+        scale, nc = infer_config(f.state_dict)
+        if f.nc is not None and f.nc != nc:
+            raise CheckpointError(f"{name}: metadata says nc={f.nc} but the class head has {nc} outputs")
+        if f.scale is not None and f.scale in SCALES and f.scale != scale:
+            raise CheckpointError(f"{name}: metadata says scale {f.scale!r} but the weights are scale {scale!r}")
+        if f.stride is not None and [round(s) for s in f.stride] != [8, 16, 32]:
+            raise CheckpointError(f"{name}: strides {f.stride} are not YOLOv8's [8, 16, 32]")
+        model = cls(scale, nc, names=f.names, imgsz=f.imgsz or 640)
+        try:
+            load_state_dict_checked(model, f.state_dict, model_name=f"YOLOv8{scale} (nc={nc})",
+                                    hint="Is this a YOLOv8 detection checkpoint?")
+        except CheckpointMismatchError:
+            raise
+        except (RuntimeError, ValueError) as exc:
+            raise CheckpointError(f"{name}: cannot load weights: {str(exc)[:200]}") from None
+        model.checkpoint_info = f.info
+        return model.eval()
 
 
 def infer_config(sd: Mapping[str, torch.Tensor]) -> tuple[str, int]:

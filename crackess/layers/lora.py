@@ -21,13 +21,15 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Iterable
+from typing import Any, Iterable
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import CheckpointError, InputError
+from ..errors import CheckpointError, CheckpointMismatchError, InputError
+from .common import conv_with
+from ..weights import atomic_save, make_checkpoint, read_checkpoint
 
 LORA_TARGETS = ("se", "channel_mixer")
 
@@ -108,14 +110,7 @@ class ConvLoRA(nn.Conv2d):
     def to_conv(self) -> nn.Conv2d:
         """A plain ``nn.Conv2d`` with the merged weight (merges first)."""
         self.merge()
-        conv = nn.Conv2d(self.in_channels, self.out_channels, self.kernel_size, self.stride, self.padding,
-                         self.dilation, self.groups, self.bias is not None, self.padding_mode,
-                         device=self.weight.device, dtype=self.weight.dtype)
-        with torch.no_grad():
-            conv.weight.copy_(self.weight)
-            if self.bias is not None:
-                conv.bias.copy_(self.bias)
-        return conv
+        return conv_with(self, self.weight, self.bias)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", rank={self.rank}, alpha={self.alpha:g}, merged={self.merged}"
@@ -125,31 +120,19 @@ class ConvLoRA(nn.Conv2d):
 def lora_target_names(image_encoder: nn.Module, targets: Iterable[str] = LORA_TARGETS) -> list[str]:
     """Names (relative to ``image_encoder``) of the convs the paper adapts.
 
-    ``"se"``: both 1x1 convs of every SE module (``token_mixer.1.fc1/fc2``);
-    ``"channel_mixer"``: both 1x1 convs of every RepViT channel mixer
-    (``channel_mixer.m.0.c`` / ``m.2.c``). Patch embedding, token-mixer
-    convs, fusion convs and the neck are never targets.
+    The encoder names its own targets (``RepViTImageEncoder.lora_target_names``), so this
+    layer needs no import of the encoder's module: ``"se"`` are the SE modules' 1x1 convs,
+    ``"channel_mixer"`` the channel mixers' 1x1 convs.
     """
-    from ..segment.image_encoder import RepViTBlock, SqueezeExcite
-
     targets = tuple(targets)
     unknown = set(targets) - set(LORA_TARGETS)
     if unknown:
         raise InputError(f"unknown ConvLoRA targets {sorted(unknown)}; choose from {LORA_TARGETS}")
-    names = []
-    features = getattr(image_encoder, "features", None)
-    if features is None:
-        raise InputError("inject_conv_lora expects EdgeSAM's image encoder (with .features)")
-    for i, block in enumerate(features):
-        if not isinstance(block, RepViTBlock):
-            continue
-        if "se" in targets:
-            for j, m in enumerate(block.token_mixer):
-                if isinstance(m, SqueezeExcite):
-                    names += [f"features.{i}.token_mixer.{j}.fc1", f"features.{i}.token_mixer.{j}.fc2"]
-        if "channel_mixer" in targets:
-            names += [f"features.{i}.channel_mixer.m.0.c", f"features.{i}.channel_mixer.m.2.c"]
-    return names
+    namer = getattr(image_encoder, "lora_target_names", None)
+    if not callable(namer):
+        raise InputError("inject_conv_lora expects EdgeSAM's image encoder (it names its adapter targets), "
+                         f"got {type(image_encoder).__name__}")
+    return namer(targets)
 
 
 def inject_conv_lora(image_encoder: nn.Module, rank: int = 8, alpha: float | None = None,
@@ -175,8 +158,15 @@ def inject_conv_lora(image_encoder: nn.Module, rank: int = 8, alpha: float | Non
             if isinstance(m, nn.BatchNorm2d):
                 m.weight.requires_grad_(True)
                 m.bias.requires_grad_(True)
-    image_encoder._lora_config = {"rank": rank, "alpha": alpha, "targets": list(targets), "train_bn": train_bn}
+    setattr(image_encoder, "_lora_config",
+            {"rank": rank, "alpha": alpha, "targets": list(targets), "train_bn": train_bn})
     return names
+
+
+def lora_config(module: nn.Module) -> dict[str, Any] | None:
+    """The ``inject_conv_lora`` settings an encoder carries (``None`` when it has no adapters)."""
+    cfg = getattr(module, "_lora_config", None)
+    return dict(cfg) if isinstance(cfg, dict) else None
 
 
 def lora_layers(module: nn.Module) -> list[tuple[str, ConvLoRA]]:
@@ -242,33 +232,28 @@ def _is_bn_affine(root: nn.Module, name: str) -> bool:
 
 def save_lora_adapters(image_encoder: nn.Module, path: str | os.PathLike, meta: dict | None = None) -> None:
     """Write an adapter-only checkpoint (about 1 MB at rank 8)."""
-    from ..weights import atomic_save, make_checkpoint
-
-    cfg = dict(image_encoder._lora_config) if hasattr(image_encoder, "_lora_config") else None
+    cfg = lora_config(image_encoder)
     sd = adapter_state_dict(image_encoder)
     atomic_save(make_checkpoint("edgesam-lora", sd, {"lora": cfg}, meta), path)
 
 
 def load_lora_adapters(image_encoder: nn.Module, path: str | os.PathLike) -> list[str]:
     """Inject adapters as saved (rank, targets) and load their weights strictly."""
-    from ..weights import read_checkpoint
-
     obj = read_checkpoint(path)
     if not (isinstance(obj, dict) and obj.get("format") == "crackess" and obj.get("arch") == "edgesam-lora"):
         raise CheckpointError(f"{os.fspath(path)} is not a crackess ConvLoRA adapter file")
     cfg = obj["config"]["lora"]
-    if not hasattr(image_encoder, "_lora_config"):
+    have = lora_config(image_encoder)
+    if have is None:
         inject_conv_lora(image_encoder, **cfg)
-    elif image_encoder._lora_config["rank"] != cfg["rank"]:
-        raise CheckpointError(f"adapters have rank {cfg['rank']}, the encoder has rank {image_encoder._lora_config['rank']}")
+    elif have["rank"] != cfg["rank"]:
+        raise CheckpointError(f"adapters have rank {cfg['rank']}, the encoder has rank {have['rank']}")
     own = image_encoder.state_dict()
     sd = obj["state_dict"]
     missing = [k for k in adapter_state_dict(image_encoder) if k not in sd]
     unexpected = [k for k in sd if k not in own]
     bad_shape = [(k, tuple(sd[k].shape), tuple(own[k].shape)) for k in sd if k in own and sd[k].shape != own[k].shape]
     if missing or unexpected or bad_shape:
-        from ..errors import CheckpointMismatchError
-
         raise CheckpointMismatchError("ConvLoRA adapters", missing, unexpected, bad_shape)
     with torch.no_grad():
         for k, v in sd.items():
@@ -277,6 +262,7 @@ def load_lora_adapters(image_encoder: nn.Module, path: str | os.PathLike) -> lis
 
 
 __all__ = [
+    "lora_config",
     "ConvLoRA", "inject_conv_lora", "merge_conv_lora", "unmerge_conv_lora", "lora_target_names", "lora_layers",
     "lora_parameter_count", "trainable_parameter_count", "save_lora_adapters", "load_lora_adapters",
     "adapter_state_dict", "LORA_TARGETS",

@@ -10,7 +10,10 @@ import torch
 from torch import nn
 
 from ..errors import CheckpointError, InputError
+from ..layers.common import to_channels_last
+from ..layers.lora import inject_conv_lora, lora_config, lora_layers, merge_conv_lora
 from ..weights import (
+    atomic_save,
     extract_state_dict,
     is_crackess_checkpoint,
     load_state_dict_checked,
@@ -42,7 +45,14 @@ class EdgeSAM(nn.Module):
 
     mask_threshold: float = 0.0
 
-    def __init__(self, image_encoder: nn.Module | None = None, prompt_encoder: PromptEncoder | None = None,
+    pixel_mean: torch.Tensor
+    pixel_std: torch.Tensor
+
+    image_encoder: RepViTImageEncoder
+    prompt_encoder: PromptEncoder
+    mask_decoder: MaskDecoder
+
+    def __init__(self, image_encoder: RepViTImageEncoder | None = None, prompt_encoder: PromptEncoder | None = None,
                  mask_decoder: MaskDecoder | None = None, upsample_mode: str = "bicubic", img_size: int = 1024):
         super().__init__()
         if img_size % 32:
@@ -137,8 +147,6 @@ class EdgeSAM(nn.Module):
         sd = extract_state_dict(obj, source=source)
         model = cls(upsample_mode=upsample_mode, img_size=img_size)
         if lora:
-            from ..layers.lora import inject_conv_lora
-
             inject_conv_lora(model.image_encoder, **lora)
         load_state_dict_checked(
             model, sd, model_name="EdgeSAM",
@@ -159,27 +167,22 @@ class EdgeSAM(nn.Module):
         separate BatchNorm passes and its RepVGG additions. Its state-dict keys differ from
         EdgeSAM checkpoints, so it cannot be saved.
         """
-        from ..layers.lora import merge_conv_lora  # layers.lora imports the encoder module
-
         model = copy.deepcopy(self).eval()
         merge_conv_lora(model.image_encoder, strip=True)
         model.image_encoder.fuse()
         # oneDNN and cuDNN run these convolutions faster channels-last (about 1.25x for the 1024 px
         # encoder on a CPU, `crackess bench efficiency`)
-        model.image_encoder.to(memory_format=torch.channels_last)
+        to_channels_last(model.image_encoder)
         for p in model.parameters():
             p.requires_grad_(False)
         return model
 
     def save(self, path: str | os.PathLike, *, half: bool = False, meta: dict | None = None) -> None:
         """Write a crackess checkpoint atomically (loads back with :meth:`from_checkpoint`)."""
-        from ..weights import atomic_save
-
         if any(type(m).__name__ == "RepVGGDW" and m.fused_conv is not None for m in self.modules()):
             raise CheckpointError("cannot save a fused model: its keys no longer match EdgeSAM checkpoints")
-        from ..layers.lora import lora_layers
 
-        config = {"upsample_mode": self.image_encoder.upsample_mode, "img_size": self.img_size}
+        config: dict[str, Any] = {"upsample_mode": self.image_encoder.upsample_mode, "img_size": self.img_size}
         sd = self.state_dict()
         layers = lora_layers(self.image_encoder)
         if layers and all(m.merged for _, m in layers):
@@ -188,7 +191,7 @@ class EdgeSAM(nn.Module):
         elif layers:
             if any(m.merged for _, m in layers):
                 raise CheckpointError("some ConvLoRA adapters are merged and some are not; merge or unmerge all")
-            config["lora"] = dict(self.image_encoder._lora_config)
+            config["lora"] = lora_config(self.image_encoder)
         atomic_save(make_checkpoint(ARCH, sd, config, meta, half=half), path)
 
 

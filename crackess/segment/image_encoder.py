@@ -63,6 +63,7 @@ class RepVGGDW(nn.Module):
         w[:, :, 1:2, 1:2] += c1.weight
         w[:, :, 1, 1] += 1.0  # identity as a depthwise centre tap
         c3.weight.copy_(w)
+        assert c3.bias is not None and c1.bias is not None   # fused() always returns a conv with bias
         c3.bias.add_(c1.bias)
         self.fused_conv = c3
         del self.conv, self.conv1
@@ -158,6 +159,26 @@ class RepViTImageEncoder(nn.Module):
         self.neck = nn.Sequential(
             nn.Conv2d(d, d, 1, bias=False), LayerNorm2d(d), nn.Conv2d(d, d, 3, padding=1, bias=False), LayerNorm2d(d)
         )
+
+    def lora_target_names(self, targets: tuple[str, ...] = ("se", "channel_mixer")) -> list[str]:
+        """Names (relative to this encoder) of the convs the paper adapts with ConvLoRA.
+
+        ``"se"``: both 1x1 convs of every SE module (``token_mixer.1.fc1/fc2``);
+        ``"channel_mixer"``: both 1x1 convs of every RepViT channel mixer
+        (``channel_mixer.m.0.c`` / ``m.2.c``). Patch embedding, token-mixer
+        convs, fusion convs and the neck are never targets.
+        """
+        names = []
+        for i, block in enumerate(self.features):
+            if not isinstance(block, RepViTBlock):
+                continue
+            if "se" in targets:
+                for j, m in enumerate(block.token_mixer):
+                    if isinstance(m, SqueezeExcite):
+                        names += [f"features.{i}.token_mixer.{j}.fc1", f"features.{i}.token_mixer.{j}.fc2"]
+            if "channel_mixer" in targets:
+                names += [f"features.{i}.channel_mixer.m.0.c", f"features.{i}.channel_mixer.m.2.c"]
+        return names
 
     @property
     def upsample_mode(self) -> str:

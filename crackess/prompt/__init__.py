@@ -1,1 +1,0 @@
-"""crackess.prompt"""
