@@ -8,16 +8,25 @@ from __future__ import annotations
 
 import numpy as np
 
+from .data.io import float_image_to_uint8
 from .errors import ImageError, InputError, PromptError
 
 ALLOWED_POINT_LABELS = (-1, 0, 1)
+POINT_VARIANTS = (0, 2, 4, 6)   # CMRM's point counts: the paper's 2/4/6, and 0 for no refinement
 MASK_THRESHOLD_LIMIT = 20.0  # a logit beyond this is a probability of 0 or 1 in fp32 terms
+
+
+def check_point_variant(points, name: str = "points") -> int:
+    """The CMRM variant: 0 (no refinement), 2, 4 or 6 points per map."""
+    if isinstance(points, bool) or points not in POINT_VARIANTS:
+        raise InputError(f"{name} must be 0, 2, 4 or 6, got {points!r}")
+    return int(points)
 
 
 def check_device(device, name: str = "device"):
     """``cpu``, ``cuda`` or ``cuda:N`` (a string or a ``torch.device``) as a ``torch.device``; an
     unknown name or a CUDA device this torch build cannot see is refused before any work starts."""
-    import torch
+    import torch  # torch only for tensor inputs: the CLI and the ONNX Runtime runner use these checks without it
 
     if isinstance(device, torch.device):
         dev = device
@@ -70,7 +79,6 @@ def check_rgb_image(image, name: str = "image") -> np.ndarray:
     if image.dtype == np.uint8:
         return np.ascontiguousarray(image)
     if np.issubdtype(image.dtype, np.floating):
-        from .data.io import float_image_to_uint8
 
         return np.ascontiguousarray(float_image_to_uint8(image, name))
     raise ImageError(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path
+from typing import Any
 
 from .errors import InputError, OutputError
 
@@ -13,6 +14,22 @@ def _as_path(path: str | os.PathLike) -> Path:
     if not isinstance(path, (str, os.PathLike)):
         raise InputError(f"path must be a str or os.PathLike, got {type(path).__name__}")
     return Path(path)
+
+
+def check_input_file(path: Any, what: str, error: type[Exception] = InputError) -> Path:
+    """``path`` as a ``Path`` to an existing, non-empty regular file, or ``error`` naming the
+    problem (not a path, missing, a folder, empty). The one place these rules live: images,
+    masks and checkpoints are checked the same way."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise error(f"{what} path must be a str or os.PathLike, got {type(path).__name__}")
+    p = Path(path)
+    if not p.exists():
+        raise error(f"{what} file not found: {p}")
+    if p.is_dir():
+        raise error(f"{what} path is a directory, not a file: {p}")
+    if p.stat().st_size == 0:
+        raise error(f"{what} file is empty (0 bytes): {p}")
+    return p
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import InputError
+from .pipeline.outputs import _key, _rewrite_manifest, inspect_folder, list_images, read_manifest, write_summary
 
 #: Barrier timeout under torchrun: ranks that finish early wait for the slowest.
 BARRIER_TIMEOUT = datetime.timedelta(hours=float(os.environ.get("CRACKESS_BARRIER_HOURS", "72")))
@@ -71,7 +72,7 @@ def resolve_shard(rank: int | None = None, world_size: int | None = None, env=No
     if world_size < 1 or not 0 <= rank < world_size:
         raise InputError(f"rank must satisfy 0 <= rank < world size, got rank {rank} of {world_size}")
     if group:
-        import torch.distributed as dist
+        import torch.distributed as dist  # only under torchrun: a plain run never initialises it
 
         if not dist.is_initialized():
             dist.init_process_group("gloo", timeout=BARRIER_TIMEOUT)
@@ -93,8 +94,6 @@ def merge_parts(folder, out_dir, world: int, manifest_name: str = "manifest.json
     Returns False (and writes nothing) while some share is unfinished. The
     merge is an atomic rewrite, so doing it twice, or from two processes, is harmless.
     """
-    from .pipeline.outputs import _key, _rewrite_manifest, list_images, read_manifest, write_summary
-
     root, out = Path(folder), Path(out_dir)
     keys = sorted(_key(p, root) for p in list_images(root, exclude=out))
     merged: dict[str, dict] = {}
@@ -117,8 +116,6 @@ def inspect_sharded(pipe, folder, out_dir, shard: Shard, *, mm_per_px: float | N
     Returns this rank's counts plus ``merged`` (whether the normal manifest
     was written by this call).
     """
-    from .pipeline.outputs import _key, inspect_folder, list_images
-
     if shard.world == 1:
         c = inspect_folder(pipe, folder, out_dir, mm_per_px=mm_per_px, progress=progress)
         return {**c, "merged": True}
@@ -129,7 +126,7 @@ def inspect_sharded(pipe, folder, out_dir, shard: Shard, *, mm_per_px: float | N
                             progress=progress and shard.rank == 0, summarise=False)
     merged = False
     if shard.group:
-        import torch.distributed as dist
+        import torch.distributed as dist  # only under torchrun: a plain run never initialises it
 
         dist.barrier()
         if shard.rank == 0:
@@ -142,7 +139,7 @@ def inspect_sharded(pipe, folder, out_dir, shard: Shard, *, mm_per_px: float | N
 
 def finish(shard: Shard) -> None:
     if shard.group:
-        import torch.distributed as dist
+        import torch.distributed as dist  # only under torchrun: a plain run never initialises it
 
         if dist.is_initialized():
             dist.destroy_process_group()

@@ -26,7 +26,7 @@ from typing import Any, Iterable, Mapping
 import torch
 from torch import nn
 
-from ._files import atomic_write_bytes, ensure_writable_dir
+from ._files import atomic_write_bytes, check_input_file, ensure_writable_dir
 from .errors import CheckpointError, CheckpointMismatchError, UnsafeCheckpointError
 
 CRACKESS_FORMAT = "crackess"
@@ -62,14 +62,8 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
     :class:`UnsafeCheckpointError` when the pickle names a global outside
     torch's weights-only allow-list (nothing it names is run).
     """
-    p = _as_path(path)
-    if not p.exists():
-        raise CheckpointError(f"checkpoint file not found: {p}")
-    if p.is_dir():
-        raise CheckpointError(f"checkpoint path is a directory, not a file: {p}")
+    p = check_input_file(path, "checkpoint", CheckpointError)
     size = p.stat().st_size
-    if size == 0:
-        raise CheckpointError(f"checkpoint file is empty (0 bytes): {p}")
     try:
         return torch.load(p, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:

@@ -8,6 +8,8 @@ medians with their inter-quartile range, and a JSON report records the
 machine, the library versions and the thread settings next to the numbers,
 including the cells where our code loses.
 
-The modules import torch, OpenCV and kornia; :mod:`crackess.bench.options`
-does not, so ``crackess --help`` stays fast.
+The modules import torch and OpenCV (kornia, for the erosion comparison, is
+the ``[bench]`` extra); :mod:`crackess.bench.options` imports none of them,
+so ``crackess --help`` stays fast. ``python benchmarks/run.py NAME`` runs
+one from a checkout.
 """

@@ -41,17 +41,35 @@ from __future__ import annotations
 
 import os
 import time
+from typing import Any
 
 import cv2
 import numpy as np
 import torch
 
-from ..refine.cmrm import (POINTS_PER_SET, component_table, connected_components, erode_ellipse, extract_prompts,
-                           select_candidates, slice_candidates)
+from ..refine.cmrm import (
+    POINTS_PER_SET,
+    component_table,
+    connected_components,
+    erode_ellipse,
+    extract_prompts,
+    select_candidates,
+    slice_candidates,
+)
 from ..refine.engines import extract_prompts_opencv, resolve_engine
 from ..refine.reference import KERNEL_SIZES, reference_cmrm_points
-from .common import (check_json_path, check_positive, describe_machine, fmt_ms, format_table, load_crack_masks,
-                     parse_device, set_threads, time_call, write_json)
+from .common import (
+    check_json_path,
+    check_positive,
+    describe_machine,
+    fmt_ms,
+    format_table,
+    load_crack_masks,
+    parse_device,
+    set_threads,
+    time_call,
+    write_json,
+)
 from .options import CMRM_FULL, CMRM_QUICK
 
 VARIANTS = (2, 4, 6)
@@ -166,7 +184,7 @@ def run(batch: int | None = None, size: int = 256, device: str = "cpu", quick: b
         per = POINTS_PER_SET[pts]
         refs = [reference_cmrm_points(a, b, KERNEL_SIZES[ki], per) for a, b, ki in zip(m_u8, m2_u8, kidx)]
         ref_sets = [_point_set(ref.points, ref.labels) for ref in refs]
-        row = {"points": pts, "crops_with_points": sum(1 for r in ref_sets if r),
+        row: dict[str, Any] = {"points": pts, "crops_with_points": sum(1 for r in ref_sets if r),
                "mean_points_per_crop": float(np.mean([len(r) for r in ref_sets]))}
         for name, fn in (("tensor", engines["tensor"]), ("auto", engines[engine])):
             out = fn(pts)
@@ -211,8 +229,8 @@ def run(batch: int | None = None, size: int = 256, device: str = "cpu", quick: b
 
     # Steps of the tensor version, 4-point variant, same inputs as extract_prompts receives.
     say(f"[cmrm] per-step timings ({cfg['step_repeats']} repeats) ...", flush=True)
-    a, b2 = m, m2
-    maps = torch.cat([a & ~b2, a & b2], dim=0)
+    m1, b2 = m, m2
+    maps = torch.cat([m1 & ~b2, m1 & b2], dim=0)
     size_t = torch.tensor(KERNEL_SIZES, device=dev)[k]
     sizes2 = torch.cat([size_t, size_t])
     eroded = erode_ellipse(maps, sizes2)[:, 0]
@@ -314,9 +332,3 @@ def run_from_args(args) -> int:
         print(f"wrote {args.json}")
     return 0
 
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``benchmarks/bench_cmrm.py`` (same options as ``crackess bench cmrm``)."""
-    from ..cli.main import main as cli_main
-
-    return cli_main(["bench", "cmrm", *(argv if argv is not None else __import__("sys").argv[1:])])

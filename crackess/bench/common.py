@@ -18,7 +18,11 @@ import numpy as np
 import torch
 
 from .._checks import check_device
+from .._version import __version__
+from ..data.datasets import default_data_roots
+from ..data.io import read_mask
 from ..errors import DataError, InputError
+from ..weights import atomic_write_bytes
 
 # ----------------------------------------------------------------------------- arguments
 
@@ -124,8 +128,6 @@ def _measured_code_modified() -> bool | None:
 
 def describe_machine(device: torch.device) -> dict:
     """What a reader needs to compare numbers across runs: hardware, load, versions, threads, date."""
-    from .. import __version__
-
     meta = {
         "date_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "cpu_model": _cpu_model(),
@@ -146,10 +148,10 @@ def describe_machine(device: torch.device) -> dict:
         "device": str(device),
     }
     try:
-        import kornia
+        import kornia  # optional: kornia is the [bench] extra
 
         meta["kornia"] = kornia.__version__
-    except ImportError:  # pragma: no cover - kornia is a dependency
+    except ImportError:  # installed without the [bench] extra
         meta["kornia"] = None
     if device.type == "cuda":
         meta["cuda_device"] = torch.cuda.get_device_name(device)
@@ -166,8 +168,6 @@ def set_threads(threads: int) -> None:
 # ----------------------------------------------------------------------------- data
 def _mask_sets(data_root: str | os.PathLike | None) -> list[tuple[str, list[Path]]]:
     """``(set name, sorted mask files)`` for every set under the root(s); a root may itself be a set."""
-    from ..data.datasets import default_data_roots
-
     roots = [Path(data_root)] if data_root is not None else default_data_roots()
     if data_root is not None and not Path(data_root).is_dir():
         raise DataError(f"--data-root {data_root} is not a folder")
@@ -209,8 +209,6 @@ def load_crack_masks(count: int, size: int, seed: int = 0,
     When the sets hold fewer usable masks than ``count``, files are reused
     (the JSON reports ``unique_masks``).
     """
-    from ..data.io import read_mask
-
     sets = _mask_sets(data_root)
     rng = np.random.default_rng(seed)
     queues = [(name, [files[i] for i in rng.permutation(len(files))]) for name, files in sets]
@@ -257,8 +255,6 @@ def check_json_path(path: str | os.PathLike | None) -> None:
 
 def write_json(path: str | os.PathLike, report: dict) -> None:
     """Write the report atomically (a half-written JSON is worse than none)."""
-    from ..weights import atomic_write_bytes
-
     check_json_path(path)
     atomic_write_bytes(Path(path), (json.dumps(report, indent=1) + "\n").encode())
 

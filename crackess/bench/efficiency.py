@@ -21,19 +21,23 @@ from __future__ import annotations
 
 import copy
 import time
+from typing import Any
 
 import torch
+from torch.profiler import ProfilerActivity, profile
+from torch.utils.flop_counter import FlopCounterMode
 
+from ..layers.common import to_channels_last
+from ..pipeline.precision import bf16_support
+from ..segment import EdgeSAM
 from .common import check_json_path, describe_machine, set_threads, time_call
-from .system import bar_chart_png, finish, script_main
+from .system import bar_chart_png, finish
 
-FULL = {"img_size": 1024, "repeats": 5, "warmup": 2, "matmul_n": (1024, 2048, 3072)}
-QUICK = {"img_size": 256, "repeats": 2, "warmup": 1, "matmul_n": (512, 1024)}
+FULL: dict[str, Any] = {"img_size": 1024, "repeats": 5, "warmup": 2, "matmul_n": (1024, 2048, 3072)}
+QUICK: dict[str, Any] = {"img_size": 256, "repeats": 2, "warmup": 1, "matmul_n": (512, 1024)}
 
 
 def count_flops(module, x) -> int:
-    from torch.utils.flop_counter import FlopCounterMode
-
     with torch.inference_mode(), FlopCounterMode(display=False) as fc:
         module(x)
     return int(fc.get_total_flops())
@@ -52,8 +56,6 @@ def matmul_peak(sizes, repeats: int, dev, dtype=torch.float32) -> dict:
 
 def profile_table(module, x, rows: int = 15) -> str:
     """The profiler's operator table (self CPU time) of one forward pass."""
-    from torch.profiler import ProfilerActivity, profile
-
     with torch.inference_mode():
         module(x)
         with profile(activities=[ProfilerActivity.CPU]) as prof:
@@ -63,21 +65,20 @@ def profile_table(module, x, rows: int = 15) -> str:
 
 def run(quick: bool = False, threads: int = 2, img_size: int | None = None, fused: bool = True,
         profile: bool = False) -> dict:
-    from ..pipeline.precision import bf16_support
-    from ..segment import EdgeSAM
-
     cfg = dict(QUICK if quick else FULL)
     s = img_size or cfg["img_size"]
     set_threads(threads)
     dev = torch.device("cpu")
     t0 = time.perf_counter()
     torch.manual_seed(0)
+    # EdgeSAM built without an image_encoder argument holds a RepViTImageEncoder (typed nn.Module there)
     enc = EdgeSAM(img_size=s, upsample_mode="bilinear").eval().image_encoder
     if fused:
         enc.fuse()
     x = torch.randn(1, 3, s, s)
     flops = count_flops(enc, x)
-    enc_cl = copy.deepcopy(enc).to(memory_format=torch.channels_last)
+    # Module.to's stubs omit the memory_format keyword that it accepts at run time
+    enc_cl = to_channels_last(copy.deepcopy(enc))
     x_cl = x.contiguous(memory_format=torch.channels_last)
     bf16_ok, bf16_why = bf16_support(dev)
 
@@ -108,7 +109,7 @@ def run(quick: bool = False, threads: int = 2, img_size: int | None = None, fuse
            "matmul": peak, "matmul_bf16": peak_bf,
            "fraction_of_peak": gf(t_cl) / peak["peak_gflops"],
            "fraction_of_peak_contiguous": gf(t) / peak["peak_gflops"],
-           "fraction_of_bf16_peak": gf(t_bf) / peak_bf["peak_gflops"] if t_bf else None,
+           "fraction_of_bf16_peak": gf(t_bf) / peak_bf["peak_gflops"] if t_bf and peak_bf else None,
            "profile_table": profile_table(enc_cl, x_cl) if profile else None,
            "machine": describe_machine(dev), "wall_s": None}
     rep["wall_s"] = time.perf_counter() - t0
@@ -150,8 +151,5 @@ def run_from_args(args) -> int:
     return finish(args, rep, table, plot)
 
 
-def main(argv=None) -> int:
-    return script_main("efficiency", argv)
 
-
-__all__ = ["run", "table", "plot", "count_flops", "matmul_peak", "profile_table", "run_from_args", "main"]
+__all__ = ["run", "table", "plot", "count_flops", "matmul_peak", "profile_table", "run_from_args"]

@@ -13,8 +13,10 @@ import subprocess
 import sys
 import time
 
-from .common import check_json_path
-from .system import bar_chart_png, finish, script_main
+import torch
+
+from .common import check_json_path, describe_machine
+from .system import bar_chart_png, finish
 
 FULL = {"hw": (2000, 3500), "points": (0, 4)}
 QUICK = {"hw": (400, 700), "points": (4,)}
@@ -38,9 +40,6 @@ print(json.dumps({"after_load_mib": after_load, "peak_mib": rss(), "seconds": ti
 
 
 def run(quick: bool = False, random_weights: bool = False, threads: int = 2, hw=None, points=None) -> dict:
-    from .common import describe_machine
-    import torch
-
     cfg = dict(QUICK if quick else FULL)
     h, w = hw or cfg["hw"]
     t0 = time.perf_counter()
@@ -75,8 +74,5 @@ def run_from_args(args) -> int:
     return finish(args, rep, table, plot)
 
 
-def main(argv=None) -> int:
-    return script_main("memory", argv)
 
-
-__all__ = ["run", "table", "plot", "run_from_args", "main"]
+__all__ = ["run", "table", "plot", "run_from_args"]

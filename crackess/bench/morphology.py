@@ -45,15 +45,18 @@ import contextlib
 import gc
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
 import time
 import warnings
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
+import onnxruntime as ort
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -61,8 +64,19 @@ from torch import nn
 from ..errors import InputError
 from ..refine.cmrm import erode_ellipse
 from ..refine.reference import KERNEL_SIZES, ellipse_kernel
-from .common import (check_json_path, check_positive, describe_machine, fmt_ms, format_table, load_crack_masks,
-                     parse_device, set_threads, synchronize, time_call, write_json)
+from .common import (
+    check_json_path,
+    check_positive,
+    describe_machine,
+    fmt_ms,
+    format_table,
+    load_crack_masks,
+    parse_device,
+    set_threads,
+    synchronize,
+    time_call,
+    write_json,
+)
 from .options import ENGINES, MORPHOLOGY_FULL, MORPHOLOGY_QUICK
 
 FULL, QUICK = MORPHOLOGY_FULL, MORPHOLOGY_QUICK
@@ -81,6 +95,8 @@ class Erosion(nn.Module):
     timing, exactness and ONNX all use the same code.
     """
 
+    kernel: torch.Tensor
+
     def __init__(self, engine: str, size: int):
         super().__init__()
         if engine not in ENGINES:
@@ -92,8 +108,10 @@ class Erosion(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.engine.startswith("kornia-"):
-            import kornia.morphology
-
+            try:
+                import kornia.morphology  # optional: kornia is the [bench] extra
+            except ImportError:
+                raise InputError(f"engine {self.engine!r} needs kornia: pip install 'crackess[bench]'") from None
             out = kornia.morphology.erosion(x, self.kernel, engine=self.engine[len("kornia-"):]) > 0.5
         elif self.engine == "conv2d-count":
             r = self.size // 2
@@ -130,8 +148,6 @@ def _proc_status_kib(field: str) -> int | None:
 
 def _probe(cfg: dict) -> dict:
     """Runs in a fresh process: peak RSS growth of one call of one engine on one input shape."""
-    import resource
-
     torch.set_num_threads(1)
     mod = Erosion(cfg["engine"], cfg["kernel"])
     with torch.no_grad():
@@ -167,10 +183,8 @@ def _probe(cfg: dict) -> dict:
 
 def measure_memory(engine: str, batch: int, side: int, size: int, timeout: float = 300.0) -> dict:
     """Peak RSS growth of one call, measured in a fresh Python process."""
-    import crackess
-
     env = dict(os.environ)
-    pkg_root = str(Path(crackess.__file__).resolve().parents[1])
+    pkg_root = str(Path(__file__).resolve().parents[2])     # the folder that holds the crackess package
     env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env["OMP_NUM_THREADS"] = "1"
     code = ("import json, sys\nfrom crackess.bench.morphology import _probe\n"
@@ -225,10 +239,8 @@ def export_onnx(engine: str, size: int, sample: np.ndarray, folder: Path) -> dic
                               output_names=["eroded"])
     except Exception as exc:  # noqa: BLE001 - an export failure is a result to report, not a crash
         return {"exported": False, "error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:300]}"}
-    rep = {"exported": True, "bytes": path.stat().st_size, "export_s": time.perf_counter() - t0}
+    rep: dict[str, Any] = {"exported": True, "bytes": path.stat().st_size, "export_s": time.perf_counter() - t0}
     try:
-        import onnxruntime as ort
-
         so = ort.SessionOptions()
         so.intra_op_num_threads = 1
         sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
@@ -409,9 +421,3 @@ def run_from_args(args) -> int:
         print(f"wrote {args.json}")
     return 0
 
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``benchmarks/bench_morphology.py`` (same options as ``crackess bench morphology``)."""
-    from ..cli.main import main as cli_main
-
-    return cli_main(["bench", "morphology", *(argv if argv is not None else sys.argv[1:])])

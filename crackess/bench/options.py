@@ -7,17 +7,19 @@ start-up, and only the command that runs should pay for those imports.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+from typing import Any
 
 CMRM_FULL = {"batch": 16, "repeats": 7, "warmup": 2, "step_repeats": 5}
 CMRM_QUICK = {"batch": 8, "repeats": 3, "warmup": 1, "step_repeats": 2}
 
 ENGINES = ("kornia-unfold", "kornia-convolution", "kornia-shift", "conv2d-count", "crackess")
-MORPHOLOGY_FULL = {"batches": (4, 16), "size": 256, "kernels": (3, 15, 31), "repeats": 5, "warmup": 1}
-MORPHOLOGY_QUICK = {"batches": (2,), "size": 64, "kernels": (3, 15), "repeats": 3, "warmup": 1}
+MORPHOLOGY_FULL: dict[str, Any] = {"batches": (4, 16), "size": 256, "kernels": (3, 15, 31), "repeats": 5, "warmup": 1}
+MORPHOLOGY_QUICK: dict[str, Any] = {"batches": (2,), "size": 64, "kernels": (3, 15), "repeats": 3, "warmup": 1}
 
 
 def add_cmrm_arguments(p: argparse.ArgumentParser) -> None:
-    """Options shared by ``crackess bench cmrm`` and ``benchmarks/bench_cmrm.py``."""
+    """Options shared by ``crackess bench cmrm`` and ``benchmarks/run.py cmrm``."""
     p.add_argument("--quick", action="store_true",
                    help=f"fewer repeats and batch {CMRM_QUICK['batch']} (recorded in the JSON); "
                         "under a minute on 2 cores")
@@ -34,7 +36,7 @@ def add_cmrm_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_morphology_arguments(p: argparse.ArgumentParser) -> None:
-    """Options shared by ``crackess bench morphology`` and ``benchmarks/bench_morphology.py``."""
+    """Options shared by ``crackess bench morphology`` and ``benchmarks/run.py morphology``."""
     p.add_argument("--quick", action="store_true",
                    help=f"batch {MORPHOLOGY_QUICK['batches']}, {MORPHOLOGY_QUICK['size']} px, "
                         f"kernels {MORPHOLOGY_QUICK['kernels']}, fewer repeats")
@@ -58,8 +60,6 @@ def add_morphology_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _existing_dir(value: str) -> str:
-    from pathlib import Path
-
     if not Path(value).is_dir():
         raise argparse.ArgumentTypeError(f"{value!r} is not a folder")
     return value
@@ -77,7 +77,7 @@ def _system_common(p: argparse.ArgumentParser, data: bool = True) -> None:
 
 
 def add_variants_arguments(p: argparse.ArgumentParser) -> None:
-    """``crackess bench variants`` / ``benchmarks/bench_variants.py``."""
+    """``crackess bench variants`` / ``benchmarks/run.py variants``."""
     _system_common(p)
     p.add_argument("--data", default="uav_crack_kaggle:val", help="dataset split (default uav_crack_kaggle:val)")
     p.add_argument("--points", type=int, nargs="+", choices=[0, 2, 4, 6], help="variants (default 0 2 4 6)")
@@ -108,7 +108,7 @@ def add_oracle_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_speed_arguments(p: argparse.ArgumentParser) -> None:
-    """``crackess bench speed`` / ``benchmarks/bench_speed.py``."""
+    """``crackess bench speed`` / ``benchmarks/run.py speed``."""
     _system_common(p)
     p.add_argument("--data", default="uav_crack_kaggle:val")
     p.add_argument("--no-sam-package", action="store_true",
@@ -118,7 +118,7 @@ def add_speed_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_efficiency_arguments(p: argparse.ArgumentParser) -> None:
-    """``crackess bench efficiency`` / ``benchmarks/bench_efficiency.py``."""
+    """``crackess bench efficiency`` / ``benchmarks/run.py efficiency``."""
     _system_common(p, data=False)
     p.add_argument("--img-size", type=int, help="encoder input side (default 1024, quick 256)")
     p.add_argument("--unfused", action="store_true", help="time the encoder without conv+BN folding")
@@ -126,5 +126,5 @@ def add_efficiency_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_memory_arguments(p: argparse.ArgumentParser) -> None:
-    """``crackess bench memory`` / ``benchmarks/bench_memory.py``."""
+    """``crackess bench memory`` / ``benchmarks/run.py memory``."""
     _system_common(p, data=False)

@@ -16,16 +16,15 @@ import time
 
 import torch
 
+from ..data.augment import Compose, RandomScaleCrop
+from ..data.datasets import open_dataset
+from ..train.segmenter import SegmenterTrainConfig, validate_crops
 from .common import check_json_path, describe_machine, format_table, set_threads
-from .system import bar_chart_png, build_models, finish, script_main
+from .system import bar_chart_png, build_models, finish
 
 
 def run(data: str = "crack500_448:val", max_images: int | None = None, quick: bool = False,
         random_weights: bool = False, threads: int = 2, data_root=None, points: int = 4) -> dict:
-    from ..data.augment import Compose, RandomScaleCrop
-    from ..data.datasets import open_dataset
-    from ..train.segmenter import SegmenterTrainConfig, validate_crops
-
     set_threads(threads)
     max_images = max_images if max_images is not None else (4 if quick else None)
     seg, _, _, _, source, _, hr, _, _ = build_models(random_weights)
@@ -61,8 +60,5 @@ def run_from_args(args) -> int:
     return finish(args, rep, table, plot)
 
 
-def main(argv=None) -> int:
-    return script_main("oracle", argv)
 
-
-__all__ = ["run", "table", "plot", "run_from_args", "main"]
+__all__ = ["run", "table", "plot", "run_from_args"]

@@ -21,18 +21,28 @@ from __future__ import annotations
 import os
 import tempfile
 import time
+from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
 from ..data.boxes import gt_box_prompts
+from ..data.datasets import open_dataset
+from ..errors import DataError
+from ..export.ort import OrtPipeline
+from ..export.pipeline_graph import export_pipeline
+from ..pipeline.core import frame_tiles, tile_prompts
+from ..segment import EdgeSAM
+from .cmrm import run as cmrm_run
 from .common import check_json_path, describe_machine, fmt_ms, set_threads, time_call
-from .system import bar_chart_png, build_models, finish, make_pipeline, script_main, stitched_frame
+from .system import bar_chart_png, build_models, finish, make_pipeline, stitched_frame
+from .vit_b import SamViTB, sam_package_encoder
 
-FULL = {"images": 8, "repeats": 3, "warmup": 1, "graph_hw": (2000, 3500), "box_counts": (1, 4, 16),
+FULL: dict[str, Any] = {"images": 8, "repeats": 3, "warmup": 1, "graph_hw": (2000, 3500), "box_counts": (1, 4, 16),
         "sam_repeats": 2, "sam_size": 1024, "ort_points": (0, 4), "ort_repeats": 2, "ort_real": True}
-QUICK = {"images": 2, "repeats": 1, "warmup": 1, "graph_hw": (192, 256), "box_counts": (1, 4), "sam_repeats": 1,
-         "sam_size": 256, "ort_points": (0,), "ort_repeats": 1, "ort_real": False}
+QUICK: dict[str, Any] = {"images": 2, "repeats": 1, "warmup": 1, "graph_hw": (192, 256), "box_counts": (1, 4),
+                         "sam_repeats": 1, "sam_size": 256, "ort_points": (0,), "ort_repeats": 1, "ort_real": False}
 
 
 def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
@@ -59,9 +69,6 @@ def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
 def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | None, points: int = 4,
                dynamic_tiles: bool = True) -> dict:
     """ONNX Runtime on the exported single graph over the eager pipeline, same frame, detector boxes."""
-    from ..export.ort import OrtPipeline
-    from ..export.pipeline_graph import export_pipeline
-
     pipe = make_pipeline(models, points)
     h, w = frame.shape[:2]
     folder = tempfile.mkdtemp(prefix="crackess-bench-")
@@ -90,9 +97,6 @@ def _ort_frames(cfg, data_root, frame) -> list[tuple[str, np.ndarray]]:
     there) and the stitched inspection-sized frame."""
     out = []
     if cfg["ort_real"]:
-        from ..data.datasets import open_dataset
-        from ..errors import DataError
-
         try:
             out.append(("nha12d_dev", open_dataset("nha12d_dev:val", data_root=data_root)[0].image))
         except (DataError, FileNotFoundError, IndexError):
@@ -102,9 +106,6 @@ def _ort_frames(cfg, data_root, frame) -> list[tuple[str, np.ndarray]]:
 
 
 def _sam_ratio(repeats, warmup, dev, use_package: bool, size: int = 1024) -> dict:
-    from ..segment import EdgeSAM
-    from .vit_b import SamViTB, sam_package_encoder
-
     torch.manual_seed(0)
     ours = EdgeSAM(img_size=size, upsample_mode="bilinear").eval()
     vit = sam_package_encoder() if use_package and size == 1024 else None
@@ -140,7 +141,10 @@ def _box_counts(models, frame, gt, counts, repeats, warmup, dev) -> dict:
         boxes = np.concatenate([np.reshape(boxes, (-1, 4)), [[x0, y0, x0 + bw, y0 + bh]]])
     out, tiles = {}, {}
     for k in counts:
-        out[str(k)] = time_call(lambda k=k: pipe(frame, boxes=boxes[:k]), dev, repeats, warmup).to_dict()
+        def call(k: int = k) -> object:
+            return pipe(frame, boxes=boxes[:k])
+
+        out[str(k)] = time_call(call, dev, repeats, warmup).to_dict()
         tiles[str(k)] = _active_tiles(pipe, boxes[:k], (h, w))
     first, last = str(counts[0]), str(counts[-1])
     dt = out[last]["median_s"] - out[first]["median_s"]
@@ -155,8 +159,6 @@ def _box_counts(models, frame, gt, counts, repeats, warmup, dev) -> dict:
 
 def _active_tiles(pipe, boxes, hw) -> int:
     """How many native-scale tiles the eager pipeline encodes for ``boxes`` (all of them: ``None``)."""
-    from ..pipeline.core import frame_tiles, tile_prompts
-
     tile = pipe.core.seg_tile
     if tile <= 0:
         return 1
@@ -169,8 +171,6 @@ def _active_tiles(pipe, boxes, hw) -> int:
 
 def run(quick: bool = False, random_weights: bool = False, threads: int = 2, data: str = "uav_crack_kaggle:val",
         data_root=None, sam_package: bool = True, keep_graph: str | None = None, skip=()) -> dict:
-    from ..data.datasets import open_dataset
-
     cfg = dict(QUICK if quick else FULL)
     set_threads(threads)
     dev = torch.device("cpu")
@@ -181,8 +181,6 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
     hw = cfg["graph_hw"]
     frame, gt = stitched_frame(data_root, hw) if hw[0] >= 1000 else (samples[0].image, samples[0].mask)
     if frame.shape[:2] != tuple(hw):
-        import cv2
-
         frame = cv2.resize(frame, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
         gt = cv2.resize(gt.astype(np.uint8), (hw[1], hw[0]), interpolation=cv2.INTER_NEAREST) > 0
     rep: dict = {"benchmark": "speed", "quick": bool(quick), "weights": models[4], "img_size": models[0].img_size,
@@ -199,8 +197,6 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
         # the headline row: the inspection-sized frame with the most points timed
         rep["ort_over_eager"] = [r for r in runs if r["frame"] == "stitched"][-1]
     if "reference" not in skip:
-        from .cmrm import run as cmrm_run
-
         c = cmrm_run(quick=True, threads=threads, data_root=data_root, progress=False)
         rep["tensor_cmrm_over_reference"] = {"ratio": c["tensor_speedup_vs_reference"], "batch": c["batch"],
                                              "agreement_rate": c["tensor_agreement_rate"]}
@@ -267,8 +263,5 @@ def run_from_args(args) -> int:
     return finish(args, rep, table, plot)
 
 
-def main(argv=None) -> int:
-    return script_main("speed", argv)
 
-
-__all__ = ["run", "table", "plot", "run_from_args", "main"]
+__all__ = ["run", "table", "plot", "run_from_args"]

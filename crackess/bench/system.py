@@ -14,7 +14,14 @@ import cv2
 import numpy as np
 import torch
 
+from .._files import atomic_write_bytes
+from ..data.datasets import open_dataset
+from ..detect import YOLOv8
 from ..errors import InputError
+from ..pipeline.pipeline import Pipeline
+from ..refine.kernel_head import KernelHead
+from ..segment import EdgeSAM
+from .common import write_json
 
 
 def build_models(random_weights: bool = False, img_size: int | None = None, seed: int = 0,
@@ -24,14 +31,9 @@ def build_models(random_weights: bool = False, img_size: int | None = None, seed
     input size). ``weights_dir``: a folder laid out like ``crackess/weights`` (``crackess weights
     pack``) instead of the shipped one."""
     if random_weights:
-        from ..detect import YOLOv8
-        from ..refine.kernel_head import KernelHead
-        from ..segment import EdgeSAM
-
         torch.manual_seed(seed)
         seg = EdgeSAM(img_size=img_size or 256, upsample_mode="bilinear").eval()
         return seg, YOLOv8(scale="n", nc=1).eval(), KernelHead().eval(), 320, "random", 0.25, None, 320, 0.0
-    from ..pipeline.pipeline import Pipeline
 
     pipe = Pipeline.from_pretrained(points=4, img_size=img_size, weights_dir=weights_dir)
     return (pipe.segmenter, pipe.detector, pipe.kernel_head, pipe.core.det_imgsz,
@@ -40,8 +42,6 @@ def build_models(random_weights: bool = False, img_size: int | None = None, seed
 
 
 def make_pipeline(models, points: int, **kw):
-    from ..pipeline.pipeline import Pipeline
-
     seg, det, head, det_imgsz, _, conf, hr, det_tile, threshold = models
     kw.setdefault("conf", conf)
     kw.setdefault("mask_threshold", threshold)
@@ -53,8 +53,6 @@ def make_pipeline(models, points: int, **kw):
 def stitched_frame(data_root: str | os.PathLike | None = None, hw: tuple[int, int] = (2000, 3500), seed: int = 0,
                    set_name: str = "uav_crack_kaggle", split: str = "test") -> tuple[np.ndarray, np.ndarray]:
     """A ``(H, W, 3)`` inspection-sized frame tiled from one dataset's images (and its ``(H, W)`` mask)."""
-    from ..data.datasets import open_dataset
-
     ds = open_dataset(f"{set_name}:{split}", data_root=data_root)
     h, w = hw
     canvas = np.full((h, w, 3), 128, np.uint8)
@@ -81,8 +79,6 @@ def bar_chart_png(path: str | os.PathLike, title: str, groups: dict[str, dict[st
 
     ``groups``: ``{group name: {bar label: value}}``; every group has the same bars.
     """
-    from .._files import atomic_write_bytes
-
     wpx, hpx = size
     img = np.full((hpx, wpx, 3), 255, np.uint8)
     names = list(groups)
@@ -137,8 +133,6 @@ def default_plot_path(json_path: str | None, name: str) -> str | None:
 
 def finish(args, rep: dict, table, plot) -> int:
     """Print the table; with ``--json`` write the report and its plot (``--plot`` or beside the JSON)."""
-    from .common import write_json
-
     print(table(rep))
     if args.json:
         write_json(args.json, rep)
@@ -148,13 +142,4 @@ def finish(args, rep: dict, table, plot) -> int:
     return 0
 
 
-def script_main(name: str, argv=None) -> int:
-    """``benchmarks/bench_<name>.py``: the same as ``crackess bench <name>``."""
-    import sys
-
-    from ..cli.main import main as cli_main
-
-    return cli_main(["bench", name, *(argv if argv is not None else sys.argv[1:])])
-
-
-__all__ = ["finish", "script_main", "build_models", "make_pipeline", "stitched_frame", "bar_chart_png", "default_plot_path"]
+__all__ = ["finish", "build_models", "make_pipeline", "stitched_frame", "bar_chart_png", "default_plot_path"]

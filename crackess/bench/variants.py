@@ -9,6 +9,7 @@ means and pooled over all pixels, ``docs/metrics.md``) and FPS per variant.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 import torch
@@ -16,13 +17,15 @@ from tqdm import tqdm
 
 from .._checks import check_mask_threshold
 from ..data.boxes import gt_box_prompts
+from ..data.datasets import open_dataset
 from ..metrics.segmentation import SegMetrics
 from ..metrics.thin import ThinCrackMetrics
+from ..pipeline.precision import check_precision
 from .common import check_json_path, describe_machine, format_table, set_threads
-from .system import bar_chart_png, build_models, finish, make_pipeline, script_main
+from .system import bar_chart_png, build_models, finish, make_pipeline
 
-FULL = {"max_images": None, "points": (0, 2, 4, 6)}
-QUICK = {"max_images": 3, "points": (0, 4)}
+FULL: dict[str, Any] = {"max_images": None, "points": (0, 2, 4, 6)}
+QUICK: dict[str, Any] = {"max_images": 3, "points": (0, 4)}
 
 
 def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detector"), max_images: int | None = None,
@@ -32,9 +35,6 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
     """``thresholds``: mask thresholds (logits) to run side by side (default: the weights' own);
     ``weights_dir``: a packed weights folder instead of the shipped one; ``precisions``: segmenter
     precisions (``"fp32"``, ``"bf16"``) to run side by side."""
-    from ..pipeline.precision import check_precision
-    from ..data.datasets import open_dataset
-
     cfg = dict(QUICK if quick else FULL)
     points = tuple(points or cfg["points"])
     max_images = max_images if max_images is not None else cfg["max_images"]
@@ -137,8 +137,5 @@ def run_from_args(args) -> int:
     return finish(args, rep, table, plot)
 
 
-def main(argv=None) -> int:
-    return script_main("variants", argv)
 
-
-__all__ = ["run", "table", "plot", "run_from_args", "main"]
+__all__ = ["run", "table", "plot", "run_from_args"]

@@ -11,6 +11,8 @@ attention (14 x 14 windows) except global attention in blocks 2, 5, 8 and
 
 from __future__ import annotations
 
+from functools import partial
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -19,6 +21,8 @@ from ..layers.common import LayerNorm2d
 
 
 class _Attention(nn.Module):
+    rel_index: torch.Tensor
+
     def __init__(self, dim: int, heads: int, size: int):
         super().__init__()
         self.heads, self.scale = heads, (dim // heads) ** -0.5
@@ -96,10 +100,9 @@ class SamViTB(nn.Module):
 def sam_package_encoder():
     """The ``segment-anything`` package's ViT-B encoder with random weights, or ``None`` if absent."""
     try:
-        from segment_anything.modeling.image_encoder import ImageEncoderViT
+        from segment_anything.modeling.image_encoder import ImageEncoderViT  # optional: the official package, when installed
     except Exception:  # noqa: BLE001 - optional; it also fails without torchvision
         return None
-    from functools import partial
 
     return ImageEncoderViT(depth=12, embed_dim=768, img_size=1024, mlp_ratio=4,
                            norm_layer=partial(torch.nn.LayerNorm, eps=1e-6), num_heads=12, patch_size=16,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 
 def _downscale(v: str):
+    # imported when the command runs: `crackess --help` and the other commands start without it
     import argparse
 
     if v.lower() == "none":
@@ -45,6 +46,7 @@ def add_pipeline_args(p) -> None:
 
 
 def build_pipeline(args):
+    # imported when the command runs: `crackess --help` and the other commands start without it
     from ..pipeline import Pipeline
 
     kw = dict(max_boxes=args.max_boxes, device=args.device, max_downscale=args.max_downscale,

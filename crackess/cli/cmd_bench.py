@@ -17,9 +17,16 @@ def _runner(module: str):
 
 
 def register(sub) -> None:
-    from ..bench.options import (add_cmrm_arguments, add_efficiency_arguments, add_memory_arguments,
-                                 add_morphology_arguments, add_oracle_arguments, add_speed_arguments,
-                                 add_variants_arguments)
+    # imported when the command runs: `crackess --help` and the other commands start without it
+    from ..bench.options import (
+        add_cmrm_arguments,
+        add_efficiency_arguments,
+        add_memory_arguments,
+        add_morphology_arguments,
+        add_oracle_arguments,
+        add_speed_arguments,
+        add_variants_arguments,
+    )
 
     p = sub.add_parser("bench", help="benchmarks: variants, speed, efficiency, memory, oracle, CMRM, erosion engines",
                        description="Timed, seeded benchmarks on real crack masks; each prints a table and "

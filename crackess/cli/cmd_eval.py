@@ -27,6 +27,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    # imported when the command runs: `crackess --help` and the other commands start without it
     from ..data.datasets import open_dataset
     from ..segment import EdgeSAM
     from ..train.evaluate import evaluate_segmenter
@@ -38,6 +39,7 @@ def run(args) -> int:
         print("warning: no --segmenter given; evaluating random weights", flush=True)
         model = EdgeSAM(img_size=args.img_size or 1024)
     if args.lora:
+        # imported when the command runs: `crackess --help` and the other commands start without it
         from ..layers.lora import load_lora_adapters
 
         load_lora_adapters(model.image_encoder, args.lora)
@@ -45,11 +47,13 @@ def run(args) -> int:
     ds = open_dataset(args.data)
     prompt_fn = None
     if args.prompts == "detector":
+        # imported when the command runs: `crackess --help` and the other commands start without it
         from ..errors import InputError
         from ..train.evaluate import detector_prompts
 
         if not args.detector:
             raise InputError("--prompts detector needs --detector WEIGHTS")
+        # imported when the command runs: `crackess --help` and the other commands start without it
         from ..detect import YOLOv8
 
         prompt_fn = detector_prompts(YOLOv8.from_checkpoint(args.detector).to(args.device), conf=args.conf,

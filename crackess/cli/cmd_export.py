@@ -32,6 +32,7 @@ def register(sub) -> None:
 
 
 def run_onnx(args) -> int:
+    # imported when the command runs: `crackess --help` and the other commands start without it
     from ..errors import InputError
     from ..export.pipeline_graph import export_pipeline
     from ..export.trt_ops import check_trt_compatible
@@ -61,6 +62,7 @@ def run_onnx(args) -> int:
 
 
 def run_check(args) -> int:
+    # imported when the command runs: `crackess --help` and the other commands start without it
     from pathlib import Path
 
     from ..errors import InputError

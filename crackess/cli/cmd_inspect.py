@@ -25,6 +25,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    # imported when the command runs: `crackess --help` and the other commands start without it
     from ..distributed import finish, inspect_sharded, local_device, resolve_shard
 
     shard = resolve_shard(args.rank, args.world_size)

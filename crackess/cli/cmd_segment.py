@@ -16,6 +16,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    # imported when the command runs: `crackess --help` and the other commands start without it
     from pathlib import Path
 
     from tqdm import tqdm

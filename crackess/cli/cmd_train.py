@@ -9,6 +9,7 @@ import pkgutil
 def register(sub) -> None:
     p = sub.add_parser("train", help="train a detector, a segmenter (ConvLoRA) or the CMRM kernel head")
     tsub = p.add_subparsers(dest="what", metavar="WHAT")
+    # imported when the command runs: `crackess --help` and the other commands start without it
     from . import __path__ as cli_path
 
     for info in sorted(pkgutil.iter_modules(cli_path), key=lambda m: m.name):

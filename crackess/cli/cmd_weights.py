@@ -38,6 +38,7 @@ def _meta(obj) -> dict:
 
 
 def run_pack(args) -> int:
+    # imported when the command runs: `crackess --help` and the other commands start without it
     from pathlib import Path
 
     from .._checks import check_mask_threshold
@@ -72,6 +73,7 @@ def run_pack(args) -> int:
         head = KernelHead.from_checkpoint(args.kernel_head)
         head.save(out / "kernel_head.pt", meta=_meta(read_checkpoint(args.kernel_head)))
     if args.hr_head:
+        # imported when the command runs: `crackess --help` and the other commands start without it
         from ..segment.hr_head import HRMaskHead
 
         hr = HRMaskHead.from_checkpoint(args.hr_head)
@@ -85,6 +87,7 @@ def run_pack(args) -> int:
 
 
 def run_info(args) -> int:
+    # imported when the command runs: `crackess --help` and the other commands start without it
     from pathlib import Path
 
     from ..pipeline.pipeline import WEIGHTS_DIR

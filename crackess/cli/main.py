@@ -18,10 +18,12 @@ from ..errors import CrackessError
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="crackess", description="Concrete crack detection and segmentation.")
-    from .. import __version__
+    # imported when the command runs: `crackess --help` and the other commands start without it
+    from .._version import __version__
 
     parser.add_argument("--version", action="version", version=f"crackess {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    # imported when the command runs: `crackess --help` and the other commands start without it
     from . import __path__ as cli_path
 
     for info in sorted(pkgutil.iter_modules(cli_path), key=lambda m: m.name):

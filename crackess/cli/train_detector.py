@@ -41,6 +41,7 @@ def register(tsub) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    # imported when the command runs: `crackess --help` and the other commands start without it
     import torch
 
     from ..train.detector import DetectorTrainConfig, train_detector

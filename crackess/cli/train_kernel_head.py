@@ -29,6 +29,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    # imported when the command runs: `crackess --help` and the other commands start without it
     from ..train.kernel_head import KernelHeadConfig, train_kernel_head
 
     train_kernel_head(KernelHeadConfig(

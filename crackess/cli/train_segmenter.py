@@ -56,6 +56,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    # imported when the command runs: `crackess --help` and the other commands start without it
     from ..train.segmenter import SegmenterTrainConfig, train_segmenter
 
     cfg = SegmenterTrainConfig(

@@ -27,7 +27,7 @@ Why these and not others:
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import Callable, Sequence, SupportsInt, cast
 
 import cv2
 import numpy as np
@@ -141,7 +141,11 @@ class Resize:
 
 def _check_size(size) -> tuple[int, int]:
     try:
-        h, w = (int(size), int(size)) if np.isscalar(size) else (int(size[0]), int(size[1]))
+        if np.isscalar(size):
+            # np.isscalar also admits str/bytes/complex; int() raises on the bad ones, caught below.
+            h = w = int(cast(SupportsInt, size))
+        else:
+            h, w = int(size[0]), int(size[1])
     except (TypeError, ValueError, IndexError):
         raise InputError(f"size must be an int or (H, W), got {size!r}") from None
     if h <= 0 or w <= 0:

@@ -76,6 +76,7 @@ def label_cracks(
     m = as_bool_mask(mask)
     min_area, merge_gap = _check_params(min_area, merge_gap)
     m8 = m.astype(np.uint8)
+    lab: np.ndarray
     if merge_gap > 0:
         k = merge_gap + 1
         # Anchor at the corner: the dilated set contains the original pixels
@@ -188,7 +189,7 @@ def gt_box_prompts(
 def as_boxes(boxes: Any, name: str = "boxes", dtype=np.float32) -> np.ndarray:
     """Validate ``(K, 4)`` xyxy boxes (numpy or torch) and return them as ``dtype``; ``(0, 4)`` when empty."""
     try:
-        import torch
+        import torch  # torch only for tensor inputs: crackess.data works without it
 
         if isinstance(boxes, torch.Tensor):
             boxes = boxes.detach().cpu().numpy()

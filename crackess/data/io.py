@@ -56,14 +56,14 @@ from __future__ import annotations
 import os
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
 from PIL import Image
 
 from ..errors import ImageError, ImageReadError, InputError, OutputError
-from .._files import atomic_write_bytes
+from .._files import atomic_write_bytes, check_input_file
 
 #: Largest image, in pixels (width x height from the file header), that
 #: :func:`read_image` and :func:`read_mask` will decode.
@@ -82,11 +82,12 @@ def _to_numpy(array: Any, what: str) -> np.ndarray:
     if isinstance(array, np.ndarray):
         return array
     try:
-        import torch
+        import torch  # torch only for tensor inputs: crackess.data works without it
     except ImportError:  # pragma: no cover - torch is a dependency
-        torch = None
-    if torch is not None and isinstance(array, torch.Tensor):
-        return array.detach().cpu().numpy()
+        pass
+    else:
+        if isinstance(array, torch.Tensor):
+            return array.detach().cpu().numpy()
     raise ImageError(f"{what} must be a numpy array (or torch tensor), got {type(array).__name__}")
 
 
@@ -224,16 +225,7 @@ def as_bool_mask(mask: Any, *, name: str = "mask") -> np.ndarray:
 # --------------------------------------------------------------------------
 
 def _check_file(path: Any, what: str) -> Path:
-    if not isinstance(path, (str, os.PathLike)):
-        raise ImageReadError(f"{what} path must be a str or os.PathLike, got {type(path).__name__}")
-    p = Path(path)
-    if not p.exists():
-        raise ImageReadError(f"{what} file not found: {p}")
-    if p.is_dir():
-        raise ImageReadError(f"{what} path is a directory, not a file: {p}")
-    if p.stat().st_size == 0:
-        raise ImageReadError(f"{what} file is empty (0 bytes): {p}")
-    return p
+    return check_input_file(path, what, ImageReadError)
 
 
 def _png_depth_and_colour(head: bytes) -> tuple[int, int] | None:
@@ -356,7 +348,7 @@ def read_mask(path: str | os.PathLike, *, max_pixels: int = MAX_PIXELS) -> np.nd
     p = _check_file(path, "mask")
     a = _decode(p, "mask", max_pixels)
     if a.dtype == bool:
-        return a if a.ndim == 2 else a.any(axis=2)
+        return a if a.ndim == 2 else cast(np.ndarray, a.any(axis=2))
     if a.ndim == 3:
         n_colour = 3 if a.shape[2] >= 3 else 1
         colour = a[:, :, :n_colour].max(axis=2)

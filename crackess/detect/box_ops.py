@@ -19,14 +19,19 @@ def xyxy_to_xywh(b: torch.Tensor) -> torch.Tensor:
 
 
 def box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Pairwise IoU ``(N, M)`` of xyxy boxes ``a (N, 4)`` and ``b (M, 4)``; empty pairs give 0."""
-    lt = torch.maximum(a[:, None, :2], b[None, :, :2])
-    rb = torch.minimum(a[:, None, 2:], b[None, :, 2:])
+    """Pairwise IoU ``(..., N, M)`` of xyxy boxes ``a (..., N, 4)`` and ``b (..., M, 4)`` (leading
+    batch dimensions broadcast); pairs with no area give 0. The package's one tensor box IoU (NMS
+    uses it); :func:`crackess.metrics.detection.box_iou` is its NumPy twin for the metrics, and a
+    test holds the two equal."""
+    lt = torch.maximum(a[..., :, None, :2], b[..., None, :, :2])
+    rb = torch.minimum(a[..., :, None, 2:], b[..., None, :, 2:])
     inter = (rb - lt).clamp(min=0).prod(-1)
-    area_a = (a[:, 2:] - a[:, :2]).clamp(min=0).prod(-1)
-    area_b = (b[:, 2:] - b[:, :2]).clamp(min=0).prod(-1)
-    union = area_a[:, None] + area_b[None, :] - inter
-    return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(inter))
+    area_a = (a[..., 2:] - a[..., :2]).clamp(min=0).prod(-1)
+    area_b = (b[..., 2:] - b[..., :2]).clamp(min=0).prod(-1)
+    union = area_a[..., :, None] + area_b[..., None, :] - inter
+    # inter <= union, so a pair with no area is 0 / eps = 0; no select, whose zero-filled
+    # branch an exporter folds into an N x M constant
+    return inter / union.clamp(min=1e-12)
 
 
 def ciou(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-7) -> torch.Tensor:

@@ -78,9 +78,9 @@ def letterbox_params(orig_hw: tuple[int, int], size: int | tuple[int, int] = 640
     dw, dh = tw - new_w, th - new_h
     if mode == "rect":
         dw, dh = dw % stride, dh % stride
-    dw, dh = dw / 2, dh / 2
-    top, bottom = int(round(dh - 0.1)), int(round(dh + 0.1))
-    left, right = int(round(dw - 0.1)), int(round(dw + 0.1))
+    half_w, half_h = dw / 2, dh / 2
+    top, bottom = int(round(half_h - 0.1)), int(round(half_h + 0.1))
+    left, right = int(round(half_w - 0.1)), int(round(half_w + 0.1))
     return Letterbox((h0, w0), (new_h + top + bottom, new_w + left + right), (new_h, new_w), r,
                      top, bottom, left, right)
 

@@ -179,6 +179,8 @@ class YOLOv8Loss(nn.Module):
     (upstream returns ``loss_vec · B`` and the trainer backpropagates its sum).
     """
 
+    proj: torch.Tensor
+
     def __init__(self, nc: int = 1, box: float = 7.5, cls: float = 0.5, dfl: float = 1.5, topk: int = 10,
                  min_side: float = 16.0):
         super().__init__()

@@ -36,6 +36,8 @@ import torch
 from torch import nn
 
 from ..errors import InputError
+from .box_ops import box_iou
+from .letterbox import boxes_to_original
 
 MAX_WH = 7680.0  # upstream's class offset: boxes of different classes never overlap
 
@@ -82,8 +84,6 @@ class Detections:
 
     def to_original(self, letterboxes) -> "Detections":
         """Map boxes to original-image pixels with one :class:`Letterbox` per image (clipped)."""
-        from .letterbox import boxes_to_original
-
         if not isinstance(letterboxes, (list, tuple)):
             letterboxes = [letterboxes]
         if len(letterboxes) != len(self):
@@ -91,16 +91,6 @@ class Detections:
         boxes = torch.stack([boxes_to_original(self.boxes[i], lb) for i, lb in enumerate(letterboxes)])
         boxes = boxes * self.valid[..., None]
         return Detections(boxes, self.scores, self.labels, self.num, self.truncated, frame="original")
-
-
-def box_iou_matrix(boxes: torch.Tensor) -> torch.Tensor:
-    """Pairwise IoU ``(B, C, C)`` of xyxy boxes ``(B, C, 4)`` (0/0 gives NaN, which never suppresses)."""
-    x1, y1, x2, y2 = boxes.unbind(-1)
-    area = (x2 - x1) * (y2 - y1)
-    w = (torch.minimum(x2[:, :, None], x2[:, None, :]) - torch.maximum(x1[:, :, None], x1[:, None, :])).clamp(min=0)
-    h = (torch.minimum(y2[:, :, None], y2[:, None, :]) - torch.maximum(y1[:, :, None], y1[:, None, :])).clamp(min=0)
-    inter = w * h
-    return inter / (area[:, :, None] + area[:, None, :] - inter)
 
 
 class YOLOv8Postprocess(nn.Module):
@@ -149,7 +139,7 @@ class YOLOv8Postprocess(nn.Module):
         top_l = torch.gather(label, 1, top_i)
 
         nms_boxes = boxes if self.agnostic else boxes + (top_l.to(boxes.dtype) * MAX_WH)[..., None]
-        iou = box_iou_matrix(nms_boxes)
+        iou = box_iou(nms_boxes, nms_boxes)
         # candidate rank 0..C-1, computed from data so an exporter cannot fold a C×C constant into the file
         ar = torch.cumsum(top_i[0] * 0 + 1, 0) - 1
         later = ar[:, None] < ar[None, :]
@@ -220,5 +210,5 @@ class PostprocessExport(nn.Module):
         return self.post.tensors(raw)
 
 
-__all__ = ["Detections", "YOLOv8Postprocess", "PostprocessExport", "box_iou_matrix", "ONNX_INPUT_NAMES",
+__all__ = ["Detections", "YOLOv8Postprocess", "PostprocessExport", "ONNX_INPUT_NAMES",
            "ONNX_OUTPUT_NAMES", "MAX_WH"]

@@ -12,7 +12,7 @@ _LAZY = {
 
 def __getattr__(name):
     if name in _LAZY:
-        import importlib
+        import importlib  # lazy names: the ONNX Runtime runner must import without torch
 
         return getattr(importlib.import_module(_LAZY[name], __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

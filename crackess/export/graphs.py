@@ -9,6 +9,7 @@ from __future__ import annotations
 import collections
 import os
 
+import onnx
 import torch
 from torch import nn
 
@@ -73,8 +74,6 @@ def export_onnx(module: nn.Module, args: tuple, path: str | os.PathLike, input_n
 
 def graph_op_types(path: str | os.PathLike) -> collections.Counter:
     """Count the op types of an ONNX graph, including nested subgraphs."""
-    import onnx
-
     model = onnx.load(os.fspath(path), load_external_data=False)
     counts: collections.Counter = collections.Counter()
 

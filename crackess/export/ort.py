@@ -13,6 +13,7 @@ import os
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ..data.io import as_rgb_uint8
@@ -39,7 +40,7 @@ class OrtPipeline:
 
     def __init__(self, path: str | os.PathLike, providers: list[str] | None = None, threads: int | None = None,
                  resize: bool = False, min_crack_area: int = 16, merge_gap: int = 0):
-        import onnxruntime as ort
+        import onnxruntime as ort  # loaded when a session is made: importing the runner stays cheap
 
         p = Path(path)
         if not p.is_file():
@@ -94,7 +95,6 @@ class OrtPipeline:
             if not self.resize:
                 raise ImageError(f"this graph was exported for {self.height}x{self.width} images (H x W), got "
                                  f"{h0}x{w0}; export another size or pass resize=True")
-            import cv2
 
             img = cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_AREA)
             sx, sy = w0 / self.width, h0 / self.height
@@ -103,7 +103,6 @@ class OrtPipeline:
         timings = {"graph": time.perf_counter() - t}
         mask = out["mask"][0, 0] > 0.5
         if (h0, w0) != self.input_hw:
-            import cv2
 
             mask = cv2.resize(mask.astype(np.uint8), (w0, h0), interpolation=cv2.INTER_NEAREST).astype(bool)
         n = int(out["num_boxes"][0])

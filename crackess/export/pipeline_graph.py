@@ -33,14 +33,19 @@ from __future__ import annotations
 import contextlib
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
+import onnx
 import torch
+from onnx import helper, numpy_helper
 from torch import nn
 
-from ..errors import ExportError, InputError
+from .._checks import check_point_variant
 from .._files import ensure_writable_dir
+from ..errors import ExportError, InputError
+from ..pipeline.pipeline import Pipeline
 from .cmrm_graph import EXPORT_CC_ROUNDS
 from .graphs import export_onnx, graph_op_types
 from .ort import PIPELINE_INPUT, PIPELINE_OUTPUTS
@@ -122,10 +127,6 @@ def weights_to_fp16(path: str | os.PathLike, min_elements: int = 64) -> int:
     it, and TensorRT (``--fp16``) chooses the precision of the engine itself.
     Returns the number of converted initializers.
     """
-    import numpy as np
-    import onnx
-    from onnx import helper, numpy_helper
-
     model = onnx.load(os.fspath(path))
     graph = model.graph
     casts, keep = [], []
@@ -180,8 +181,6 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
     The file is written next to its final name and renamed into place, so a
     crash never leaves a half-written graph at ``path``.
     """
-    from ..pipeline.pipeline import Pipeline
-
     if not isinstance(pipeline, Pipeline):
         raise InputError(f"pipeline must be a crackess.Pipeline, got {type(pipeline).__name__}")
     for name, v in (("height", height), ("width", width)):
@@ -189,8 +188,7 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
             raise InputError(f"{name} must be an int in [32, {MAX_SIDE}], got {v!r}")
     points = pipeline.points if points is None else points
     max_boxes = pipeline.max_boxes if max_boxes is None else max_boxes
-    if points not in (0, 2, 4, 6):
-        raise InputError(f"points must be 0, 2, 4 or 6, got {points!r}")
+    points = check_point_variant(points)
     if upsample not in ("bilinear", "bicubic"):
         raise InputError(f"upsample must be 'bilinear' or 'bicubic', got {upsample!r}")
     if not isinstance(max_boxes, int) or not 1 <= max_boxes <= 256:
@@ -200,13 +198,12 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
         raise InputError(f"the output file must end in .onnx, got {path.name!r}")
     ensure_writable_dir(path.parent if str(path.parent) else Path("."))
 
-    pipe = Pipeline(pipeline.segmenter, pipeline.detector, pipeline.kernel_head, points, max_boxes=max_boxes,
-                    conf=pipeline.conf, iou=pipeline.iou, det_imgsz=pipeline.core.det_imgsz,
-                    fixed_kernel=pipeline.fixed_kernel, device="cpu", fallback=pipeline.fallback,
-                    max_downscale=pipeline.max_downscale, det_tile=pipeline.det_tile, hr_head=pipeline.hr_head,
-                    mask_threshold=pipeline.mask_threshold)
+    # the graph's own pipeline, from the caller's config: CPU, fp32, the tensor CMRM code (the only
+    # one a graph can hold), and the final mask only
+    cfg = replace(pipeline.config, points=points, max_boxes=max_boxes, device="cpu", precision="fp32",
+                  cmrm_engine="tensor", initial_mask=False)
+    pipe = Pipeline(pipeline.segmenter, pipeline.detector, pipeline.kernel_head, config=cfg, hr_head=pipeline.hr_head)
     pipe.core.dynamic_tiles = bool(dynamic_tiles)
-    pipe.core.keep_initial = False          # the graph returns the final mask only
     graph = PipelineGraph(pipe, height, width).eval()
     example = torch.full((1, 3, height, width), 114.0)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -217,8 +214,6 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
         if fp16:
             weights_to_fp16(tmp)
         if check:
-            import onnx
-
             try:
                 onnx.checker.check_model(os.fspath(tmp), full_check=True)
             except Exception as e:  # noqa: BLE001 - report as our error

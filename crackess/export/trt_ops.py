@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import os
 
+import onnx
+
 # Supported (Y) in both the 8.5 and the 10.x matrices, minus control flow and the data-dependent ops
 # other than NonZero.
 TRT_ALLOWED_OPS = frozenset("""
@@ -56,8 +58,6 @@ _CONST_INPUTS = {"TopK": (1,), "Slice": (3,), "Squeeze": (1,), "Unsqueeze": (1,)
 
 def check_trt_compatible(path: str | os.PathLike) -> list[str]:
     """Problems that would stop TensorRT 8.6 / 10.x from building ``path`` (empty list: none found)."""
-    import onnx
-
     model = onnx.load(os.fspath(path), load_external_data=False)
     g = model.graph
     consts = {i.name for i in g.initializer}

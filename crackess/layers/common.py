@@ -6,9 +6,13 @@ attribute name breaks loading of every existing file.
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from ..errors import InputError
 
 
 class LayerNorm2d(nn.Module):
@@ -70,22 +74,49 @@ class Conv2dBN(nn.Module):
     @torch.no_grad()
     def fused(self) -> nn.Conv2d:
         w, b = fold_bn(self.c.weight, None, self.bn)
-        c = self.c
-        conv = nn.Conv2d(c.in_channels, c.out_channels, c.kernel_size, c.stride, c.padding,
-                         dilation=c.dilation, groups=c.groups, bias=True)
-        conv.weight.copy_(w)
-        conv.bias.copy_(b)
-        return conv.to(c.weight.device)
+        return conv_with(self.c, w, b)
 
 
 @torch.no_grad()
 def fold_bn(weight: torch.Tensor, bias: torch.Tensor | None, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
     """Fold an eval-mode BatchNorm into the preceding conv's weight and bias."""
-    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    mean, var = bn.running_mean, bn.running_var
+    if mean is None or var is None or bn.weight is None or bn.bias is None:
+        raise InputError("only a BatchNorm with running statistics and affine terms can be folded")
+    scale = bn.weight / torch.sqrt(var + bn.eps)
     w = weight * scale.reshape(-1, *([1] * (weight.dim() - 1)))
-    b0 = bias if bias is not None else torch.zeros_like(bn.running_mean)
-    b = bn.bias + (b0 - bn.running_mean) * scale
+    b0 = bias if bias is not None else torch.zeros_like(mean)
+    b = bn.bias + (b0 - mean) * scale
     return w, b
 
 
-__all__ = ["LayerNorm2d", "MLP", "Conv2dBN", "fold_bn"]
+M = TypeVar("M", bound=nn.Module)
+
+
+def to_channels_last(module: M) -> M:
+    """``module`` with its 4-D weights channels-last, in place (oneDNN and cuDNN convolutions run
+    faster on that layout; the values are unchanged). Returns ``module``."""
+    module.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # torch's stubs omit it
+    return module
+
+
+def pair(v: int | tuple[int, ...]) -> tuple[int, int]:
+    """A conv's ``kernel_size``/``stride``/``dilation`` as the ``(h, w)`` pair ``nn.Conv2d`` takes."""
+    return (int(v), int(v)) if isinstance(v, int) else (int(v[0]), int(v[-1]))
+
+
+@torch.no_grad()
+def conv_with(conv: nn.Conv2d, weight: torch.Tensor, bias: torch.Tensor | None) -> nn.Conv2d:
+    """A plain ``nn.Conv2d`` with ``conv``'s geometry, device and dtype, holding ``weight`` and ``bias``
+    (a ConvLoRA ``conv`` gives a plain conv: its adapters are not carried over)."""
+    padding = conv.padding if isinstance(conv.padding, str) else pair(conv.padding)
+    out = nn.Conv2d(conv.in_channels, conv.out_channels, pair(conv.kernel_size), pair(conv.stride), padding,
+                    pair(conv.dilation), conv.groups, bias is not None, conv.padding_mode,
+                    device=conv.weight.device, dtype=conv.weight.dtype)
+    out.weight.copy_(weight)
+    if out.bias is not None and bias is not None:
+        out.bias.copy_(bias)
+    return out
+
+
+__all__ = ["LayerNorm2d", "MLP", "Conv2dBN", "fold_bn", "conv_with", "pair", "to_channels_last"]

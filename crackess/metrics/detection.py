@@ -51,7 +51,7 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _np(a: Any) -> np.ndarray:
     try:
-        import torch
+        import torch  # torch only for tensor inputs: the metrics run on NumPy arrays without it
 
         if isinstance(a, torch.Tensor):
             return a.detach().cpu().numpy()

@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, replace
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -269,7 +269,7 @@ def _measure_crop(inst: np.ndarray, index: int, box: np.ndarray, mm: float | Non
     m = CrackMeasurement(
         index=index,
         area_px=area,
-        bbox_xyxy=tuple(float(v) for v in box),
+        bbox_xyxy=cast("tuple[float, float, float, float]", tuple(float(v) for v in box)),  # box is one (4,) row
         length_px=length,
         max_width_px=float(widths.max()),
         mean_width_px=float(widths.mean()),

@@ -92,7 +92,7 @@ def scores_from_counts(tp: np.ndarray, fp: np.ndarray, fn: np.ndarray) -> np.nda
 
 def _to_numpy(a: Any, name: str) -> np.ndarray:
     try:
-        import torch
+        import torch  # torch only for tensor inputs: the metrics run on NumPy arrays without it
 
         if isinstance(a, torch.Tensor):
             return a.detach().cpu().numpy()

@@ -22,6 +22,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..detect.letterbox import PAD_VALUE, Letterbox, boxes_to_original, letterbox_params
+from ..detect.postprocess import YOLOv8Postprocess
+from ..errors import InputError
 from ..refine.crops import (
     boxes_to_crop_frame,
     crop_images,
@@ -33,7 +35,7 @@ from ..refine.crops import (
 )
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
-from ..segment.transforms import get_preprocess_shape, postprocess_masks
+from ..segment.transforms import boxes_to_model_frame, get_preprocess_shape, postprocess_masks
 from .precision import autocast
 
 FILL_LOGIT = -20.0  # logit of "certainly background" outside every box
@@ -264,7 +266,7 @@ class PipelineCore(nn.Module):
     """
 
     def __init__(self, segmenter: EdgeSAM, refiner: CrackMaskRefiner, detector: nn.Module | None = None,
-                 postprocess: nn.Module | None = None, det_imgsz: int = 640, det_tile: int = 0,
+                 postprocess: YOLOv8Postprocess | None = None, det_imgsz: int = 640, det_tile: int = 0,
                  seg_tile: int = 0, hr_head: nn.Module | None = None, tile_batch: int = 8,
                  precision: str = "fp32", dynamic_tiles: bool = True, keep_initial: bool = True):
         super().__init__()
@@ -286,16 +288,22 @@ class PipelineCore(nn.Module):
         return self.refiner.points
 
     def letterbox(self, image_hw: tuple[int, int]) -> Letterbox:
-        return letterbox_params(tuple(image_hw), self.det_imgsz, mode="rect")
+        return letterbox_params((int(image_hw[0]), int(image_hw[1])), self.det_imgsz, mode="rect")
+
+    def _detector(self) -> tuple[nn.Module, YOLOv8Postprocess]:
+        if self.detector is None or self.postprocess is None:
+            raise InputError("this pipeline has no detector: pass boxes=(K, 4) or build it with one")
+        return self.detector, self.postprocess
 
     def detect(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(1, 3, H, W)`` -> ``boxes (K, 4)`` original pixels (zeros in unused rows),
         ``scores (K,)`` descending (0 unused), ``valid (K,)`` bool (valid rows first)."""
         if self.det_tile > 0:
             return self.detect_sliced(image)
-        lb = self.letterbox(image.shape[-2:])
-        raw = self.detector(letterbox_tensor(image, lb))
-        boxes, scores, _, num, _ = self.postprocess.tensors(raw.float())
+        detector, post = self._detector()
+        lb = self.letterbox((int(image.shape[-2]), int(image.shape[-1])))
+        raw = detector(letterbox_tensor(image, lb))
+        boxes, scores, _, num, _ = post.tensors(raw.float())
         k = scores.shape[1]
         valid = torch.arange(k, device=scores.device) < num[0]
         boxes = boxes_to_original(boxes[0], lb) * valid[:, None].to(boxes.dtype)
@@ -318,14 +326,15 @@ class PipelineCore(nn.Module):
         crops = torch.cat([x[..., y0:y1, x0:x1] for x0, y0, x1, y1 in tiles], 0)     # (N, 3, t, t)
         if t != d:
             crops = F.interpolate(crops, size=(d, d), mode="bilinear", align_corners=False)
-        raw = self.detector(crops / 255.0).float()                                    # (N, 4 + nc, A)
+        detector, post = self._detector()
+        raw = detector(crops / 255.0).float()                                         # (N, 4 + nc, A)
         g = t / d
         off = torch.tensor([[x0, y0] for x0, y0, _, _ in tiles], dtype=raw.dtype, device=raw.device)
         xy = raw[:, 0:2] * g + off[:, :, None]
         raw = torch.cat([xy, raw[:, 2:4] * g, raw[:, 4:]], 1)
         n, c, a = raw.shape
         merged = raw.transpose(0, 1).reshape(1, c, n * a)
-        boxes, scores, _, num, _ = self.postprocess.tensors(merged)
+        boxes, scores, _, num, _ = post.tensors(merged)
         k = scores.shape[1]
         valid = torch.arange(k, device=scores.device) < num[0]
         x1, y1, x2, y2 = boxes[0].unbind(-1)
@@ -358,9 +367,9 @@ class PipelineCore(nn.Module):
         s, low = seg.img_size, seg.img_size // 4
         nh, nw = model_input_hw(h, w, s)
         emb_full = seg.image_encoder(seg.preprocess(resize_longest_tensor(image, s)))
-        sx, sy = nw / w, nh / h
-        scale = torch.tensor([sx, sy, sx, sy], device=boxes.device, dtype=boxes.dtype)
-        low_full, _ = seg.decode(emb_full, boxes=boxes * scale, multimask_output=False)   # (K, 1, L, L)
+        low_full, _ = seg.decode(emb_full, boxes=boxes_to_model_frame(boxes, (h, w), (nh, nw)),
+                                 multimask_output=False)                                  # (K, 1, L, L)
+        sx = nw / w
         rois = enlarge_boxes(boxes, (h, w))
         k, p = boxes.shape[0], self.points
         if p == 0:
@@ -412,8 +421,8 @@ class PipelineCore(nn.Module):
         full_map = None
         if p > 0:
             emb_full = seg.image_encoder(seg.preprocess(resize_longest_tensor(image, s)))
-            scale = torch.tensor([nw / w, nh / h, nw / w, nh / h], device=boxes.device, dtype=boxes.dtype)
-            low_full_k, _ = seg.decode(emb_full, boxes=boxes * scale, multimask_output=False)   # (K, 1, L, L)
+            low_full_k, _ = seg.decode(emb_full, boxes=boxes_to_model_frame(boxes, (h, w), (nh, nw)),
+                                       multimask_output=False)                            # (K, 1, L, L)
             if box_valid is not None:
                 low_full_k = torch.where(box_valid[:, None, None, None], low_full_k,
                                          low_full_k.new_tensor(FILL_LOGIT))
@@ -486,6 +495,8 @@ class PipelineCore(nn.Module):
         """``(H, W)`` logits of a tiled segmentation: the maximum over tiles, background outside
         every enlarged box."""
         maps = segd.tile_final if refined else segd.tile_initial
+        if maps is None or segd.tiles is None or segd.box_rois is None or segd.tile_valid is None:
+            raise InputError("paste_tiles needs a tiled segmentation (PipelineCore.segment_tiles)")
         tracing = torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
         if not tracing and segd.box_valid is None:
             return paste_tiles_windowed(maps, segd.tiles, self.segmenter.img_size, image_hw, segd.box_rois)

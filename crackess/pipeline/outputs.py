@@ -19,12 +19,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
+from .._files import atomic_write_bytes
 from ..data.io import read_image, write_png_atomic
 from ..errors import CrackessError, DataError, OutputError
-from .._files import atomic_write_bytes
 from .result import CrackResult
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
@@ -228,8 +229,6 @@ def write_summary(out: Path, rows: Iterable[dict]) -> None:
 
 def _summary_plot(rows: list[dict]) -> np.ndarray:
     """Histograms of cracks per image and of total crack length, drawn with OpenCV (no matplotlib needed)."""
-    import cv2
-
     ok = [r for r in rows if r.get("status") == "ok"]
     img = np.full((360, 900, 3), 255, np.uint8)
     cv2.putText(img, f"{len(ok)} images inspected, {len(rows) - len(ok)} failed", (20, 30),

@@ -18,18 +18,25 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
-
+from typing import Any
 
 import numpy as np
 import torch
 
-from .._checks import check_boxes, check_device, check_mask_threshold
+from .._checks import check_boxes, check_device
 from ..data.io import as_rgb_uint8
+from ..detect import YOLOv8, YOLOv8Postprocess
 from ..errors import CheckpointError, ImageError, InputError, PromptError
+from ..layers.common import to_channels_last
+from ..layers.lora import load_lora_adapters, merge_conv_lora
 from ..refine.kernel_head import KernelHead
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
+from ..segment.hr_head import HRMaskHead
+from ..weights import read_checkpoint
+from .config import PipelineConfig
 from .core import PipelineCore
 from .precision import check_precision
 from .result import Crack, CrackResult, measure_mask
@@ -85,65 +92,113 @@ class Pipeline:
             CMRM's point extraction stay fp32.
     """
 
-    def __init__(self, segmenter: EdgeSAM, detector=None, kernel_head: KernelHead | None = None, points: int = 4, *,
-                 max_boxes: int = 32, conf: float = 0.25, iou: float = 0.7, det_imgsz: int | None = None,
-                 fixed_kernel: int = 5, device: str | torch.device = "cpu", paste_chunk: int = 8,
-                 min_crack_area: int = 16, merge_gap: int = 0, fallback: str | None = None,
-                 max_downscale: float | None = 1.0, det_tile: int | None = None, hr_head=None,
-                 mask_threshold: float = 0.0, cmrm_engine: str = "auto", precision: str = "fp32",
-                 initial_mask: bool = True):
+    def __init__(self, segmenter: EdgeSAM, detector: YOLOv8 | None = None, kernel_head: KernelHead | None = None,
+                 points: int | None = None, *, config: PipelineConfig | None = None, hr_head: HRMaskHead | None = None,
+                 **settings: Any):
         if not isinstance(segmenter, EdgeSAM):
             raise InputError(f"segmenter must be an EdgeSAM, got {type(segmenter).__name__}")
-        if points not in (0, 2, 4, 6):
-            raise InputError(f"points must be 0, 2, 4 or 6, got {points!r}")
-        if max_boxes < 1:
-            raise InputError(f"max_boxes must be >= 1, got {max_boxes}")
-        self.device = check_device(device)
-        self.precision = check_precision(precision, self.device)
-        # The caller's segmenter stays as it is (training mode, adapters, device); the pipeline runs
-        # an inference copy with LoRA merged and conv+BN folded (`EdgeSAM.inference_copy`).
-        self.segmenter = segmenter
+        if config is not None and not isinstance(config, PipelineConfig):
+            raise InputError(f"config must be a PipelineConfig, got {type(config).__name__}")
+        if points is not None:
+            settings["points"] = points
+        unknown = sorted(set(settings) - set(PipelineConfig.field_names()))
+        if unknown:
+            raise InputError(f"unknown Pipeline setting(s) {unknown}; see crackess.PipelineConfig for the settings")
+        cfg = replace(config or PipelineConfig(), **settings)
+        if hr_head is not None and not isinstance(hr_head, HRMaskHead):
+            raise InputError(f"hr_head must be an HRMaskHead, got {type(hr_head).__name__}")
+        self.device = check_device(cfg.device)
+        check_precision(cfg.precision, self.device)
+        # The caller's modules stay as they are (training mode, adapters, device, layout); the
+        # pipeline runs inference copies: LoRA merged and conv+BN folded (`EdgeSAM.inference_copy`),
+        # the head's BatchNorm folded (`HRMaskHead.fused`; at full crop resolution it was a
+        # seventh of the time of a 16-box frame).
+        self.segmenter, self.hr_head = segmenter, hr_head
         infer = segmenter.inference_copy().to(self.device)
+        hr_infer = to_channels_last(hr_head.fused().to(self.device)) if hr_head is not None else None
         self.detector = detector.to(self.device).eval() if detector is not None else None
         self.kernel_head = kernel_head.to(self.device).eval() if kernel_head is not None else None
-        self.points = points
-        self.fixed_kernel = fixed_kernel
-        if fallback is None:
-            fallback = "initial" if max_downscale is None else "recrop"
-        self.refiner = CrackMaskRefiner(infer, points=points, kernel_head=self.kernel_head,
-                                        fixed_kernel=fixed_kernel, fallback=fallback, engine=cmrm_engine)
-        self.fallback = fallback
-        post = None
-        if self.detector is not None:
-            from ..detect import YOLOv8Postprocess
+        # the choices left open ("from the layout", "from the detector") are made once, here
+        if cfg.fallback is None:
+            cfg = replace(cfg, fallback="initial" if cfg.max_downscale is None else "recrop")
+        imgsz = cfg.det_imgsz or (getattr(self.detector, "imgsz", None) or 640)
+        if cfg.det_tile is None:
+            tile = int(getattr(self.detector, "tile", 0) or imgsz) if self.detector is not None else 0
+            cfg = replace(cfg, det_tile=tile)
+        self.config: PipelineConfig = cfg
+        self.refiner = CrackMaskRefiner(infer, points=cfg.points, kernel_head=self.kernel_head,
+                                        fixed_kernel=cfg.fixed_kernel, fallback=cfg.fallback or "recrop",
+                                        engine=cfg.cmrm_engine)
+        if hr_infer is not None and hr_infer.point_prompt is not None:
+            self.refiner.point_prompt = hr_infer.point_prompt
+        post = YOLOv8Postprocess(cfg.conf, cfg.iou, cfg.max_boxes) if self.detector is not None else None
+        md = cfg.max_downscale
+        seg_tile = 0 if md is None else max(32, int(round(segmenter.img_size * md)))
+        self.core = PipelineCore(infer, self.refiner, self.detector, post, imgsz, det_tile=int(cfg.det_tile or 0),
+                                 seg_tile=seg_tile, hr_head=hr_infer, precision=cfg.precision,
+                                 keep_initial=cfg.initial_mask)
 
-            post = YOLOv8Postprocess(conf, iou, max_boxes)
-        imgsz = det_imgsz or (getattr(self.detector, "imgsz", None) or 640)
-        if max_downscale is not None and not (isinstance(max_downscale, (int, float)) and 0.25 <= max_downscale <= 16):
-            raise InputError(f"max_downscale must be a number in [0.25, 16] or None, got {max_downscale!r}")
-        seg_tile = 0 if max_downscale is None else max(32, int(round(segmenter.img_size * max_downscale)))
-        if det_tile is None:
-            det_tile = int(getattr(self.detector, "tile", 0) or imgsz) if self.detector is not None else 0
-        if not isinstance(det_tile, int) or isinstance(det_tile, bool) or not 0 <= det_tile <= 8192:
-            raise InputError(f"det_tile must be an integer in [0, 8192] (0: whole frame), got {det_tile!r}")
-        if hr_head is not None:
-            from ..segment.hr_head import HRMaskHead
+    # The settings, read from the one config (``pipe.config``); change them by building a new
+    # pipeline from ``dataclasses.replace(pipe.config, ...)``.
+    @property
+    def points(self) -> int:
+        return self.config.points
 
-            if not isinstance(hr_head, HRMaskHead):
-                raise InputError(f"hr_head must be an HRMaskHead, got {type(hr_head).__name__}")
-        self.mask_threshold = check_mask_threshold(mask_threshold)
-        self.hr_head, self.max_downscale, self.det_tile = hr_head, max_downscale, det_tile
-        hr_infer = None
-        if hr_head is not None:
-            # BatchNorm folded: at full crop resolution it was a seventh of the pipeline's time
-            hr_infer = hr_head.fused().to(self.device).to(memory_format=torch.channels_last)
-            if hr_infer.point_prompt is not None:
-                self.refiner.point_prompt = hr_infer.point_prompt
-        self.core = PipelineCore(infer, self.refiner, self.detector, post, imgsz, det_tile=det_tile,
-                                 seg_tile=seg_tile, hr_head=hr_infer, precision=self.precision,
-                                 keep_initial=bool(initial_mask))
-        self.max_boxes, self.conf, self.iou, self.det_imgsz = max_boxes, conf, iou, det_imgsz
-        self.paste_chunk, self.min_crack_area, self.merge_gap = max(1, paste_chunk), min_crack_area, merge_gap
+    @property
+    def max_boxes(self) -> int:
+        return self.config.max_boxes
+
+    @property
+    def conf(self) -> float:
+        return self.config.conf
+
+    @property
+    def iou(self) -> float:
+        return self.config.iou
+
+    @property
+    def det_imgsz(self) -> int | None:
+        return self.config.det_imgsz
+
+    @property
+    def fixed_kernel(self) -> int:
+        return self.config.fixed_kernel
+
+    @property
+    def paste_chunk(self) -> int:
+        return self.config.paste_chunk
+
+    @property
+    def min_crack_area(self) -> int:
+        return self.config.min_crack_area
+
+    @property
+    def merge_gap(self) -> int:
+        return self.config.merge_gap
+
+    @property
+    def fallback(self) -> str:
+        return str(self.config.fallback)        # chosen at construction: never None here
+
+    @property
+    def max_downscale(self) -> float | None:
+        return self.config.max_downscale
+
+    @property
+    def det_tile(self) -> int:
+        return int(self.config.det_tile or 0)   # chosen at construction: never None here
+
+    @property
+    def mask_threshold(self) -> float:
+        return self.config.mask_threshold
+
+    @property
+    def precision(self) -> str:
+        return self.config.precision
+
+    @property
+    def initial_mask(self) -> bool:
+        return self.config.initial_mask
 
     @property
     def active_cmrm_engine(self) -> str:
@@ -161,19 +216,13 @@ class Pipeline:
         high-resolution mask head (``hr_head.pt``)."""
         seg = EdgeSAM.from_checkpoint(segmenter, img_size=img_size)
         if lora is not None:
-            from ..layers.lora import load_lora_adapters, merge_conv_lora
-
             load_lora_adapters(seg.image_encoder, lora)
             merge_conv_lora(seg.image_encoder)
         det = None
         if detector is not None:
-            from ..detect import YOLOv8
-
             det = YOLOv8.from_checkpoint(detector)
         head = KernelHead.from_checkpoint(kernel_head) if kernel_head is not None else None
         if hr_head is not None:
-            from ..segment.hr_head import HRMaskHead
-
             kw["hr_head"] = hr_head if isinstance(hr_head, HRMaskHead) else HRMaskHead.from_checkpoint(hr_head)
         return cls(seg, det, head, points, **kw)
 
@@ -189,14 +238,12 @@ class Pipeline:
         head = paths["kernel_head"] if paths["kernel_head"].exists() else None
         if "conf" not in kw:
             # the shipped detector carries the confidence threshold chosen for it on the val split
-            from ..weights import read_checkpoint
 
             conf = read_checkpoint(paths["detector"]).get("meta", {}).get("conf")
             if isinstance(conf, float) and 0 < conf < 1:
                 kw["conf"] = conf
         if "det_tile" not in kw:
             # and the tile size at which its training images' scale is matched (sliced detection)
-            from ..weights import read_checkpoint
 
             tile = read_checkpoint(paths["detector"]).get("meta", {}).get("tile")
             if isinstance(tile, int) and not isinstance(tile, bool) and 32 <= tile <= 8192:
@@ -205,7 +252,6 @@ class Pipeline:
             kw["hr_head"] = paths["hr_head"]
         if "mask_threshold" not in kw and paths["hr_head"].exists():
             # the logit threshold chosen for the shipped segmenter and head on validation frames
-            from ..weights import read_checkpoint
 
             thr = read_checkpoint(paths["hr_head"]).get("meta", {}).get("mask_threshold")
             if isinstance(thr, float) and -20 < thr < 20:

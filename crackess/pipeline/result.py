@@ -3,38 +3,36 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
+import cv2
 import numpy as np
 
+from ..data.boxes import label_cracks
 from ..errors import ImageError
+from ..metrics.measure import CrackMeasurement, measure_labels
 
 
-@dataclass
-class Crack:
-    """One crack instance of the final mask (original-image pixels).
+@dataclass(frozen=True)
+class Crack(CrackMeasurement):
+    """One crack instance of the final mask (original-image pixels): every field of
+    :class:`~crackess.metrics.CrackMeasurement` (lengths and widths in pixels, the ``*_mm``
+    fields when ``mm_per_px`` was given; definitions in ``docs/metrics.md``), plus its pixels.
 
-    ``mask`` is the instance's pixels inside ``bbox_xyxy`` (exclusive right and
-    bottom edges), as a bool array of the box's size. Lengths and widths are
-    in pixels; the ``*_mm`` fields are set when ``mm_per_px`` was given.
-    Definitions: ``docs/metrics.md``.
+    ``mask`` is the instance's pixels inside ``bbox_xyxy`` (exclusive right and bottom edges),
+    as a bool array of the box's size.
     """
 
-    index: int
-    bbox_xyxy: tuple[float, float, float, float]
-    mask: np.ndarray
-    area_px: int
-    length_px: float
-    max_width_px: float
-    mean_width_px: float
-    orientation_deg: float
-    length_mm: float | None = None
-    max_width_mm: float | None = None
-    mean_width_mm: float | None = None
+    mask: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool), repr=False, compare=False)
+
+    @classmethod
+    def from_measurement(cls, meas: CrackMeasurement, mask: np.ndarray) -> "Crack":
+        return cls(**{f.name: getattr(meas, f.name) for f in fields(CrackMeasurement)}, mask=mask)
 
     def to_dict(self) -> dict[str, Any]:
-        d = {k: v for k, v in asdict(self).items() if k != "mask"}
+        """The measurements as JSON-ready values (the mask is left out)."""
+        d = {f.name: getattr(self, f.name) for f in fields(CrackMeasurement)}
         d["bbox_xyxy"] = [float(v) for v in self.bbox_xyxy]
         return d
 
@@ -77,8 +75,6 @@ class CrackResult:
     def overlay(self, image: np.ndarray, alpha: float = 0.5, color: tuple[int, int, int] = (255, 40, 40),
                 boxes: bool = True) -> np.ndarray:
         """``(H, W, 3)`` uint8: the image blended with the mask (weighted combination), boxes drawn."""
-        import cv2
-
         img = np.asarray(image)
         if img.shape[:2] != self.mask.shape or img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
             raise ImageError(f"overlay needs the ({self.mask.shape[0]}, {self.mask.shape[1]}, 3) uint8 image the "
@@ -120,17 +116,12 @@ class CrackResult:
 def measure_mask(mask: np.ndarray, mm_per_px: float | None = None, min_area: int = 16,
                  merge_gap: int = 0) -> list[Crack]:
     """Split an ``(H, W)`` bool crack mask into instances and measure each (``docs/metrics.md``)."""
-    from ..data.boxes import label_cracks
-    from ..metrics.measure import measure_labels
-
     labels, n = label_cracks(mask, merge_gap=merge_gap, min_area=min_area)
     out = []
     for meas in measure_labels(labels, n, mm_per_px=mm_per_px):
         x0, y0, x1, y1 = (int(round(v)) for v in meas.bbox_xyxy)
         inst = labels[y0:y1, x0:x1] == meas.index
-        out.append(Crack(meas.index, meas.bbox_xyxy, inst, meas.area_px, meas.length_px, meas.max_width_px,
-                         meas.mean_width_px, meas.orientation_deg, meas.length_mm, meas.max_width_mm,
-                         meas.mean_width_mm))
+        out.append(Crack.from_measurement(meas, inst))
     return out
 
 

@@ -76,7 +76,7 @@ def crop_images(image: torch.Tensor, rois: torch.Tensor, size: int) -> torch.Ten
     the rest is 0 (callers pad with the model's mean colour by normalising
     afterwards and masking, see :func:`crop_valid_mask`).
     """
-    return _sample_stacked(image, _grid(rois, size, size, image.shape[-2:]), "bilinear")
+    return _sample_stacked(image, _grid(rois, size, size, (int(image.shape[-2]), int(image.shape[-1]))), "bilinear")
 
 
 def _sample_stacked(image: torch.Tensor, grid: torch.Tensor, mode: str) -> torch.Tensor:
@@ -117,7 +117,7 @@ def sample_into_crops(full: torch.Tensor, rois: torch.Tensor, size: int, out: in
     for the full image's low-res logits). Outside the map or the ROI the
     result is ``fill`` (use a negative logit for masks).
     """
-    grid = _grid(rois, size, out, full.shape[-2:], src_scale)
+    grid = _grid(rois, size, out, (int(full.shape[-2]), int(full.shape[-1])), src_scale)
     if full.shape[0] == 1:
         # (also for one ROI: a traced graph must not depend on how many ROIs it was traced with)
         return _sample_stacked(full - fill, grid, mode) + fill

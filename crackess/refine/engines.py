@@ -96,9 +96,9 @@ def _contour_points(eroded: np.ndarray, c: np.ndarray, y_off: int, min_area: flo
                 pts.append((cx, y + cy))
     else:
         at = [y + i * (h // n) for i in range(1, n)]
-        for cy, cx in zip(at, _slice_centres(eroded[at, x:x + w])):
-            if cx is not None:
-                pts.append((x + cx, cy))
+        for row, centre in zip(at, _slice_centres(eroded[at, x:x + w])):
+            if centre is not None:
+                pts.append((x + centre, row))
 
 
 def candidates_batch(tall: np.ndarray, min_area: float = DEFAULT_MIN_AREA,
@@ -163,14 +163,14 @@ def extract_prompts_opencv(m: torch.Tensor, m2: torch.Tensor, kernel: torch.Tens
     per = POINTS_PER_SET[points]
     a = ((m > 0.5) if m.dtype != torch.bool else m)[:, 0]
     b = ((m2 > 0.5) if m2.dtype != torch.bool else m2)[:, 0]
-    a, b = a.cpu().numpy().view(np.uint8), b.cpu().numpy().view(np.uint8)
-    h, w = a.shape[-2:]
+    an, bn = a.cpu().numpy().view(np.uint8), b.cpu().numpy().view(np.uint8)
+    h, w = an.shape[-2:]
     # diff then inter, eroded straight into the stacked image the contour search reads
     tall = np.zeros((2 * bsz, h + 1, w), np.uint8)
     for i in range(bsz):
         size = sizes[kidx[i]]
-        tall[i, :h] = erode_ellipse(a[i] & (1 - b[i]), size)
-        tall[bsz + i, :h] = erode_ellipse(a[i] & b[i], size)
+        tall[i, :h] = erode_ellipse(an[i] & (1 - bn[i]), size)
+        tall[bsz + i, :h] = erode_ellipse(an[i] & bn[i], size)
     rng = None
     if not deterministic:
         rng = np.random.default_rng(int(torch.randint(0, 2 ** 62, (1,), generator=generator)))

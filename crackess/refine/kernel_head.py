@@ -11,12 +11,21 @@ over the kernel bank; two ways to train it are in
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from ..errors import CheckpointError, InputError
+from ..weights import (
+    atomic_save,
+    extract_state_dict,
+    is_crackess_checkpoint,
+    load_state_dict_checked,
+    make_checkpoint,
+    read_checkpoint,
+)
 from .reference import KERNEL_SIZES
 
 
@@ -69,6 +78,8 @@ class KernelHead(nn.Module):
     intersection map ``M & M'``, resized to ``input_size``.
     """
 
+    sizes: torch.Tensor
+
     def __init__(self, in_channels: int = 2, width: int = 16, depths: tuple[int, ...] = (1, 1, 1, 1),
                  input_size: int = 128, hidden: tuple[int, int] = (128, 64), sizes: tuple[int, ...] = KERNEL_SIZES):
         super().__init__()
@@ -116,14 +127,10 @@ class KernelHead(nn.Module):
         return logits.argmax(-1)
 
     def save(self, path: str | os.PathLike, meta: dict | None = None) -> None:
-        from ..weights import atomic_save, make_checkpoint
-
         atomic_save(make_checkpoint("kernel-head", self.state_dict(), self.config, meta), path)
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike) -> "KernelHead":
-        from ..weights import extract_state_dict, is_crackess_checkpoint, load_state_dict_checked, read_checkpoint
-
         obj = read_checkpoint(path)
         if is_crackess_checkpoint(obj) and obj.get("arch") != "kernel-head":
             raise CheckpointError(f"{os.fspath(path)} is a crackess {obj.get('arch')!r} checkpoint, not a kernel head")
@@ -133,7 +140,8 @@ class KernelHead(nn.Module):
             extra = sorted(set(cfg) - known) if isinstance(cfg, dict) else type(cfg).__name__
             raise CheckpointError(f"{os.fspath(path)}: not a kernel-head config (unexpected {extra})")
         try:
-            head = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+            kw: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}
+            head = cls(**kw)
         except (TypeError, ValueError, RuntimeError) as e:
             raise CheckpointError(f"{os.fspath(path)}: bad kernel-head config {cfg!r}: {e}") from None
         load_state_dict_checked(head, extract_state_dict(obj, source=os.fspath(path)), model_name="KernelHead")

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .._checks import check_point_variant
 from ..errors import InputError
 from ..segment.edge_sam import EdgeSAM
 from .cmrm import CMRMPrompts, extract_prompts
@@ -72,8 +73,7 @@ class CrackMaskRefiner(nn.Module):
                  temperature: float = 1.0, capacity: int = 32, cc_iterations: int | None = None,
                  work_size: int = 256, fallback: str = "initial", engine: str = "auto"):
         super().__init__()
-        if points not in (0, 2, 4, 6):
-            raise InputError(f"points must be 0, 2, 4 or 6, got {points!r}")
+        points = check_point_variant(points)
         if fixed_kernel not in KERNEL_SIZES:
             raise InputError(f"fixed_kernel must be one of {KERNEL_SIZES}, got {fixed_kernel!r}")
         self.segmenter = segmenter
@@ -151,7 +151,7 @@ class CrackMaskRefiner(nn.Module):
             return self._mixture(crop_embeddings, crop_boxes, m_low, m, m2, logits, generator)
         kernel_arg = kernel_index
         soft = bool(self.soft and logits is not None)
-        if soft:
+        if soft and logits is not None:
             kernel_arg = torch.softmax(logits / self.temperature, dim=-1)
         if resolve_engine(self.engine, m.device, soft) == "opencv":
             prompts = extract_prompts_opencv(m, m2, kernel_arg, self.points, deterministic=self.deterministic,

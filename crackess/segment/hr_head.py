@@ -39,9 +39,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import CheckpointError, InputError
-from ..layers.common import LayerNorm2d, fold_bn
-from ..weights import extract_state_dict, is_crackess_checkpoint, load_state_dict_checked, make_checkpoint, \
-    read_checkpoint
+from ..layers.common import LayerNorm2d, conv_with, fold_bn
+from ..weights import (
+    atomic_save,
+    extract_state_dict,
+    is_crackess_checkpoint,
+    load_state_dict_checked,
+    make_checkpoint,
+    read_checkpoint,
+)
 
 ARCH = "crackess-hr-head"
 
@@ -52,7 +58,7 @@ def _cbr(cin: int, cout: int, dilation: int = 1) -> nn.Sequential:
 
 
 def hr_head_forward(image_feats: torch.Tensor, early_feats: torch.Tensor, up_logits: torch.Tensor,
-                    fuse: nn.Module, out: nn.Conv2d) -> torch.Tensor:
+                    fuse: nn.Sequential, out: nn.Conv2d) -> torch.Tensor:
     """The head's tensor core: fuse the three inputs and predict the residual (used by :class:`HRMaskHead`).
 
     ``fuse[0]``'s convolution reads the channel concatenation ``[image, early, up]``; it runs as
@@ -61,6 +67,8 @@ def hr_head_forward(image_feats: torch.Tensor, early_feats: torch.Tensor, up_log
     resolution that copy cost more than the convolution itself, in PyTorch and in ONNX Runtime).
     """
     first = fuse[0]
+    if not (isinstance(first, nn.Sequential) and isinstance(first[0], nn.Conv2d)):
+        raise InputError(f"the head's first fusion block must start with a Conv2d, got {first!r}"[:200])
     conv = first[0]
     parts = (image_feats, early_feats, up_logits)
     weights = conv.weight.split([t.shape[1] for t in parts], dim=1)
@@ -108,8 +116,10 @@ class PointMapPrompt(nn.Module):
         self.net = nn.Sequential(nn.Conv2d(2, 16, 3, stride=2, padding=1), LayerNorm2d(16), nn.GELU(),
                                  nn.Conv2d(16, 64, 3, stride=2, padding=1), LayerNorm2d(64), nn.GELU(),
                                  nn.Conv2d(64, embed_dim, 1))
-        nn.init.zeros_(self.net[-1].weight)
-        nn.init.zeros_(self.net[-1].bias)
+        last = self.net[-1]
+        assert isinstance(last, nn.Conv2d) and last.bias is not None
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
 
     def forward(self, points: torch.Tensor, labels: torch.Tensor, img_size: int) -> torch.Tensor:
         maps = render_point_maps(points, labels, img_size // 4, img_size, self.sigma)
@@ -143,6 +153,7 @@ class HRMaskHead(nn.Module):
         self.point_prompt = PointMapPrompt() if point_prompt else None
         # zero correction at the start: an untrained head is the plain bilinear upsampling
         nn.init.zeros_(self.out.weight)
+        assert self.out.bias is not None
         nn.init.zeros_(self.out.bias)
 
     def forward(self, image: torch.Tensor, early: torch.Tensor, low_res: torch.Tensor) -> torch.Tensor:
@@ -177,16 +188,13 @@ class HRMaskHead(nn.Module):
         keys differ, so it cannot be saved; ``self`` is left unchanged.
         """
         head = copy.deepcopy(self).eval()
-        for seq in [*head.image_branch, head.early_proj, *head.fuse]:
+        blocks: list[nn.Sequential] = [*head.image_branch, head.early_proj, *head.fuse]
+        for seq in blocks:
             conv, bn = seq[0], seq[1]
-            if not isinstance(bn, nn.BatchNorm2d):
+            if not (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d)):
                 continue
             w, b = fold_bn(conv.weight, conv.bias, bn)
-            new = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
-                            dilation=conv.dilation, groups=conv.groups, bias=True).to(w.device, w.dtype)
-            new.weight.copy_(w)
-            new.bias.copy_(b)
-            seq[0], seq[1] = new, nn.Identity()
+            seq[0], seq[1] = conv_with(conv, w, b), nn.Identity()
         return head
 
     # ------------------------------------------------------------------ weights
@@ -195,8 +203,6 @@ class HRMaskHead(nn.Module):
                 "point_prompt": self.point_prompt is not None}
 
     def save(self, path: str | os.PathLike, *, half: bool = False, meta: dict | None = None) -> None:
-        from ..weights import atomic_save
-
         if self.is_fused:
             raise CheckpointError("cannot save a fused HRMaskHead: its keys no longer match hr_head.pt files; "
                                   "save the head it was made from")
@@ -217,7 +223,7 @@ class HRMaskHead(nn.Module):
             cfg = obj.get("config") or {}
             if not isinstance(cfg, dict):
                 raise CheckpointError(f"{source}: config must be a mapping, got {type(cfg).__name__}")
-        kw = {}
+        kw: dict[str, Any] = {}
         for key in ("early_channels", "width"):
             if key in cfg:
                 v = cfg[key]

@@ -56,19 +56,21 @@ class SamPredictor:
                              f"{tuple(transformed_image.shape[-2:])}")
         self.reset_image()
         self.original_size = (int(original_image_size[0]), int(original_image_size[1]))
-        self.input_size = tuple(int(s) for s in transformed_image.shape[-2:])
+        self.input_size = (int(transformed_image.shape[-2]), int(transformed_image.shape[-1]))
         x = self.model.preprocess(transformed_image.to(self.model.device))
         self.features = self.model.image_encoder(x)
         self.is_image_set = True
 
     def get_image_embedding(self) -> torch.Tensor:
         """``(1, 256, 64, 64)`` embedding of the current image."""
-        self._need_image()
-        return self.features
+        features, _, _ = self._need_image()
+        return features
 
-    def _need_image(self) -> None:
-        if not self.is_image_set:
+    def _need_image(self) -> tuple[torch.Tensor, tuple[int, int], tuple[int, int]]:
+        """``(features, original_size, input_size)`` of the current image, or :class:`InputError`."""
+        if not self.is_image_set or self.features is None or self.original_size is None or self.input_size is None:
             raise InputError("no image set: call set_image(image) before predicting")
+        return self.features, self.original_size, self.input_size
 
     # ------------------------------------------------------------------ prompts
     def predict(self, point_coords: np.ndarray | None = None, point_labels: np.ndarray | None = None,
@@ -87,22 +89,22 @@ class SamPredictor:
         Returns:
             ``(masks (C, H, W), iou (C,), low_res (C, 256, 256))``.
         """
-        self._need_image()
+        _, original_size, _ = self._need_image()
         if point_coords is None and point_labels is None and box is None and mask_input is None:
             raise PromptError("no prompt given: pass point_coords/point_labels, box or mask_input")
         coords_t, labels_t, box_t, mask_t = None, None, None, None
         if point_coords is not None or point_labels is not None:
-            c, lab = check_points(point_coords, point_labels, self.original_size)
+            c, lab = check_points(point_coords, point_labels, original_size)
             if c.ndim != 2:
                 raise PromptError(f"point_coords must have shape (N, 2) for predict, got {c.shape}; "
                                   "use predict_batch for several prompt sets")
-            coords_t = self._t(apply_coords(c, self.original_size, self.model.img_size))[None]
+            coords_t = self._t(apply_coords(c, original_size, self.model.img_size))[None]
             labels_t = torch.as_tensor(lab, device=self.model.device)[None]
         if box is not None:
-            b = check_boxes(box, self.original_size, name="box")
+            b = check_boxes(box, original_size, name="box")
             if b.shape[0] != 1:
                 raise PromptError(f"predict takes one box, got {b.shape[0]}; use predict_batch for several")
-            box_t = self._t(apply_boxes(b, self.original_size, self.model.img_size))
+            box_t = self._t(apply_boxes(b, original_size, self.model.img_size))
         if mask_input is not None:
             mask_t = self._mask_tensor(mask_input, 1)
         masks, iou, low = self.predict_torch(coords_t, labels_t, box_t, mask_t, multimask_output, return_logits)
@@ -121,24 +123,24 @@ class SamPredictor:
         Returns:
             ``(masks (K, C, H, W), iou (K, C), low_res (K, C, 256, 256))``.
         """
-        self._need_image()
+        _, original_size, _ = self._need_image()
         if boxes is None and point_coords is None and point_labels is None:
             raise PromptError("no prompt given: pass boxes and/or point_coords with point_labels")
         k = None
         box_t = coords_t = labels_t = None
         if boxes is not None:
-            b = check_boxes(boxes, self.original_size)
+            b = check_boxes(boxes, original_size)
             k = b.shape[0]
-            box_t = self._t(apply_boxes(b, self.original_size, self.model.img_size))
+            box_t = self._t(apply_boxes(b, original_size, self.model.img_size))
         if point_coords is not None or point_labels is not None:
-            c, lab = check_points(point_coords, point_labels, self.original_size)
+            c, lab = check_points(point_coords, point_labels, original_size)
             if c.ndim == 2:
                 c, lab = c[None], lab[None]
             if c.ndim != 3:
                 raise PromptError(f"point_coords must have shape (K, N, 2), got {c.shape}")
             if k is not None and c.shape[0] != k:
                 raise PromptError(f"{k} boxes but {c.shape[0]} point sets: give one point set per box")
-            coords_t = self._t(apply_coords(c, self.original_size, self.model.img_size))
+            coords_t = self._t(apply_coords(c, original_size, self.model.img_size))
             labels_t = torch.as_tensor(lab, device=self.model.device)
         masks, iou, low = self.predict_torch(coords_t, labels_t, box_t, None, multimask_output, return_logits)
         return masks.cpu().numpy(), iou.cpu().numpy(), low.cpu().numpy()
@@ -153,11 +155,15 @@ class SamPredictor:
         ``mask_input (B, 1, 256, 256)``. Returns masks ``(B, C, H, W)`` in the
         original frame, iou ``(B, C)`` and low-res logits ``(B, C, 256, 256)``.
         """
-        self._need_image()
-        points = (point_coords, point_labels) if point_coords is not None else None
-        low, iou = self.model.decode(self.features, points=points, boxes=boxes, mask_input=mask_input,
+        features, original_size, input_size = self._need_image()
+        points: tuple[torch.Tensor, torch.Tensor] | None = None
+        if point_coords is not None:
+            if point_labels is None:
+                raise PromptError("point_coords and point_labels must be given together")
+            points = (point_coords, point_labels)
+        low, iou = self.model.decode(features, points=points, boxes=boxes, mask_input=mask_input,
                                      multimask_output=multimask_output)
-        masks = postprocess_masks(low, self.input_size, self.original_size, self.model.img_size)
+        masks = postprocess_masks(low, input_size, original_size, self.model.img_size)
         if not return_logits:
             masks = masks > self.model.mask_threshold
         return masks, iou, low

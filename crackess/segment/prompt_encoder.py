@@ -8,6 +8,7 @@ pixel-centre shift that this module applies itself.
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 from torch import nn
@@ -21,6 +22,8 @@ class PositionEmbeddingRandom(nn.Module):
     ``positional_encoding_gaussian_matrix`` is a persistent buffer (2 x
     C/2) and must come from the checkpoint.
     """
+
+    positional_encoding_gaussian_matrix: torch.Tensor
 
     def __init__(self, num_pos_feats: int = 128, scale: float = 1.0):
         super().__init__()
@@ -60,8 +63,8 @@ class PromptEncoder(nn.Module):
                  input_image_size: tuple[int, int] = (1024, 1024), mask_in_chans: int = 16):
         super().__init__()
         self.embed_dim = embed_dim
-        self.input_image_size = tuple(input_image_size)
-        self.image_embedding_size = tuple(image_embedding_size)
+        self.input_image_size = cast("tuple[int, int]", tuple(input_image_size))
+        self.image_embedding_size = cast("tuple[int, int]", tuple(image_embedding_size))
         self.pe_layer = PositionEmbeddingRandom(embed_dim // 2)
         self.num_point_embeddings = 4
         self.point_embeddings = nn.ModuleList(nn.Embedding(1, embed_dim) for _ in range(4))
@@ -77,6 +80,10 @@ class PromptEncoder(nn.Module):
             nn.Conv2d(mask_in_chans, embed_dim, kernel_size=1),
         )
         self.no_mask_embed = nn.Embedding(1, embed_dim)
+
+    def _point_weight(self, i: int) -> torch.Tensor:
+        """``(1, C)`` weight of point embedding ``i`` (0 negative, 1 positive, 2/3 box corners)."""
+        return cast(nn.Embedding, self.point_embeddings[i]).weight
 
     def get_dense_pe(self) -> torch.Tensor:
         """Positional encoding of the image embedding grid, ``(1, C, 64, 64)``."""
@@ -99,14 +106,14 @@ class PromptEncoder(nn.Module):
         is_pad = (lab == -1).to(pe.dtype)
         pe = pe * (1.0 - is_pad) + is_pad * self.not_a_point_embed.weight
         for i in range(self.num_point_embeddings):
-            pe = pe + (lab == i).to(pe.dtype) * self.point_embeddings[i].weight
+            pe = pe + (lab == i).to(pe.dtype) * self._point_weight(i)
         return pe
 
     def embed_boxes(self, boxes: torch.Tensor) -> torch.Tensor:
         """``(B, 4)`` XYXY -> ``(B, 2, C)`` corner tokens."""
         corners = (boxes + 0.5).reshape(-1, 2, 2)
         pe = self.pe_layer.forward_with_coords(corners, self.input_image_size)
-        corner_embed = torch.cat([self.point_embeddings[2].weight, self.point_embeddings[3].weight], dim=0)
+        corner_embed = torch.cat([self._point_weight(2), self._point_weight(3)], dim=0)
         return pe + corner_embed.unsqueeze(0)
 
     def embed_masks(self, masks: torch.Tensor) -> torch.Tensor:
@@ -122,7 +129,7 @@ class PromptEncoder(nn.Module):
         else the boxes, else the masks, else 1.
         """
         bs = self._batch_size(points, boxes, masks)
-        ref = self.point_embeddings[0].weight
+        ref = self._point_weight(0)
         sparse = ref.new_empty((bs, 0, self.embed_dim))
         if points is not None:
             coords, labels = points

@@ -28,7 +28,7 @@ def resize_longest_side(image: np.ndarray, long_side: int = 1024) -> np.ndarray:
     new_h, new_w = get_preprocess_shape(image.shape[0], image.shape[1], long_side)
     if (new_h, new_w) == image.shape[:2]:
         return image.copy()
-    return np.asarray(Image.fromarray(image).resize((new_w, new_h), Image.BILINEAR))
+    return np.asarray(Image.fromarray(image).resize((new_w, new_h), Image.Resampling.BILINEAR))
 
 
 def apply_coords(coords: np.ndarray, original_size: tuple[int, int], long_side: int = 1024) -> np.ndarray:
@@ -44,6 +44,14 @@ def apply_coords(coords: np.ndarray, original_size: tuple[int, int], long_side: 
 def apply_boxes(boxes: np.ndarray, original_size: tuple[int, int], long_side: int = 1024) -> np.ndarray:
     """Map ``(K, 4)`` XYXY boxes from the original to the model frame."""
     return apply_coords(np.asarray(boxes, dtype=np.float64).reshape(-1, 2, 2), original_size, long_side).reshape(-1, 4)
+
+
+def boxes_to_model_frame(boxes: torch.Tensor, image_hw: tuple[int, int], input_hw: tuple[int, int]) -> torch.Tensor:
+    """``(K, 4)`` XYXY boxes from the original frame (``image_hw``) to the model frame, where the
+    image is resized to ``input_hw`` (the tensor counterpart of :func:`apply_boxes`; traceable)."""
+    (h, w), (nh, nw) = image_hw, input_hw
+    scale = torch.tensor([nw / w, nh / h, nw / w, nh / h], device=boxes.device, dtype=boxes.dtype)
+    return boxes * scale
 
 
 def postprocess_masks(low_res: torch.Tensor, input_size: tuple[int, int], original_size: tuple[int, int],

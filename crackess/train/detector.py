@@ -23,11 +23,12 @@ import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Generic, Sequence, TypeVar
 
 import numpy as np
 import torch
 from torch import nn
+from tqdm import tqdm
 
 from ..data.augment import ColorJitter, Compose, PaintedMarkings, RandomFlip, RandomRot90
 from ..data.boxes import negative_boxes
@@ -201,11 +202,14 @@ def _collate(items):
 # --------------------------------------------------------------------------- helpers
 
 
-class ModelEMA:
+_M = TypeVar("_M", bound=nn.Module)
+
+
+class ModelEMA(Generic[_M]):
     """Exponential moving average of the weights; decay ramps up as ``1 - exp(-updates / tau)``."""
 
-    def __init__(self, model: nn.Module, decay: float = 0.9999, tau: float = 2000.0, updates: int = 0):
-        self.ema = copy.deepcopy(model).eval().requires_grad_(False)
+    def __init__(self, model: _M, decay: float = 0.9999, tau: float = 2000.0, updates: int = 0):
+        self.ema: _M = copy.deepcopy(model).eval().requires_grad_(False)
         self.decay, self.tau, self.updates = decay, tau, updates
 
     @torch.no_grad()
@@ -221,7 +225,8 @@ class ModelEMA:
 
 
 def _param_groups(model: nn.Module, weight_decay: float):
-    decay, no_decay = [], []
+    decay: list[nn.Parameter] = []
+    no_decay: list[nn.Parameter] = []
     for m in model.modules():
         for name, p in m.named_parameters(recurse=False):
             if not p.requires_grad:
@@ -250,8 +255,6 @@ def evaluate_detector(model: YOLOv8, specs: Sequence[str], imgsz: int, limit: in
     model.eval()
     it = range(n)
     if progress:
-        from tqdm import tqdm
-
         it = tqdm(it, desc="val", leave=False)
     for i in it:
         s = ds[i]
@@ -337,14 +340,11 @@ def train_detector(cfg: DetectorTrainConfig, resume: str | os.PathLike | None = 
         gen.manual_seed(cfg.seed * 1000 + epoch)
         loader = torch.utils.data.DataLoader(ds, batch_size=cfg.batch, shuffle=True, generator=gen,
                                              num_workers=cfg.workers, collate_fn=_collate, drop_last=False)
-        bar = loader
-        if cfg.progress:
-            from tqdm import tqdm
-
-            bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=True, dynamic_ncols=True)
+        bar = (tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=True, dynamic_ncols=True)
+               if cfg.progress else None)
         sums = np.zeros(4)
         n_b = 0
-        for images, boxes, _ in bar:
+        for images, boxes, _ in (loader if bar is None else bar):
             if cfg.max_steps is not None and step >= cfg.max_steps:
                 break
             for g in opt.param_groups:
@@ -361,7 +361,7 @@ def train_detector(cfg: DetectorTrainConfig, resume: str | os.PathLike | None = 
             losses.append(float(sum(v)))
             sums += np.array([sum(v), *v])
             n_b += 1
-            if cfg.progress:
+            if bar is not None:
                 bar.set_postfix(loss=f"{sum(v):.3f}", box=f"{v[0]:.3f}", cls=f"{v[1]:.3f}", dfl=f"{v[2]:.3f}")
         if n_b == 0:
             break
@@ -372,7 +372,8 @@ def train_detector(cfg: DetectorTrainConfig, resume: str | os.PathLike | None = 
         ap = metrics.get("ap50")
         fit = ap if ap is not None and not math.isnan(ap) else -1.0
         mean = sums / n_b
-        rec = EpochRecord(epoch, n_b, *[float(x) for x in mean], ap, metrics.get("recall"), time.time() - t0)
+        loss, box, cls, dfl = (float(x) for x in mean)
+        rec = EpochRecord(epoch, n_b, loss, box, cls, dfl, ap, metrics.get("recall"), time.time() - t0)
         history.append(rec)
         if cfg.progress:
             msg = f"epoch {epoch + 1}: loss {mean[0]:.4f}"

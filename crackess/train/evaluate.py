@@ -12,13 +12,15 @@ from __future__ import annotations
 import platform
 import time
 from dataclasses import asdict, dataclass
-from typing import Any, Callable
+from typing import Any, Callable, cast
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from ..data.boxes import gt_box_prompts
+from ..detect import YOLOv8Postprocess
+from ..detect.predict import detect_image
 from ..errors import InputError
 from ..metrics.segmentation import SegMetrics, SegReport
 from ..segment.edge_sam import EdgeSAM
@@ -74,9 +76,6 @@ def gt_prompts(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 def detector_prompts(detector, conf: float = 0.25, iou: float = 0.7, max_boxes: int = 32) -> PromptFn:
     """Prompts from a YOLOv8 detector: its boxes in image pixels (the self-prompting protocol)."""
-    from ..detect import YOLOv8Postprocess
-    from ..detect.predict import detect_image
-
     post = YOLOv8Postprocess(conf=conf, iou=iou, max_det=max_boxes)
 
     def fn(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -114,7 +113,7 @@ def evaluate_segmenter(model: EdgeSAM, dataset, *, prompt_fn: PromptFn | None = 
         else:
             pred.set_image(sample.image)
             masks, _, _ = pred.predict_batch(boxes=boxes, multimask_output=False)
-            out = masks[:, 0].any(axis=0)
+            out = cast(np.ndarray, masks[:, 0].any(axis=0))
         elapsed += time.perf_counter() - t0
         metrics.update(out, sample.mask)
     model.train(was_training)

@@ -13,12 +13,14 @@ atomically; ``--resume`` continues from ``last.pt``.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Sequence
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -27,19 +29,30 @@ from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
-from ..data.augment import default_train_augment
+from ..data.augment import Compose, RandomScaleCrop, default_train_augment
 from ..data.boxes import gt_box_prompts, jitter_boxes, negative_box
 from ..data.datasets import open_dataset
-from ..errors import CheckpointError, InputError
-from ..layers.lora import inject_conv_lora, lora_parameter_count, trainable_parameter_count
+from ..errors import CheckpointError, InputError, PromptError
+from ..layers.lora import inject_conv_lora, lora_config, lora_parameter_count, trainable_parameter_count
 from ..refine.reference import KERNEL_SIZES
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
+from ..segment.hr_head import HRMaskHead
 from ..segment.transforms import get_preprocess_shape, resize_longest_side
-from ..weights import make_checkpoint, read_checkpoint
-from .common import DistInfo, MetricsLog, check_probabilities, cleanup_distributed, prepare_run_dir, \
-    save_training_state, seed_everything, setup_distributed
+from ..weights import atomic_save, atomic_write_bytes, make_checkpoint, read_checkpoint
+from .common import (
+    DistInfo,
+    MetricsLog,
+    check_probabilities,
+    cleanup_distributed,
+    prepare_run_dir,
+    save_training_state,
+    seed_everything,
+    setup_distributed,
+)
+from .evaluate import evaluate_segmenter
 from .losses import DiceFocalLoss
+from .prompt_sampling import oracle_points, sample_error_points
 
 MODES = ("lora", "full", "decoder")
 
@@ -191,8 +204,6 @@ def make_batch(items, model: EdgeSAM, seed: int, epoch: int, jitter: bool, devic
 
 
 def cv2_resize_area(a: np.ndarray, w: int, h: int) -> np.ndarray:
-    import cv2
-
     if a.shape == (h, w):
         return a
     return cv2.resize(a, (w, h), interpolation=cv2.INTER_AREA)
@@ -229,8 +240,6 @@ class SegmenterForTraining(nn.Module):
     def forward(self, images: torch.Tensor, boxes: torch.Tensor, points: torch.Tensor | None = None,
                 point_labels: torch.Tensor | None = None, targets: torch.Tensor | None = None,
                 generator: torch.Generator | None = None) -> list[torch.Tensor]:
-        from .prompt_sampling import sample_error_points
-
         if self.hr_head is not None:
             emb, early = self.model.image_encoder.forward_with_early(images)
         else:
@@ -239,6 +248,8 @@ class SegmenterForTraining(nn.Module):
         if points is None:
             points = images.new_zeros(b, 0, 2)
             point_labels = torch.zeros(b, 0, dtype=torch.long, device=images.device)
+        elif point_labels is None:
+            raise PromptError("point_coords and point_labels must be given together")
         outs = []
         rounds = self.point_rounds if targets is not None else 0
         for r in range(rounds + 1):
@@ -257,6 +268,7 @@ class SegmenterForTraining(nn.Module):
             if r == 0:
                 m2_low = low
             if r < rounds:
+                assert targets is not None  # rounds > 0 only when targets are given
                 pt, lb = sample_error_points(up.detach(), targets, generator=generator)
                 points = torch.cat([points, pt], 1)
                 point_labels = torch.cat([point_labels, lb], 1)
@@ -301,7 +313,7 @@ def build_model(cfg: SegmenterTrainConfig, log) -> tuple[EdgeSAM, dict[str, int]
         raise InputError(f"mode must be one of {MODES}, got {cfg.mode!r}")
     if cfg.checkpoint:
         model = EdgeSAM.from_checkpoint(cfg.checkpoint, img_size=cfg.img_size)
-        if hasattr(model.image_encoder, "_lora_config"):
+        if lora_config(model.image_encoder) is not None:
             raise CheckpointError("the starting checkpoint already has ConvLoRA adapters; pass the base model")
     else:
         model = EdgeSAM(img_size=cfg.img_size)
@@ -333,7 +345,6 @@ def build_hr_head(cfg: SegmenterTrainConfig):
     """The high-resolution mask head to train with the segmenter (``None`` unless asked for)."""
     if not (cfg.hr_head or cfg.hr_checkpoint):
         return None
-    from ..segment.hr_head import HRMaskHead
 
     head = HRMaskHead.from_checkpoint(cfg.hr_checkpoint) if cfg.hr_checkpoint else HRMaskHead()
     for p in head.parameters():
@@ -386,7 +397,7 @@ def train_segmenter(cfg: SegmenterTrainConfig) -> dict[str, Any]:
 
 
 def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
-    import torch.distributed as dist
+    import torch.distributed as dist  # only under torchrun: a plain run never initialises it
 
     log = (lambda msg: print(msg, flush=True)) if dinfo.is_main else (lambda msg: None)
     out = prepare_run_dir(cfg.out) if dinfo.is_main else Path(cfg.out)
@@ -439,8 +450,8 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
             net, device_ids=[dinfo.device.index] if dinfo.device.type == "cuda" else None,
             find_unused_parameters=cfg.mode == "full" or bool(cfg.point_prompts),
         )
-    sampler = DistributedSampler(_Indexed(train_ds), num_replicas=dinfo.world_size, rank=dinfo.rank,
-                                 shuffle=True, seed=cfg.seed, drop_last=True)
+    sampler: DistributedSampler[int] = DistributedSampler(_Indexed(train_ds), num_replicas=dinfo.world_size,
+                                                          rank=dinfo.rank, shuffle=True, seed=cfg.seed, drop_last=True)
     loader = DataLoader(_Indexed(train_ds), batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers,
                         collate_fn=_collate, drop_last=True)
     if len(loader) == 0:
@@ -482,10 +493,6 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
             bar.update(1)
         bar.close()
         if cfg.log_seen:
-            import json
-
-            from ..weights import atomic_write_bytes
-
             atomic_write_bytes(Path(cfg.out) / f"seen_rank{dinfo.rank}_epoch{epoch}.json", json.dumps(seen_idx).encode())
         train_loss = loss_sum / max(steps, 1)
         if dinfo.distributed:
@@ -497,8 +504,6 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
         if val_ds is not None and dinfo.is_main and (cfg.native_crops or hr is not None):
             row.update(validate_crops(model, hr, val_ds, cfg, dinfo.device))
         elif val_ds is not None and dinfo.is_main:
-            from .evaluate import evaluate_segmenter
-
             rep = evaluate_segmenter(model, val_ds, max_images=cfg.max_val, progress=False)
             row.update({f"val_{k}": v for k, v in rep.flat().items()})
         val_dice = row.get("val_dice_per_image", -train_loss)
@@ -512,11 +517,10 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
             if hr is not None:
                 hr.save(out / "hr_head_last.pt", meta={"epoch": epoch})
             if improved:
-                from ..weights import atomic_save
-
                 atomic_save(ckpt, best_path)
                 if hr is not None:
                     hr.save(out / "hr_head_best.pt", meta={"epoch": epoch})
+            assert metrics_log is not None  # the main rank always has one
             metrics_log.append(row)
             log(f"epoch {epoch + 1}/{cfg.epochs}: loss {train_loss:.4f}" +
                 (f", val dice {row['val_dice_per_image']:.4f} (per image) / {row['val_dice_pooled']:.4f} (pooled)"
@@ -529,10 +533,6 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
     summary = {"epochs_run": len(history), "history": history, "counts": counts, "best_val_dice": best,
                "out": str(out)}
     if dinfo.is_main:
-        import json
-
-        from ..weights import atomic_write_bytes
-
         atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=1, default=str).encode())
     return summary
 
@@ -541,8 +541,6 @@ def _transforms(cfg: SegmenterTrainConfig):
     """Train and val transforms. With ``native_crops`` every sample is an ``img_size`` window at
     (near) the image's own scale (train: scale jitter 0.75..1.33; val: scale 1, seeded windows), so
     the model learns cracks at the width it will see in the pipeline's native-scale tiles."""
-    from ..data.augment import Compose, RandomScaleCrop
-
     if not cfg.native_crops:
         return (default_train_augment(markings=cfg.markings) if cfg.augment else None), None
     train = default_train_augment(cfg.img_size, markings=cfg.markings) if cfg.augment else \
@@ -555,15 +553,14 @@ def validate_crops(model: EdgeSAM, hr, val_ds, cfg: SegmenterTrainConfig, device
                    ) -> dict[str, float]:
     """Per-crop Dice on val windows: the box alone, and the box plus ``points`` oracle points drawn
     from the ground-truth errors of the box-only mask (does the decoder listen to points?)."""
-    from .prompt_sampling import oracle_points
-
     was = model.training
     model.eval()
     if hr is not None:
         hr.eval()
     n = len(val_ds) if cfg.max_val is None else min(cfg.max_val, len(val_ds))
     gen = torch.Generator(device=device).manual_seed(1234)
-    dice_box, dice_orc = [], []
+    dice_box: list[float] = []
+    dice_orc: list[float] = []
     net = SegmenterForTraining(model, hr, 0)
     for i in range(n):
         batch = make_batch([(i, val_ds[i])], model, cfg.seed, 0, False, device)
@@ -607,9 +604,9 @@ def _load_trainable(model: EdgeSAM, sd: dict[str, torch.Tensor]) -> None:
 
 
 def _checkpoint(model: EdgeSAM, cfg: SegmenterTrainConfig, counts: dict, epoch: int) -> dict[str, Any]:
-    config = {"upsample_mode": model.image_encoder.upsample_mode, "img_size": model.img_size}
-    if getattr(model.image_encoder, "_lora_config", None):
-        config["lora"] = dict(model.image_encoder._lora_config)
+    config: dict[str, Any] = {"upsample_mode": model.image_encoder.upsample_mode, "img_size": model.img_size}
+    if lora_config(model.image_encoder):
+        config["lora"] = lora_config(model.image_encoder)
     data = cfg.data if isinstance(cfg.data, (str, list, tuple)) else repr(cfg.data)
     meta = {"epoch": epoch, "mode": cfg.mode, "data": data, "counts": counts}
     return make_checkpoint("edgesam", model.state_dict(), config, meta)
