@@ -16,8 +16,8 @@ ROOT = Path(__file__).resolve().parents[1] / "crackess"
 
 # The stages in data-flow order: a package may import only from its own rank or an earlier one.
 RANK = {
-    "errors": 0, "_version": 0, "_files": 1, "weights": 2, "data": 3, "_checks": 4, "metrics": 4, "layers": 5,
-    "detect": 6, "segment": 6, "refine": 7, "pipeline": 8, "train": 8, "distributed": 9, "export": 9,
+    "errors": 0, "_version": 0, "_files": 1, "checkpoints": 2, "data": 3, "_checks": 4, "metrics": 4, "layers": 5,
+    "detect": 6, "segment": 6, "refine": 7, "pipeline": 8, "train": 8, "inspect": 9, "export": 9,
     "cli": 10, "bench": 10, "__main__": 11, "<root>": 11,
 }
 
@@ -194,3 +194,11 @@ def test_lazy_public_names_are_visible_to_type_checkers(name):
     seen = {a.asname or a.name for n in ast.walk(tree) if isinstance(n, ast.If) and "TYPE_CHECKING" in ast.unparse(n.test)
             for c in ast.walk(n) if isinstance(c, ast.ImportFrom) for a in c.names}
     assert name in seen
+
+
+def test_one_docstring_style():
+    """``Args:`` / ``Returns:`` everywhere (not ``Arguments:`` or NumPy-style ``Parameters``)."""
+    bad = [f"{f.relative_to(ROOT.parent)}:{i + 1}" for f, _ in MODULES.values()
+           for i, line in enumerate(f.read_text(encoding="utf-8").splitlines())
+           if line.strip() in ("Arguments:", "Parameters", "Parameters:", "----------")]
+    assert not bad, bad

@@ -22,7 +22,7 @@ from .._version import __version__
 from ..data.datasets import default_data_roots
 from ..data.io import read_mask
 from ..errors import DataError, InputError
-from ..weights import atomic_write_bytes
+from ..checkpoints import atomic_write_bytes
 
 # ----------------------------------------------------------------------------- arguments
 

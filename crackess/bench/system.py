@@ -18,7 +18,7 @@ from .._files import atomic_write_bytes
 from ..data.datasets import open_dataset
 from ..detect import YOLOv8
 from ..errors import InputError
-from ..pipeline.pipeline import Pipeline
+from ..pipeline.chain import Pipeline
 from ..refine.kernel_head import KernelHead
 from ..segment import EdgeSAM
 from .common import write_json

@@ -31,7 +31,7 @@ def run(args) -> int:
     from ..data.datasets import open_dataset
     from ..segment import EdgeSAM
     from ..train.evaluate import evaluate_segmenter
-    from ..weights import atomic_write_bytes
+    from ..checkpoints import atomic_write_bytes
 
     if args.segmenter:
         model = EdgeSAM.from_checkpoint(args.segmenter, img_size=args.img_size)

@@ -1,7 +1,7 @@
 """``crackess inspect FOLDER --out DIR``: resumable batch inspection of a whole folder.
 
 Under ``torchrun`` (or with ``--rank``/``--world-size``) the folder is split
-across processes; see :mod:`crackess.distributed` and docs/reliability.md.
+across processes; see :mod:`crackess.inspect.distributed` and docs/reliability.md.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     # imported when the command runs: `crackess --help` and the other commands start without it
-    from ..distributed import finish, inspect_sharded, local_device, resolve_shard
+    from ..inspect.distributed import finish, inspect_sharded, local_device, resolve_shard
 
     shard = resolve_shard(args.rank, args.world_size)
     try:

@@ -23,7 +23,7 @@ def run(args) -> int:
 
     from ..data.io import read_image
     from ..errors import CrackessError, OutputError
-    from ..pipeline.outputs import write_result
+    from ..inspect.folder import write_result
 
     pipe = build_pipeline(args)
     failed = 0

@@ -46,7 +46,7 @@ def run_pack(args) -> int:
     from ..errors import InputError
     from ..refine.kernel_head import KernelHead
     from ..segment import EdgeSAM
-    from ..weights import atomic_save, ensure_writable_dir, make_checkpoint, read_checkpoint
+    from ..checkpoints import atomic_save, ensure_writable_dir, make_checkpoint, read_checkpoint
 
     # every setting is checked before anything is written, so a bad flag leaves no half-packed folder
     if args.conf is not None and not 0.0 < args.conf < 1.0:
@@ -90,8 +90,8 @@ def run_info(args) -> int:
     # imported when the command runs: `crackess --help` and the other commands start without it
     from pathlib import Path
 
-    from ..pipeline.pipeline import WEIGHTS_DIR
-    from ..weights import read_checkpoint
+    from ..pipeline.chain import WEIGHTS_DIR
+    from ..checkpoints import read_checkpoint
 
     folder = Path(args.folder) if args.folder else WEIGHTS_DIR
     files = sorted(folder.glob("*.pt"))

@@ -156,7 +156,7 @@ def _check_size(size) -> tuple[int, int]:
 class RandomScaleCrop:
     """Rescale by a random factor, then take a random ``size`` crop.
 
-    Arguments:
+    Args:
         size: output ``(H, W)`` (or one int for square).
         scale: ``(lo, hi)`` range of the factor, drawn log-uniformly so that
             halving and doubling are equally likely.

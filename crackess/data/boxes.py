@@ -63,7 +63,7 @@ def label_cracks(
 ) -> tuple[np.ndarray, int]:
     """Label each crack of a binary mask (rule in the module docstring).
 
-    Arguments:
+    Args:
         mask: ``(H, W)`` bool-like mask (see :func:`crackess.data.io.as_bool_mask`).
         merge_gap: largest gap, in background pixels, bridged between fragments.
         min_area: smallest crack kept, in mask pixels (summed over fragments).
@@ -129,7 +129,7 @@ def mask_to_boxes(
 ) -> np.ndarray:
     """One box per crack of a binary mask.
 
-    Arguments:
+    Args:
         mask: ``(H, W)`` bool-like mask.
         min_area, merge_gap: the crack rule of the module docstring.
 
@@ -161,7 +161,7 @@ def gt_box_prompts(
     prompts never include the few-pixel boxes of annotation specks, which are
     degenerate prompts for SAM.
 
-    Arguments:
+    Args:
         mask: ``(H, W)`` bool-like ground truth.
         mode: ``"merged"`` (default, one box per crack), ``"components"`` (the
             literal reading: one box per 8-connected component, still dropping
@@ -254,7 +254,7 @@ def jitter_boxes(
     noise SAM was trained with: 10 % of the side, at most 20 px). Boxes are
     then clipped to the image and kept at least ``min_size`` wide and high.
 
-    Arguments:
+    Args:
         boxes: ``(K, 4)`` xyxy.
         rng: a ``numpy.random.Generator``; the same state gives the same boxes.
         image_size: ``(H, W)`` to clip to, or None for no clipping.

@@ -111,7 +111,7 @@ def _make_pairs(images: dict[str, Path], masks: dict[str, Path], stems: Sequence
 class PairDataset(torch.utils.data.Dataset):
     """Base class: a fixed list of image/mask file pairs read on demand.
 
-    Arguments:
+    Args:
         pairs: the file pairs, in item order.
         name: the dataset's name (used in ``Sample.source`` and errors).
         transform: ``transform(sample, rng) -> sample`` applied to every item.
@@ -214,7 +214,7 @@ def _read_split_file(path: Path) -> list[str]:
 class CrackDataset(PairDataset):
     """A set in the ``../shared/data`` layout (module docstring).
 
-    Arguments:
+    Args:
         root: the set folder (holding ``images/`` and ``masks/``).
         split: a name from ``splits/<split>.txt``, or None for every image.
         transform, seed: see :class:`PairDataset`.
@@ -268,7 +268,7 @@ class CrackDataset(PairDataset):
 class KhanhhaDataset(PairDataset):
     """Khanhha's crack_segmentation_dataset layout (module docstring).
 
-    Arguments:
+    Args:
         root: the folder holding ``train/`` and ``test/``.
         split: a subfolder name (``"train"``, ``"test"``), or None for all of
             them, in sorted order.
@@ -318,7 +318,7 @@ class KhanhhaDataset(PairDataset):
 class FolderPairDataset(PairDataset):
     """Images and masks in two folders, paired by stem.
 
-    Arguments:
+    Args:
         images_dir, masks_dir: the two folders.
         mask_suffix: appended to the image stem to find the mask
             (``"_mask"`` pairs ``a.jpg`` with ``a_mask.png``).

@@ -103,7 +103,7 @@ def _describe(a: np.ndarray) -> str:
 def as_rgb_uint8(array: Any, *, name: str = "image") -> np.ndarray:
     """Validate an in-memory image and return it as ``(H, W, 3)`` uint8 RGB.
 
-    Arguments:
+    Args:
         array: ``(H, W)``, ``(H, W, 1)``, ``(H, W, 3)`` or ``(H, W, 4)``
             numpy array (a torch tensor in the same HWC layout is accepted).
             Dtype and range rules are in the module docstring.
@@ -185,7 +185,7 @@ def float_image_to_uint8(a: np.ndarray, name: str = "image") -> np.ndarray:
 def as_bool_mask(mask: Any, *, name: str = "mask") -> np.ndarray:
     """Validate a binary mask and return it as ``(H, W)`` bool.
 
-    Arguments:
+    Args:
         mask: ``(H, W)`` array or tensor; ``(H, W, 1)`` and ``(1, H, W)`` are
             squeezed. bool as is, integers nonzero = crack, floats must hold
             only 0 and 1.
@@ -367,7 +367,7 @@ def read_mask(path: str | os.PathLike, *, max_pixels: int = MAX_PIXELS) -> np.nd
 def write_png_atomic(path: str | os.PathLike, array: Any) -> Path:
     """Write an array as PNG, atomically (temporary file, fsync, rename).
 
-    Arguments:
+    Args:
         path: destination ending in ``.png``; missing parent folders are made.
         array: ``(H, W)`` bool (written 0/255), uint8 or uint16 gray;
             ``(H, W, 3)`` uint8 RGB; ``(H, W, 4)`` uint8 RGBA.

@@ -3,7 +3,7 @@
 Three kinds of file are accepted by :func:`read_detector_file`, which returns\ndata; :meth:`crackess.detect.YOLOv8.from_checkpoint` builds the model from it:
 
 * plain state dicts (fp32 or fp16) and crackess files (``make_checkpoint``):
-  read by :func:`crackess.weights.read_checkpoint` (``weights_only=True``);
+  read by :func:`crackess.checkpoints.read_checkpoint` (``weights_only=True``);
 * ultralytics trainer files (``best.pt`` / ``last.pt``, final or mid-training):
   these pickle whole Python objects, so torch's weights-only loader refuses
   them. :class:`TrainerUnpickler` reads them instead.
@@ -41,7 +41,7 @@ import torch
 
 from .._files import check_input_file
 from ..errors import CheckpointError, UnsafeCheckpointError
-from ..weights import extract_state_dict, is_crackess_checkpoint, read_checkpoint
+from ..checkpoints import extract_state_dict, is_crackess_checkpoint, read_checkpoint
 
 ARCH = "yolov8"
 # A v8 model's object pickle is ~100 KB; the tensors live in separate members.

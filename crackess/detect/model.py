@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import CheckpointError, CheckpointMismatchError, InputError
-from ..weights import load_state_dict_checked
+from ..checkpoints import load_state_dict_checked
 from .checkpoint import read_detector_file
 
 REG_MAX = 16
@@ -286,6 +286,14 @@ class YOLOv8(nn.Module):
     * eval mode: ``(B, 4+nc, A)`` with rows cx, cy, w, h (input pixels) and
       sigmoid class scores, ``A = Σ (H/s)(W/s)`` over s = 8, 16, 32.
     * train mode: a :class:`HeadOutput` for :class:`crackess.detect.loss.YOLOv8Loss`.
+
+    Example:
+        >>> import torch
+        >>> det = YOLOv8("n", nc=1).eval()                 # random weights; YOLOv8.from_checkpoint("best.pt")
+        >>> with torch.no_grad():
+        ...     out = det(torch.zeros(1, 3, 320, 320))
+        >>> tuple(out.shape)                              # (B, 4 + nc, A): A = 40*40 + 20*20 + 10*10
+        (1, 5, 2100)
 
     Attributes kept for callers: ``scale``, ``nc``, ``names`` (``{id: name}``),
     ``stride`` (``[8, 16, 32]``) and ``imgsz`` (the training input size, the

@@ -45,7 +45,7 @@ from torch import nn
 from .._checks import check_point_variant
 from .._files import ensure_writable_dir
 from ..errors import ExportError, InputError
-from ..pipeline.pipeline import Pipeline
+from ..pipeline.chain import Pipeline
 from .cmrm_graph import EXPORT_CC_ROUNDS
 from .graphs import export_onnx, graph_op_types
 from .ort import PIPELINE_INPUT, PIPELINE_OUTPUTS
@@ -180,6 +180,13 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
 
     The file is written next to its final name and renamed into place, so a
     crash never leaves a half-written graph at ``path``.
+
+    Example (a minute or two on a CPU; ``crackess export onnx`` is the same from a shell):
+        >>> import crackess
+        >>> pipe = crackess.Pipeline.from_pretrained(points=4)
+        >>> report = export_pipeline(pipe, "crackess_1080p.onnx", 1080, 1920)    # doctest: +SKIP
+        >>> crackess.export.OrtPipeline(report.path)(image).mask.shape           # doctest: +SKIP
+        (1080, 1920)
     """
     if not isinstance(pipeline, Pipeline):
         raise InputError(f"pipeline must be a crackess.Pipeline, got {type(pipeline).__name__}")

@@ -29,7 +29,7 @@ from torch import nn
 
 from ..errors import CheckpointError, CheckpointMismatchError, InputError
 from .common import conv_with
-from ..weights import atomic_save, make_checkpoint, read_checkpoint
+from ..checkpoints import atomic_save, make_checkpoint, read_checkpoint
 
 LORA_TARGETS = ("se", "channel_mixer")
 

@@ -168,7 +168,7 @@ class DetMetrics:
                gt_labels: Any = None) -> None:
         """Add one image.
 
-        Arguments:
+        Args:
             pred_boxes: ``(K, 4)`` xyxy; pred_scores: ``(K,)``.
             gt_boxes: ``(M, 4)`` xyxy in the same frame.
             pred_labels, gt_labels: ``(K,)`` / ``(M,)`` integer class ids; all 0 when omitted.

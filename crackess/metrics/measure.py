@@ -157,7 +157,7 @@ def _thin_padded(s: np.ndarray) -> np.ndarray:
 def skeletonize(mask: Any) -> np.ndarray:
     """One-pixel-thin skeleton of a binary mask (rule in the module docstring).
 
-    Arguments:
+    Args:
         mask: ``(H, W)`` bool-like.
 
     Returns:
@@ -182,7 +182,7 @@ def _links(skel: np.ndarray) -> tuple[int, int]:
 def skeleton_length(skel: np.ndarray, dt: np.ndarray | None = None) -> float:
     """Length in pixels of a skeleton (module docstring), tip correction when ``dt`` is given.
 
-    Arguments:
+    Args:
         skel: ``(H, W)`` bool skeleton.
         dt: ``(H, W)`` float distance transform of the crack, or None to skip
             the endpoint correction.
@@ -301,7 +301,7 @@ def measure_cracks(mask: Any, *, mm_per_px: float | None = None, merge_gap: int 
                    min_area: int = 1) -> list[CrackMeasurement]:
     """Measure every crack instance of a binary mask.
 
-    Arguments:
+    Args:
         mask: ``(H, W)`` bool-like crack mask.
         mm_per_px: ground sampling distance; fills the ``*_mm`` fields.
         merge_gap: join fragments closer than this many background pixels

@@ -135,7 +135,7 @@ def binarize(pred: Any, threshold: float = 0.5, name: str = "pred") -> np.ndarra
 def confusion_counts(pred: Any, gt: Any, threshold: float = 0.5) -> np.ndarray:
     """Per-image ``(B, 3)`` int64 ``TP, FP, FN``.
 
-    Arguments:
+    Args:
         pred: ``(H, W)``, ``(B, H, W)`` or ``(B, 1, H, W)`` probabilities,
             bool or integer mask (numpy or torch).
         gt: same shape, bool/integer (nonzero = crack) or float 0/1.

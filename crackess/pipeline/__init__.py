@@ -6,15 +6,15 @@ from .result import Crack, CrackResult, measure_mask
 
 if TYPE_CHECKING:  # editors and type checkers see the lazily exported names
     from .config import PipelineConfig
-    from .pipeline import SHIPPED, WEIGHTS_DIR, Pipeline
+    from .chain import SHIPPED, WEIGHTS_DIR, Pipeline
 
 
 def __getattr__(name):
     # Pipeline needs torch; the result types do not (the ONNX Runtime runner uses them without torch)
     if name in ("Pipeline", "SHIPPED", "WEIGHTS_DIR"):
-        from . import pipeline  # lazy: the result types must stay importable without torch
+        from . import chain  # lazy: the result types must stay importable without torch
 
-        return getattr(pipeline, name)
+        return getattr(chain, name)
     if name == "PipelineConfig":
         from .config import PipelineConfig  # lazy, as above
 

@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import CheckpointError, InputError
-from ..weights import (
+from ..checkpoints import (
     atomic_save,
     extract_state_dict,
     is_crackess_checkpoint,

@@ -12,7 +12,7 @@ from torch import nn
 from ..errors import CheckpointError, InputError
 from ..layers.common import to_channels_last
 from ..layers.lora import inject_conv_lora, lora_config, lora_layers, merge_conv_lora
-from ..weights import (
+from ..checkpoints import (
     atomic_save,
     extract_state_dict,
     is_crackess_checkpoint,
@@ -41,6 +41,15 @@ class EdgeSAM(nn.Module):
 
     Build the released architecture with ``EdgeSAM()`` and load weights
     with :meth:`from_checkpoint`.
+
+    Example:
+        >>> import torch
+        >>> model = EdgeSAM(img_size=256).eval()          # random weights, a 256 px model
+        >>> with torch.no_grad():
+        ...     emb = model.image_encoder(model.preprocess(torch.zeros(1, 3, 256, 256)))
+        ...     low_res, iou = model.decode(emb, boxes=torch.tensor([[20.0, 30.0, 120.0, 90.0]]))
+        >>> tuple(emb.shape), tuple(low_res.shape)        # (B, 256, S/16, S/16), (K, 1, S/4, S/4) logits
+        ((1, 256, 16, 16), (1, 1, 64, 64))
     """
 
     mask_threshold: float = 0.0

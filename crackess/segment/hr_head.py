@@ -40,7 +40,7 @@ from torch import nn
 
 from ..errors import CheckpointError, InputError
 from ..layers.common import LayerNorm2d, conv_with, fold_bn
-from ..weights import (
+from ..checkpoints import (
     atomic_save,
     extract_state_dict,
     is_crackess_checkpoint,

@@ -16,7 +16,7 @@ import torch
 import torch.distributed as dist
 
 from ..errors import InputError
-from ..weights import atomic_save, atomic_write_bytes, ensure_writable_dir
+from ..checkpoints import atomic_save, atomic_write_bytes, ensure_writable_dir
 
 
 @dataclass

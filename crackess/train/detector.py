@@ -41,7 +41,7 @@ from ..detect.postprocess import YOLOv8Postprocess
 from ..detect.targets import crack_boxes, place, targets_from_boxes
 from ..errors import CheckpointError, DataError, InputError
 from ..metrics.detection import DetMetrics
-from ..weights import atomic_save, make_checkpoint, read_checkpoint
+from ..checkpoints import atomic_save, make_checkpoint, read_checkpoint
 from .common import check_probabilities
 
 ARCH = "yolov8"

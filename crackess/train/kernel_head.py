@@ -40,7 +40,7 @@ from ..refine.reference import KERNEL_SIZES
 from ..refine.refiner import DEFAULT_KERNEL, CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from ..segment.transforms import get_preprocess_shape, resize_longest_side
-from ..weights import atomic_write_bytes
+from ..checkpoints import atomic_write_bytes
 from .common import prepare_run_dir, seed_everything
 from .losses import DiceFocalLoss
 

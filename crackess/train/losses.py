@@ -138,7 +138,7 @@ def dice_focal_loss(
 ) -> torch.Tensor:
     """The paper's DiceFocalLoss (Eq. 5); definitions in the module docstring.
 
-    Arguments:
+    Args:
         logits: ``(B, ...)`` float, e.g. ``(B, 1, H, W)`` mask logits; every
             dim after the first belongs to one sample.
         target: same shape, bool or float in [0, 1] (1 = crack).

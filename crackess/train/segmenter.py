@@ -39,7 +39,7 @@ from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from ..segment.hr_head import HRMaskHead
 from ..segment.transforms import get_preprocess_shape, resize_longest_side
-from ..weights import atomic_save, atomic_write_bytes, make_checkpoint, read_checkpoint
+from ..checkpoints import atomic_save, atomic_write_bytes, make_checkpoint, read_checkpoint
 from .common import (
     DistInfo,
     MetricsLog,

@@ -13,7 +13,7 @@ import torch
 from crackess import CheckpointError, CheckpointMismatchError, UnsafeCheckpointError
 from crackess.detect import YOLOv8
 from crackess.detect.checkpoint import ALLOWED_GLOBALS, read_trainer_checkpoint, unpickle_trainer_file
-from crackess.weights import make_checkpoint
+from crackess.checkpoints import make_checkpoint
 
 from .helpers import build_trainer_file, rename_prefix, zip_with_pickle
 

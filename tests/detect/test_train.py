@@ -13,7 +13,7 @@ import crackess.train.detector as td
 from crackess.cli.main import main
 from crackess.detect import YOLOv8
 from crackess.train.detector import DetectionSet, DetectorTrainConfig, train_detector
-from crackess.weights import read_checkpoint
+from crackess.checkpoints import read_checkpoint
 
 
 @pytest.fixture

@@ -25,7 +25,7 @@ def make_weights(folder: Path) -> dict[str, Path]:
 
     from crackess.detect import YOLOv8
     from crackess.segment import EdgeSAM
-    from crackess.weights import atomic_save, make_checkpoint
+    from crackess.checkpoints import atomic_save, make_checkpoint
 
     folder.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(0)
@@ -129,7 +129,7 @@ def verify(frames: Path, out: Path, keys: dict[str, list[str]], manifest: str = 
     Returns counts; ``problems`` lists what is wrong (empty when all holds).
     """
     from crackess.data.io import read_image, read_mask
-    from crackess.pipeline.outputs import _stem_for
+    from crackess.inspect.folder import _stem_for
 
     problems: list[str] = []
     rows: dict[str, dict] = {}
@@ -182,6 +182,6 @@ def verify(frames: Path, out: Path, keys: dict[str, list[str]], manifest: str = 
 def masks(out: Path, keys: list[str]) -> dict[str, bytes]:
     """Raw mask bytes per key (PNG encoding is deterministic, so equal bytes = equal masks)."""
     from crackess.data.io import read_mask
-    from crackess.pipeline.outputs import _stem_for
+    from crackess.inspect.folder import _stem_for
 
     return {k: np.packbits(read_mask(out / "results" / f"{_stem_for(k)}_mask.png")).tobytes() for k in keys}

@@ -1,4 +1,4 @@
-"""kill -9 during crackess.weights.atomic_save never leaves a checkpoint that fails to load."""
+"""kill -9 during crackess.checkpoints.atomic_save never leaves a checkpoint that fails to load."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ WRITER = textwrap.dedent("""
     import sys, torch
     torch.set_num_threads(1)
     from crackess.segment import EdgeSAM
-    from crackess.weights import atomic_save, make_checkpoint
+    from crackess.checkpoints import atomic_save, make_checkpoint
     m = EdgeSAM(img_size=64)
     sd = m.state_dict()
     i = 0

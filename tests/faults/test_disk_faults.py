@@ -8,9 +8,9 @@ import os
 import pytest
 
 import crackess.data.io as io_mod
-import crackess.pipeline.outputs as out_mod
+import crackess.inspect.folder as out_mod
 from crackess.errors import DataError, OutputError
-from crackess.pipeline.outputs import inspect_folder
+from crackess.inspect.folder import inspect_folder
 
 from . import harness as H
 

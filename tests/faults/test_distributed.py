@@ -8,9 +8,9 @@ import sys
 
 import pytest
 
-from crackess.distributed import merge_parts, part_name, resolve_shard, shard_keys
+from crackess.inspect.distributed import merge_parts, part_name, resolve_shard, shard_keys
 from crackess.errors import InputError
-from crackess.pipeline.outputs import read_manifest
+from crackess.inspect.folder import read_manifest
 
 from . import harness as H
 
@@ -60,7 +60,7 @@ def test_torchrun_two_gloo_ranks_then_rerun_one(frames, weights, reference, tmp_
     assert "merged" in r.stdout and f"of {len(shard_keys(allk, 1, 2))}" in r.stdout
     mine = {k for k in shard_keys(allk, 1, 2)}
     done_files = {p.name for p in (out / "results").iterdir()}
-    from crackess.pipeline.outputs import _stem_for
+    from crackess.inspect.folder import _stem_for
 
     assert all(_stem_for(k) not in {f.rsplit("_", 1)[0] for f in done_files} for k in set(allk) - mine)
     assert sorted(read_manifest(out / "manifest.jsonl")) == allk

@@ -256,7 +256,7 @@ def small_checkpoints(folder: Path) -> dict[str, Path]:
     from crackess.detect import YOLOv8
     from crackess.refine.kernel_head import KernelHead
     from crackess.segment import EdgeSAM
-    from crackess.weights import atomic_save, make_checkpoint
+    from crackess.checkpoints import atomic_save, make_checkpoint
 
     folder.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(0)

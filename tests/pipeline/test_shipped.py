@@ -11,8 +11,8 @@ import crackess
 from crackess.data.boxes import gt_box_prompts
 from crackess.data.datasets import open_dataset
 from crackess.metrics.segmentation import SegMetrics
-from crackess.pipeline.pipeline import SHIPPED, WEIGHTS_DIR
-from crackess.weights import read_checkpoint
+from crackess.pipeline.chain import SHIPPED, WEIGHTS_DIR
+from crackess.checkpoints import read_checkpoint
 
 
 def _strings(obj):

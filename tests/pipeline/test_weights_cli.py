@@ -9,7 +9,7 @@ from crackess.detect import YOLOv8
 from crackess.pipeline import Pipeline
 from crackess.refine.kernel_head import KernelHead
 from crackess.segment import EdgeSAM
-from crackess.weights import atomic_save, make_checkpoint, read_checkpoint
+from crackess.checkpoints import atomic_save, make_checkpoint, read_checkpoint
 
 
 def test_pack_writes_fp16_files_that_load(tmp_path):

@@ -63,7 +63,7 @@ def test_bad_files_and_inputs_are_typed_errors(tmp_path):
     seg.save(tmp_path / "seg.pt")
     with pytest.raises(crackess.CheckpointError, match="not 'crackess-hr-head'"):
         HRMaskHead.from_checkpoint(tmp_path / "seg.pt")
-    from crackess.weights import atomic_save, make_checkpoint
+    from crackess.checkpoints import atomic_save, make_checkpoint
 
     atomic_save(make_checkpoint("crackess-hr-head", HRMaskHead().state_dict(), {"width": -3}), tmp_path / "b.pt")
     with pytest.raises(crackess.CheckpointError, match="width"):

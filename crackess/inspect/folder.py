@@ -26,7 +26,7 @@ from tqdm import tqdm
 from .._files import atomic_write_bytes
 from ..data.io import read_image, write_png_atomic
 from ..errors import CrackessError, DataError, OutputError
-from .result import CrackResult
+from ..pipeline.result import CrackResult
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 

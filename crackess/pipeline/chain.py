@@ -35,7 +35,7 @@ from ..refine.kernel_head import KernelHead
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from ..segment.hr_head import HRMaskHead
-from ..weights import read_checkpoint
+from ..checkpoints import read_checkpoint
 from .config import PipelineConfig
 from .core import PipelineCore
 from .precision import check_precision
@@ -90,6 +90,19 @@ class Pipeline:
             twice as fast on CPUs with AVX512-BF16/AMX and on recent GPUs; refused where the
             hardware lacks native bf16 (:mod:`crackess.pipeline.precision`). The detector and
             CMRM's point extraction stay fp32.
+
+    Every keyword is a field of :class:`~crackess.PipelineConfig`; ``config=`` passes a whole
+    one (keywords given beside it override its fields), and ``pipe.config`` is what runs.
+
+    Example:
+        >>> import crackess
+        >>> from crackess.data.io import read_image
+        >>> pipe = crackess.Pipeline.from_pretrained(points=4)
+        >>> result = pipe(read_image("examples/uav_crack.jpg"))
+        >>> result.mask.shape == result.initial_mask.shape, result.mask.dtype
+        (True, dtype('bool'))
+        >>> all(c.length_px > 0 for c in result.cracks)
+        True
     """
 
     def __init__(self, segmenter: EdgeSAM, detector: YOLOv8 | None = None, kernel_head: KernelHead | None = None,

@@ -26,8 +26,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import InputError
-from .pipeline.outputs import _key, _rewrite_manifest, inspect_folder, list_images, read_manifest, write_summary
+from ..errors import InputError
+from .folder import _key, _rewrite_manifest, inspect_folder, list_images, read_manifest, write_summary
 
 #: Barrier timeout under torchrun: ranks that finish early wait for the slowest.
 BARRIER_TIMEOUT = datetime.timedelta(hours=float(os.environ.get("CRACKESS_BARRIER_HOURS", "72")))
@@ -111,7 +111,7 @@ def merge_parts(folder, out_dir, world: int, manifest_name: str = "manifest.json
 
 def inspect_sharded(pipe, folder, out_dir, shard: Shard, *, mm_per_px: float | None = None,
                     progress: bool = True) -> dict:
-    """This rank's share of :func:`~crackess.pipeline.outputs.inspect_folder`, then the merge.
+    """This rank's share of :func:`~crackess.inspect.folder.inspect_folder`, then the merge.
 
     Returns this rank's counts plus ``merged`` (whether the normal manifest
     was written by this call).
