@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .data.io import float_image_to_uint8
+from .data.io import MAX_PIXELS, float_image_to_uint8
 from .errors import ImageError, InputError, PromptError
 
 ALLOWED_POINT_LABELS = (-1, 0, 1)
@@ -53,10 +53,12 @@ def check_mask_threshold(value, name: str = "mask_threshold") -> float:
     return float(value)
 
 
-def check_rgb_image(image, name: str = "image") -> np.ndarray:
+def check_rgb_image(image, name: str = "image", allow_float: bool = True) -> np.ndarray:
     """Validate an ``HxWx3`` RGB image and return it as a C-contiguous uint8 array.
 
-    Accepted: ``uint8``, or a float array on the **0..255** scale with finite
+    The strict check of the model-level APIs (the predictor, the letterbox); the pipeline's
+    lenient :func:`crackess.data.io.as_rgb_uint8` also converts grayscale, RGBA and 16-bit.
+    Accepted: ``uint8``, or (``allow_float``) a float array on the **0..255** scale with finite
     values. Floats within [0, 1] (and not all zero) are refused, because
     feeding them as 0..255 would silently give a black image.
     Other dtypes (uint16, int, bool) are refused with a hint; convert with
@@ -76,9 +78,12 @@ def check_rgb_image(image, name: str = "image") -> np.ndarray:
     h, w = image.shape[:2]
     if h < 1 or w < 1:
         raise ImageError(f"{name} is empty: shape {tuple(image.shape)}")
+    if h * w > MAX_PIXELS:
+        raise ImageError(f"{name} has {h} x {w} = {h * w / 1e6:.0f} MP, above the cap of {MAX_PIXELS / 1e6:.0f} MP "
+                         "(crackess.data.io.MAX_PIXELS)")
     if image.dtype == np.uint8:
         return np.ascontiguousarray(image)
-    if np.issubdtype(image.dtype, np.floating):
+    if allow_float and np.issubdtype(image.dtype, np.floating):
 
         return np.ascontiguousarray(float_image_to_uint8(image, name))
     raise ImageError(
@@ -87,12 +92,24 @@ def check_rgb_image(image, name: str = "image") -> np.ndarray:
     )
 
 
-def _as_float_array(x, name: str) -> np.ndarray:
+def as_float_array(x, name: str) -> np.ndarray:
+    """``x`` as a float64 array, or :class:`PromptError`: complex values are refused (a cast would
+    drop their imaginary part without a word), as are strings and ragged lists."""
     try:
-        arr = np.asarray(x, dtype=np.float64)
+        raw = np.asarray(x)
+    except (TypeError, ValueError) as exc:
+        raise PromptError(f"{name} must be a numeric array, got {type(x).__name__}: {exc}") from None
+    if raw.dtype.kind == "c":
+        raise PromptError(f"{name} must hold real numbers, got complex values ({raw.dtype})")
+    if raw.dtype.kind in "SUV":
+        raise PromptError(f"{name} must be numeric, got {raw.dtype} values")
+    try:
+        return np.asarray(raw, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise PromptError(f"{name} must be numeric, got {type(x).__name__}: {exc}") from None
-    return arr
+
+
+_as_float_array = as_float_array
 
 
 def check_boxes(boxes, image_hw: tuple[int, int], name: str = "boxes") -> np.ndarray:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -30,6 +32,32 @@ def check_input_file(path: Any, what: str, error: type[Exception] = InputError) 
     if p.stat().st_size == 0:
         raise error(f"{what} file is empty (0 bytes): {p}")
     return p
+
+
+def _finite(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def to_json(obj: Any, *, indent: int | None = None, nonfinite: str = "error", default: Any = None) -> str:
+    """Strict JSON text: NaN and infinity are not JSON, so they never reach a file.
+
+    ``nonfinite="error"`` (results a user reads) raises :class:`OutputError`; ``"null"`` (logs
+    of a run, where a diverged loss must not stop it) writes them as ``null``.
+    """
+    if nonfinite not in ("error", "null"):
+        raise InputError(f"nonfinite must be 'error' or 'null', got {nonfinite!r}")
+    if nonfinite == "null":
+        obj = _finite(obj)
+    try:
+        return json.dumps(obj, indent=indent, allow_nan=False, default=default)
+    except ValueError as e:
+        raise OutputError(f"refusing to write non-finite numbers (NaN or infinity) as JSON: {e}") from None
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:

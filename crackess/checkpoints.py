@@ -64,6 +64,7 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
     """
     p = check_input_file(path, "checkpoint", CheckpointError)
     size = p.stat().st_size
+    _check_zip_members(p)
     try:
         return torch.load(p, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -84,6 +85,28 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
             f"checkpoint {p.name} is corrupt or not a torch checkpoint ({size} bytes): "
             f"{type(exc).__name__}: {_first_line(str(exc))}"
         ) from None
+
+
+MAX_MEMBER_BYTES = 1 << 30       # one zip member (a tensor storage); far above any model crackess loads
+
+
+def _check_zip_members(p: Path) -> None:
+    """Refuse, before torch reads anything, a zip whose members would inflate past a cap: torch
+    itself writes them stored, so a compressed member that grows more than 64-fold is a bomb."""
+    if not zipfile.is_zipfile(p):
+        return
+    try:
+        with zipfile.ZipFile(p) as zf:
+            infos = zf.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {p.name} is a damaged zip: {exc}") from None
+    for info in infos:
+        if info.file_size > MAX_MEMBER_BYTES:
+            raise CheckpointError(f"checkpoint {p.name}: member {info.filename!r} declares {info.file_size} bytes, "
+                                  f"above the cap of {MAX_MEMBER_BYTES} (crackess.checkpoints.MAX_MEMBER_BYTES)")
+        if info.compress_type != zipfile.ZIP_STORED and info.file_size > 64 * max(info.compress_size, 1024):
+            raise CheckpointError(f"checkpoint {p.name}: member {info.filename!r} inflates {info.compress_size} -> "
+                                  f"{info.file_size} bytes; torch never compresses its members, refusing")
 
 
 def _first_line(msg: str, limit: int = 300) -> str:
@@ -139,12 +162,22 @@ def extract_state_dict(obj: Any, *, source: str = "checkpoint") -> dict[str, tor
     return normalise_state_dict(tensors)
 
 
+MAX_TENSOR_ELEMENTS = 1 << 28   # 268 M: a thousand times YOLOv8x's largest weight, far below memory
+
+
 def normalise_state_dict(sd: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Strip wrapper prefixes and cast floating tensors to float32."""
+    """Strip wrapper prefixes and cast floating tensors to float32.
+
+    A tensor of more than :data:`MAX_TENSOR_ELEMENTS` is refused before anything is copied: a
+    kilobyte-sized file can declare a zero-stride view of billions of elements, which a cast
+    would then allocate in full."""
     out: dict[str, torch.Tensor] = {}
     for k, v in sd.items():
         if not isinstance(k, str):
-            raise CheckpointError(f"state dict key {k!r} is not a string")
+            raise CheckpointError(f"state dict key {k!r:.80} is not a string")
+        if v.numel() > MAX_TENSOR_ELEMENTS:
+            raise CheckpointError(f"state dict entry {k!r} declares {v.numel()} elements, above the cap of "
+                                  f"{MAX_TENSOR_ELEMENTS} (crackess.checkpoints.MAX_TENSOR_ELEMENTS); refusing")
         for pre in _STRIP_PREFIXES:
             while k.startswith(pre):
                 k = k[len(pre):]
@@ -181,6 +214,12 @@ def load_state_dict_checked(
     ]
     if missing or unexpected or shape_mismatch:
         raise CheckpointMismatchError(model_name, missing, unexpected, shape_mismatch, hint)
+    for k, v in state_dict.items():
+        # a NaN or infinite weight loads silently and then gives empty masks or no boxes at all
+        if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            bad = int((~torch.isfinite(v)).sum())
+            raise CheckpointError(f"{model_name}: weight {k!r} holds {bad} non-finite value(s) (NaN or infinity); "
+                                  "the file is corrupt or its training diverged")
     to_load = dict(state_dict)
     for k in ignored:
         to_load[k] = own[k]

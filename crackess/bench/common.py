@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import subprocess
@@ -18,11 +17,12 @@ import numpy as np
 import torch
 
 from .._checks import check_device
+from .._files import to_json
 from .._version import __version__
+from ..checkpoints import atomic_write_bytes
 from ..data.datasets import default_data_roots
 from ..data.io import read_mask
 from ..errors import DataError, InputError
-from ..checkpoints import atomic_write_bytes
 
 # ----------------------------------------------------------------------------- arguments
 
@@ -256,7 +256,7 @@ def check_json_path(path: str | os.PathLike | None) -> None:
 def write_json(path: str | os.PathLike, report: dict) -> None:
     """Write the report atomically (a half-written JSON is worse than none)."""
     check_json_path(path)
-    atomic_write_bytes(Path(path), (json.dumps(report, indent=1) + "\n").encode())
+    atomic_write_bytes(Path(path), (to_json(report, indent=1, nonfinite="null") + "\n").encode())
 
 
 def format_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:

@@ -20,7 +20,7 @@ def add_pipeline_args(p) -> None:
     p.add_argument("--segmenter", help="EdgeSAM checkpoint (default: the shipped weights)")
     p.add_argument("--detector", help="YOLOv8 best.pt or state dict (default: the shipped weights)")
     p.add_argument("--kernel-head", help="CMRM kernel head checkpoint")
-    p.add_argument("--lora", help="ConvLoRA adapters to merge into --segmenter")
+    p.add_argument("--lora", help="ConvLoRA adapters to merge into --segmenter (default: the shipped segmenter)")
     p.add_argument("--img-size", type=int, help="segmenter input side")
     p.add_argument("--hr-head", help="high-resolution mask head file (default: the shipped one, if any)")
     p.add_argument("--max-downscale", type=_downscale, default=1.0, metavar="F|none",
@@ -49,6 +49,10 @@ def build_pipeline(args):
     # imported when the command runs: `crackess --help` and the other commands start without it
     from ..pipeline import Pipeline
 
+    # flag values are checked before any weights load: a bad scale must not cost a run
+    from ..metrics.measure import check_mm_per_px
+
+    check_mm_per_px(getattr(args, "mm_per_px", None))
     kw = dict(max_boxes=args.max_boxes, device=args.device, max_downscale=args.max_downscale,
               cmrm_engine=getattr(args, "cmrm_engine", "auto"), precision=getattr(args, "precision", "fp32"),
               initial_mask=False)   # the commands write the final mask only: skip the pre-CMRM head pass
@@ -63,4 +67,6 @@ def build_pipeline(args):
     if args.segmenter:
         return Pipeline.from_checkpoints(args.segmenter, args.detector, args.kernel_head, lora=args.lora,
                                          points=args.points, img_size=args.img_size, **kw)
-    return Pipeline.from_pretrained(points=args.points, **kw)
+    # without --segmenter, each model flag replaces just that part of the shipped set
+    return Pipeline.from_pretrained(points=args.points, detector=args.detector, kernel_head=args.kernel_head,
+                                    lora=args.lora, img_size=args.img_size, **kw)

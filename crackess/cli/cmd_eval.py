@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 
 def register(sub) -> None:
     p = sub.add_parser("eval", help="precision / recall / IoU / Dice and FPS of a segmenter on a dataset",
@@ -28,11 +26,25 @@ def register(sub) -> None:
 
 def run(args) -> int:
     # imported when the command runs: `crackess --help` and the other commands start without it
+    from .._checks import check_device
+    from .._files import atomic_write_bytes, to_json
+    from ..errors import InputError
     from ..data.datasets import open_dataset
     from ..segment import EdgeSAM
     from ..train.evaluate import evaluate_segmenter
-    from ..checkpoints import atomic_write_bytes
 
+    device = check_device(args.device, "--device")
+    if args.max_images is not None and args.max_images < 1:
+        raise InputError(f"--max-images must be at least 1, got {args.max_images}")
+    if not 0.0 <= args.conf <= 1.0:
+        raise InputError(f"--conf must be in [0, 1], got {args.conf}")
+    if args.max_boxes < 1:
+        raise InputError(f"--max-boxes must be at least 1, got {args.max_boxes}")
+    if args.detector and args.prompts != "detector":
+        raise InputError("--detector applies only with --prompts detector (the default, gt, uses the "
+                         "ground-truth boxes)")
+    if args.lora and not args.segmenter:
+        raise InputError("--lora needs --segmenter: the adapters are merged into that checkpoint")
     if args.segmenter:
         model = EdgeSAM.from_checkpoint(args.segmenter, img_size=args.img_size)
     else:
@@ -43,12 +55,11 @@ def run(args) -> int:
         from ..layers.lora import load_lora_adapters
 
         load_lora_adapters(model.image_encoder, args.lora)
-    model.to(args.device).eval()
+    model.to(device).eval()
     ds = open_dataset(args.data)
     prompt_fn = None
     if args.prompts == "detector":
         # imported when the command runs: `crackess --help` and the other commands start without it
-        from ..errors import InputError
         from ..train.evaluate import detector_prompts
 
         if not args.detector:
@@ -56,11 +67,11 @@ def run(args) -> int:
         # imported when the command runs: `crackess --help` and the other commands start without it
         from ..detect import YOLOv8
 
-        prompt_fn = detector_prompts(YOLOv8.from_checkpoint(args.detector).to(args.device), conf=args.conf,
+        prompt_fn = detector_prompts(YOLOv8.from_checkpoint(args.detector).to(device), conf=args.conf,
                                      max_boxes=args.max_boxes)
     rep = evaluate_segmenter(model, ds, prompt_fn=prompt_fn, prompts=args.prompts, max_images=args.max_images,
                              progress=not args.no_progress)
     print(rep.table())
     if args.json:
-        atomic_write_bytes(args.json, json.dumps(rep.to_dict(), indent=1).encode())
+        atomic_write_bytes(args.json, to_json(rep.to_dict(), indent=1, nonfinite="null").encode())
     return 0

@@ -22,9 +22,18 @@ def run(args) -> int:
     from tqdm import tqdm
 
     from ..data.io import read_image
-    from ..errors import CrackessError, OutputError
+    from ..errors import CrackessError, InputError, OutputError
     from ..inspect.folder import write_result
 
+    # one output name per input, decided before any work: two inputs with the same name (d1/x.jpg,
+    # d2/x.jpg, or x.jpg and x.png) would overwrite each other's results
+    stems: dict[str, str] = {}
+    for path in args.images:
+        stem = Path(path).stem
+        if stem in stems and Path(stems[stem]).resolve() != Path(path).resolve():
+            raise InputError(f"{stems[stem]} and {path} would both write {stem}_mask.png in {args.out}; "
+                             "rename one, or segment them into different --out folders")
+        stems.setdefault(stem, path)
     pipe = build_pipeline(args)
     failed = 0
     for path in tqdm(args.images, desc="segment", disable=args.no_progress or len(args.images) < 2):

@@ -90,14 +90,16 @@ def run_info(args) -> int:
     # imported when the command runs: `crackess --help` and the other commands start without it
     from pathlib import Path
 
-    from ..pipeline.chain import WEIGHTS_DIR
     from ..checkpoints import read_checkpoint
+    from ..errors import DataError
+    from ..pipeline.chain import WEIGHTS_DIR
 
     folder = Path(args.folder) if args.folder else WEIGHTS_DIR
+    if not folder.is_dir():
+        raise DataError(f"weights folder not found or not a folder: {folder}")
     files = sorted(folder.glob("*.pt"))
     if not files:
-        print(f"{folder}: no weights")
-        return 1
+        raise DataError(f"{folder} holds no weights (*.pt files)")
     for f in files:
         obj = read_checkpoint(f)
         print(f"{f.name}: {f.stat().st_size / 1e6:.2f} MB, arch {obj.get('arch')}, config {obj.get('config')}, "

@@ -10,22 +10,30 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
+import traceback
 
+from .._version import __version__
 from ..errors import CrackessError
+from . import __path__ as cli_path
+
+DEBUG_ENV = "CRACKESS_DEBUG"   # set to 1 to see the traceback of an unexpected failure
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a bad flag is one line and exit status 1, like every other failure (its
+    sub-command parsers are of this class too: argparse builds them from the parent's)."""
+
+    def error(self, message: str):
+        self.exit(1, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="crackess", description="Concrete crack detection and segmentation.")
-    # imported when the command runs: `crackess --help` and the other commands start without it
-    from .._version import __version__
-
+    parser = _Parser(prog="crackess", description="Concrete crack detection and segmentation.")
     parser.add_argument("--version", action="version", version=f"crackess {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    # imported when the command runs: `crackess --help` and the other commands start without it
-    from . import __path__ as cli_path
-
     for info in sorted(pkgutil.iter_modules(cli_path), key=lambda m: m.name):
         if info.name.startswith("cmd_"):
             mod = importlib.import_module(f"{__package__}.{info.name}")
@@ -47,6 +55,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"crackess {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - a command line prints one line, never a traceback
+        if os.environ.get(DEBUG_ENV):
+            traceback.print_exc()
+        first = (str(exc).strip().splitlines() or [""])[0][:300]
+        print(f"crackess {args.command}: unexpected error: {type(exc).__name__}: {first} "
+              f"(set {DEBUG_ENV}=1 for the traceback, and please report it)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

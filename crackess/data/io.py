@@ -100,7 +100,7 @@ def _describe(a: np.ndarray) -> str:
     return f"shape {tuple(a.shape)}, dtype {a.dtype}"
 
 
-def as_rgb_uint8(array: Any, *, name: str = "image") -> np.ndarray:
+def as_rgb_uint8(array: Any, *, name: str = "image", max_pixels: int = MAX_PIXELS) -> np.ndarray:
     """Validate an in-memory image and return it as ``(H, W, 3)`` uint8 RGB.
 
     Args:
@@ -108,6 +108,8 @@ def as_rgb_uint8(array: Any, *, name: str = "image") -> np.ndarray:
             numpy array (a torch tensor in the same HWC layout is accepted).
             Dtype and range rules are in the module docstring.
         name: what to call the array in error messages.
+        max_pixels: refuse larger arrays (``H * W``) before converting anything; the
+            default is the cap on image files, :data:`MAX_PIXELS`.
 
     Returns:
         C-contiguous ``(H, W, 3)`` uint8 array. A contiguous uint8 RGB input
@@ -120,6 +122,10 @@ def as_rgb_uint8(array: Any, *, name: str = "image") -> np.ndarray:
     a = _to_numpy(array, name)
     if a.ndim not in (2, 3):
         raise ImageError(f"{name} must have 2 or 3 dimensions (H, W[, C]), got {_describe(a)}")
+    if a.shape[0] * a.shape[1] > max_pixels:
+        # the same cap as image files, checked before any conversion allocates a copy
+        raise ImageError(f"{name} has {a.shape[0]} x {a.shape[1]} = {a.shape[0] * a.shape[1] / 1e6:.0f} MP, above "
+                         f"the cap of {max_pixels / 1e6:.0f} MP; pass max_pixels= to allow more")
     if a.size == 0:
         raise ImageError(f"{name} is empty ({_describe(a)})")
     if a.ndim == 3 and a.shape[2] not in (1, 3, 4):

@@ -41,11 +41,12 @@ import torch
 
 from .._files import check_input_file
 from ..errors import CheckpointError, UnsafeCheckpointError
-from ..checkpoints import extract_state_dict, is_crackess_checkpoint, read_checkpoint
+from ..checkpoints import MAX_TENSOR_ELEMENTS, extract_state_dict, is_crackess_checkpoint, read_checkpoint
 
 ARCH = "yolov8"
 # A v8 model's object pickle is ~100 KB; the tensors live in separate members.
 MAX_PICKLE_BYTES = 64 * 1024 * 1024
+MAX_STORAGE_BYTES = 1 << 30           # one storage; YOLOv8x's whole model is under 300 MB in fp32
 
 
 # --------------------------------------------------------------------------- inert stand-ins
@@ -128,6 +129,10 @@ def _rebuild_tensor(storage: Any, offset: Any, size: Any, stride: Any, requires_
     if backward_hooks:
         raise CheckpointError("a pickled tensor carries backward hooks; refusing")
     numel = math.prod(size)
+    if numel > MAX_TENSOR_ELEMENTS:
+        # checked before the copy below: a zero-stride view of a tiny storage can declare billions
+        raise CheckpointError(f"a pickled tensor of size {size} has {numel} elements, above the cap of "
+                              f"{MAX_TENSOR_ELEMENTS}; refusing")
     if numel:
         last = offset + sum((n - 1) * s for n, s in zip(size, stride))
         if last >= storage.numel():
@@ -283,9 +288,15 @@ class TrainerUnpickler(pickle.Unpickler):
             return self._storages[key]
         member = f"{self._prefix}data/{key}"
         itemsize = torch.empty((), dtype=stype.dtype).element_size()
+        if numel * itemsize > MAX_STORAGE_BYTES:
+            raise CheckpointError(f"tensor data {member!r} declares {numel * itemsize} bytes, above the cap of "
+                                  f"{MAX_STORAGE_BYTES}; refusing")
         try:
             info = self._zip.getinfo(member)
             # checked before reading, so a compressed member cannot inflate into memory first
+            if info.compress_type != zipfile.ZIP_STORED and info.file_size > 64 * max(info.compress_size, 1024):
+                raise CheckpointError(f"tensor data {member!r} is compressed {info.compress_size} -> "
+                                      f"{info.file_size} bytes (torch never compresses); refusing")
             if info.file_size != numel * itemsize:
                 raise CheckpointError(f"tensor data {member!r} holds {info.file_size} bytes, "
                                       f"expected {numel * itemsize}")
@@ -411,17 +422,76 @@ def _stub_state_dict(root: _Stub) -> dict[str, torch.Tensor]:
     return out
 
 
-def _args_imgsz(args: Any) -> int | None:
+MAX_CLASSES = 10_000
+MAX_NAME_CHARS = 200
+IMGSZ_RANGE = (32, 8192)
+
+
+def _short(x: Any) -> str:
+    """A value for an error message, never recursing into a nested structure."""
+    if isinstance(x, (bool, int, float, str)):
+        return repr(x)[:60]
+    return f"a {type(x).__name__}"
+
+
+def check_names(raw: Any, source: str) -> dict[int, str]:
+    """A file's class ``names`` (a mapping of class index to name, or a list of names) as
+    ``{int: str}``, or :class:`CheckpointError` naming the field. Keys must be integers (or
+    their decimal strings) in ``[0, MAX_CLASSES)`` and values short strings: a name is never
+    a nested structure."""
+    if raw is None:
+        return {}
+    if isinstance(raw, (list, tuple)):
+        items = list(enumerate(raw))
+    elif isinstance(raw, Mapping):
+        items = list(raw.items())
+    else:
+        raise CheckpointError(f"{source}: field 'names' must be a mapping or a list, got {type(raw).__name__}")
+    if len(items) > MAX_CLASSES:
+        raise CheckpointError(f"{source}: field 'names' has {len(items)} classes, more than {MAX_CLASSES}")
+    out: dict[int, str] = {}
+    for k, v in items:
+        if isinstance(k, bool) or not (isinstance(k, int) or (isinstance(k, str) and k.isdecimal())):
+            raise CheckpointError(f"{source}: field 'names' has a non-integer class index {_short(k)}")
+        idx = int(k)
+        if not 0 <= idx < MAX_CLASSES:
+            raise CheckpointError(f"{source}: field 'names' has class index {idx} outside [0, {MAX_CLASSES})")
+        if not isinstance(v, str) or len(v) > MAX_NAME_CHARS:
+            raise CheckpointError(f"{source}: field 'names' must map each class to a name of at most "
+                                  f"{MAX_NAME_CHARS} characters, got {type(v).__name__} for class {idx}")
+        out[idx] = v
+    return out
+
+
+def check_stride(raw: Any, source: str) -> list[float]:
+    """The three finite, positive head strides, or :class:`CheckpointError` naming the field."""
+    vals = raw.tolist() if isinstance(raw, torch.Tensor) else raw
+    if not isinstance(vals, (list, tuple)) or len(vals) != 3 or \
+            not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+        raise CheckpointError(f"{source}: field 'stride' must hold three numbers, got {_short(vals)}")
+    if not all(math.isfinite(v) and 0 < v < 1e4 for v in vals):
+        raise CheckpointError(f"{source}: field 'stride' must hold finite positive numbers, got {vals}")
+    return [float(v) for v in vals]
+
+
+def check_imgsz(v: Any, source: str) -> int | None:
+    """A training input size (an int, or a list of ints whose largest is used) in ``IMGSZ_RANGE``."""
+    if v is None:
+        return None
+    if isinstance(v, (list, tuple)) and v and all(isinstance(x, int) and not isinstance(x, bool) for x in v):
+        v = max(v)
+    if isinstance(v, bool) or not isinstance(v, int) or not IMGSZ_RANGE[0] <= v <= IMGSZ_RANGE[1]:
+        raise CheckpointError(f"{source}: field 'imgsz' must be an integer in [{IMGSZ_RANGE[0]}, {IMGSZ_RANGE[1]}] "
+                              f"(or a list of them), got {_short(v)}")
+    return v
+
+
+def _args_imgsz(args: Any, source: str) -> int | None:
     if isinstance(args, _Stub):
         args = args.state
     if not isinstance(args, Mapping):
         return None
-    v = args.get("imgsz")
-    if isinstance(v, int) and not isinstance(v, bool):
-        return v
-    if isinstance(v, (list, tuple)) and v and all(isinstance(x, int) for x in v):
-        return max(v)
-    return None
+    return check_imgsz(args.get("imgsz"), source)
 
 
 def read_trainer_checkpoint(path: str | os.PathLike) -> TrainerCheckpoint:
@@ -447,15 +517,12 @@ def read_trainer_checkpoint(path: str | os.PathLike) -> TrainerCheckpoint:
     yaml_raw = st.get("yaml")
     yaml: Mapping[str, Any] = yaml_raw if isinstance(yaml_raw, Mapping) else {}
     nc = st.get("nc", yaml.get("nc"))
-    if isinstance(names_raw, Mapping):
-        names = {int(k): str(v) for k, v in names_raw.items()}
-    elif isinstance(names_raw, (list, tuple)):
-        names = {i: str(v) for i, v in enumerate(names_raw)}
-    else:
-        names = {}
+    names = check_names(names_raw, p.name)
     stride = st.get("stride")
-    stride_list = [float(s) for s in stride.tolist()] if isinstance(stride, torch.Tensor) else [8.0, 16.0, 32.0]
-    imgsz = _args_imgsz(obj.get("train_args")) or _args_imgsz(st.get("args"))
+    stride_list = check_stride(stride, p.name) if stride is not None else [8.0, 16.0, 32.0]
+    imgsz = _args_imgsz(obj.get("train_args"), p.name) or _args_imgsz(st.get("args"), p.name)
+    if nc is not None and (isinstance(nc, bool) or not isinstance(nc, int) or not 1 <= nc <= MAX_CLASSES):
+        raise CheckpointError(f"{p.name}: field 'nc' must be an integer in [1, {MAX_CLASSES}], got {_short(nc)}")
     epoch = obj.get("epoch") if isinstance(obj.get("epoch"), int) else None
     version = obj.get("version") if isinstance(obj.get("version"), str) else None
     scale = yaml.get("scale") if isinstance(yaml.get("scale"), str) else None
@@ -495,10 +562,19 @@ def read_detector_file(path: str | os.PathLike) -> DetectorFile:
         # read_checkpoint does not map every way a garbage legacy pickle can fail
         raise CheckpointError(f"{name} is corrupt or not a torch checkpoint "
                               f"({type(exc).__name__}: {str(exc)[:200]})") from None
-    except UnsafeCheckpointError:
+    except UnsafeCheckpointError as exc:
         # torch's weights-only loader refused a global; trainer files always need that.
         # The restricted unpickler re-reads the file and refuses anything off its own list.
-        ck = read_trainer_checkpoint(path)
+        if not zipfile.is_zipfile(path):
+            raise UnsafeCheckpointError(
+                f"refusing to load {name}: it is a legacy (non-zip) pickle and names the global "
+                f"{exc.global_name!r}. Only zip-format trainer files (torch >= 1.6, every ultralytics release) "
+                "are read without running their code; re-save it with torch.save in a current torch.",
+                global_name=exc.global_name) from None
+        try:
+            ck = read_trainer_checkpoint(path)
+        except RecursionError:
+            raise CheckpointError(f"{name}: metadata nested too deeply to be a trainer checkpoint") from None
         return DetectorFile(ck.state_dict, "ultralytics", names=ck.names or None, imgsz=ck.imgsz, nc=ck.nc,
                             scale=ck.scale, stride=list(ck.stride),
                             info={"format": "ultralytics", "version": ck.version, "epoch": ck.epoch,
@@ -510,10 +586,9 @@ def read_detector_file(path: str | os.PathLike) -> DetectorFile:
         cfg = obj.get("config") or {}
         if not isinstance(cfg, Mapping):
             raise CheckpointError(f"{name}: config must be a mapping, got {type(cfg).__name__}")
-        names = cfg.get("names")
-        names = {int(k): str(v) for k, v in names.items()} if isinstance(names, Mapping) else None
+        names = check_names(cfg.get("names"), name) or None
         return DetectorFile(extract_state_dict(obj, source=name), "crackess", names=names,
-                            imgsz=int(cfg.get("imgsz") or 640),
+                            imgsz=check_imgsz(cfg.get("imgsz"), name) or 640,
                             info={"format": "crackess", "meta": dict(obj.get("meta") or {})})
     return DetectorFile(extract_state_dict(obj, source=name), "state_dict", info={"format": "state_dict"})
 

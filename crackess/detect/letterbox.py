@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import torch
 
+from .._checks import check_rgb_image
 from ..errors import ImageError, InputError
 
 PAD_VALUE = 114
@@ -86,16 +87,9 @@ def letterbox_params(orig_hw: tuple[int, int], size: int | tuple[int, int] = 640
 
 
 def check_image(image: np.ndarray) -> np.ndarray:
-    """An ``(H, W, 3)`` uint8 RGB array, or :class:`ImageError` naming what is wrong."""
-    if not isinstance(image, np.ndarray):
-        raise ImageError(f"image must be a numpy array (H, W, 3) uint8 RGB, got {type(image).__name__}")
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise ImageError(f"image must have shape (H, W, 3), got {image.shape}")
-    if image.dtype != np.uint8:
-        raise ImageError(f"image must be uint8, got {image.dtype}")
-    if image.shape[0] == 0 or image.shape[1] == 0:
-        raise ImageError(f"image is empty: shape {image.shape}")
-    return image
+    """An ``(H, W, 3)`` uint8 RGB array, or :class:`ImageError` naming what is wrong (the rules of
+    :func:`crackess._checks.check_rgb_image`, without its float conversion)."""
+    return check_rgb_image(image, allow_float=False)
 
 
 def letterbox(image: np.ndarray, size: int | tuple[int, int] = 640, mode: str = "rect",

@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 
 from ..data.io import as_rgb_uint8
-from ..errors import CheckpointError, ImageError, InputError
+from ..errors import CheckpointError, ImageError
+from ..metrics.measure import check_mm_per_px
 from ..pipeline.result import CrackResult, measure_mask
 
 PIPELINE_INPUT = "image"
@@ -86,8 +87,7 @@ class OrtPipeline:
             if not image:
                 raise ImageError("empty image list")
             return [self(im, mm_per_px) for im in image]
-        if mm_per_px is not None and not (isinstance(mm_per_px, (int, float)) and mm_per_px > 0):
-            raise InputError(f"mm_per_px must be a positive number, got {mm_per_px!r}")
+        check_mm_per_px(mm_per_px)
         img = as_rgb_uint8(image)
         h0, w0 = img.shape[:2]
         sx, sy = 1.0, 1.0

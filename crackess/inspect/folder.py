@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .._files import atomic_write_bytes
+from .._files import atomic_write_bytes, to_json
 from ..data.io import read_image, write_png_atomic
 from ..errors import CrackessError, DataError, OutputError
 from ..pipeline.result import CrackResult
@@ -80,8 +80,11 @@ def _key(path: Path, root: Path) -> str:
 
 
 def _stem_for(key: str) -> str:
-    # Nested folders flatten into one output folder without collisions.
-    return key.rsplit(".", 1)[0].replace("/", "__")
+    """The output name of an image key (its path relative to the input folder): the whole key,
+    extension included, with ``%`` and ``/`` percent-encoded. The map is one-to-one, so
+    ``a.jpg`` and ``a.png``, or ``sub/x.png`` and ``sub__x.png``, can never share results, and
+    the key can be read back from the name (``urllib.parse.unquote``)."""
+    return key.replace("%", "%25").replace("/", "%2F")
 
 
 def read_manifest(path: Path) -> dict[str, dict]:
@@ -101,7 +104,7 @@ def read_manifest(path: Path) -> dict[str, dict]:
 
 def _rewrite_manifest(path: Path, entries: Iterable[dict]) -> None:
     try:
-        atomic_write_bytes(path, "".join(json.dumps(e) + "\n" for e in entries).encode())
+        atomic_write_bytes(path, "".join(to_json(e) + "\n" for e in entries).encode())
     except OSError as exc:
         raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
 
@@ -151,7 +154,7 @@ def _remove_stale_temps(folder: Path, names: set[str]) -> int:
 
 def _append(path: Path, row: dict) -> None:
     with open(path, "a", encoding="utf-8") as f:
-        f.write(json.dumps(row) + "\n")
+        f.write(to_json(row) + "\n")
         f.flush()
         os.fsync(f.fileno())
 
@@ -165,8 +168,19 @@ def inspect_folder(pipe, folder: str | os.PathLike, out_dir: str | os.PathLike, 
     ``folder``), e.g. one rank's share. Returns counts of this call.
     """
     root = Path(folder)
+    _check_out_outside(root, Path(out_dir))
     images = list_images(root, exclude=out_dir)
     out = _writable_out(out_dir)
+    lock = _lock_output(out, manifest_name)
+    try:
+        return _inspect(pipe, root, images, out, mm_per_px, keys, manifest_name, progress, summarise)
+    finally:
+        if lock is not None:
+            lock.close()            # closing the file releases the lock
+
+
+def _inspect(pipe, root: Path, images: list[Path], out: Path, mm_per_px, keys, manifest_name: str, progress: bool,
+             summarise: bool) -> dict:
     todo_keys = [_key(p, root) for p in images]
     if keys is not None:
         wanted = set(keys)
@@ -209,6 +223,37 @@ def inspect_folder(pipe, folder: str | os.PathLike, out_dir: str | os.PathLike, 
     if summarise:
         write_summary(out, read_manifest(manifest).values())
     return counts
+
+
+def _check_out_outside(root: Path, out: Path) -> None:
+    """The output folder may sit inside the input folder (its files are then skipped), but it must
+    not be the input folder or hold it: the run would then skip every image as its own output."""
+    r, o = root.resolve(), out.resolve()
+    if o == r or o in r.parents:
+        raise OutputError(f"the output folder {out} is the input folder or contains it; write to a folder "
+                          f"outside {root}, or to a new subfolder of it")
+
+
+def _lock_output(out: Path, manifest_name: str):
+    """An exclusive lock on this manifest for the whole run: a second run into the same folder stops
+    at once instead of doing the same work and writing duplicate lines. torchrun ranks each write
+    their own manifest part, so each takes its own lock. Released when the process ends."""
+    try:
+        import fcntl  # POSIX only: elsewhere (Windows) runs go unlocked
+    except ImportError:  # pragma: no cover - the project runs on Linux
+        return None
+    path = out / f".{manifest_name}.lock"
+    try:
+        f = open(path, "a+")
+    except OSError as exc:
+        raise OutputError(f"cannot create the lock file {path}: {exc.strerror or exc}") from None
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        raise OutputError(f"another crackess run is writing {manifest_name} in {out}; wait for it to finish "
+                          "or choose another --out") from None
+    return f
 
 
 def write_summary(out: Path, rows: Iterable[dict]) -> None:

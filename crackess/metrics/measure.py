@@ -226,15 +226,24 @@ class CrackMeasurement:
         return d
 
 
-def _check_mm(mm_per_px: Any) -> float | None:
+MAX_MM_PER_PX = 1000.0   # one metre per pixel; far coarser than any crack survey, and far from overflow
+
+
+def check_mm_per_px(mm_per_px: Any) -> float | None:
+    """The ground sampling distance in mm per pixel, in ``(0, 1000]``, or ``None``.
+
+    The cap keeps every length, width and area finite (``1e308`` mm per pixel would make them
+    infinite, which JSON cannot hold)."""
     if mm_per_px is None:
         return None
     if isinstance(mm_per_px, bool) or not isinstance(mm_per_px, (int, float, np.floating, np.integer)):
         raise InputError(f"mm_per_px must be a positive number or None, got {mm_per_px!r}")
     v = float(mm_per_px)
-    if not (v > 0 and math.isfinite(v)):
-        raise InputError(f"mm_per_px must be a positive finite number, got {mm_per_px!r}")
+    if not (math.isfinite(v) and 0 < v <= MAX_MM_PER_PX):
+        raise InputError(f"mm_per_px must be a positive finite number up to {MAX_MM_PER_PX:g} mm per pixel, "
+                         f"got {mm_per_px!r}")
     return v
+
 
 
 def _orientation(ys: np.ndarray, xs: np.ndarray) -> tuple[float, float]:
@@ -287,7 +296,7 @@ def measure_labels(labels: np.ndarray, n: int, *, mm_per_px: float | None = None
     :func:`crackess.data.boxes.label_cracks`). Returns one measurement per label, in label order."""
     if not isinstance(labels, np.ndarray) or labels.ndim != 2 or labels.dtype.kind not in "iu":
         raise InputError("labels must be an (H, W) integer numpy array")
-    mm = _check_mm(mm_per_px)
+    mm = check_mm_per_px(mm_per_px)
     boxes = boxes_from_labels(labels, n)
     out = []
     for i in range(n):
@@ -322,4 +331,6 @@ __all__ = [
     "skeleton_length",
     "measure_labels",
     "measure_cracks",
+    "check_mm_per_px",
+    "MAX_MM_PER_PX",
 ]

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -25,17 +26,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from .._checks import check_boxes, check_device
+from .._checks import as_float_array, check_boxes, check_device
+from .._files import check_input_file
+from ..checkpoints import read_checkpoint
 from ..data.io import as_rgb_uint8
 from ..detect import YOLOv8, YOLOv8Postprocess
-from ..errors import CheckpointError, ImageError, InputError, PromptError
+from ..errors import CheckpointError, ImageError, InputError
 from ..layers.common import to_channels_last
 from ..layers.lora import load_lora_adapters, merge_conv_lora
+from ..metrics.measure import check_mm_per_px
 from ..refine.kernel_head import KernelHead
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from ..segment.hr_head import HRMaskHead
-from ..checkpoints import read_checkpoint
 from .config import PipelineConfig
 from .core import PipelineCore
 from .precision import check_precision
@@ -130,6 +133,11 @@ class Pipeline:
         infer = segmenter.inference_copy().to(self.device)
         hr_infer = to_channels_last(hr_head.fused().to(self.device)) if hr_head is not None else None
         self.detector = detector.to(self.device).eval() if detector is not None else None
+        names = dict(getattr(detector, "names", None) or {})
+        if names and not any("crack" in str(n).lower() for n in names.values()):
+            shown = ", ".join(str(n) for n in list(names.values())[:6]) + (", ..." if len(names) > 6 else "")
+            warnings.warn(f"the detector's {len(names)} class(es) ({shown}) do not look like cracks; every box it "
+                          "finds is segmented as a crack", UserWarning, stacklevel=2)
         self.kernel_head = kernel_head.to(self.device).eval() if kernel_head is not None else None
         # the choices left open ("from the layout", "from the detector") are made once, here
         if cfg.fallback is None:
@@ -240,15 +248,34 @@ class Pipeline:
         return cls(seg, det, head, points, **kw)
 
     @classmethod
-    def from_pretrained(cls, points: int = 4, weights_dir: str | os.PathLike | None = None, **kw) -> "Pipeline":
-        """The weights shipped in ``crackess/weights/`` (see its model card)."""
+    def from_pretrained(cls, points: int = 4, weights_dir: str | os.PathLike | None = None, *,
+                        detector: str | os.PathLike | None = None, kernel_head: str | os.PathLike | None = None,
+                        lora: str | os.PathLike | None = None, img_size: int | None = None,
+                        **kw) -> "Pipeline":
+        """The weights shipped in ``crackess/weights/`` (see its model card).
+
+        ``detector``, ``kernel_head`` (files) replace just that part of the shipped set; ``lora``
+        (an adapter file) is merged into the shipped segmenter, and ``img_size`` runs it at that
+        input side. A path that does not exist is a :class:`~crackess.CheckpointError`.
+        """
         folder = Path(weights_dir) if weights_dir else WEIGHTS_DIR
         paths = {k: folder / v for k, v in SHIPPED.items()}
+        for name, given in (("detector", detector), ("kernel_head", kernel_head), ("lora", lora)):
+            if given is not None:
+                check_input_file(given, name.replace("_", " "), CheckpointError)
+        if detector is not None:
+            paths["detector"] = Path(detector)
+        if kernel_head is not None:
+            paths["kernel_head"] = Path(kernel_head)
         missing = [str(p.name) for k, p in paths.items() if k in ("detector", "segmenter") and not p.exists()]
         if missing:
             raise CheckpointError(f"shipped weights not found in {folder}: {', '.join(missing)}. Train your own "
                                   "(docs/finetuning.md, docs/detector.md) and use Pipeline.from_checkpoints")
         head = paths["kernel_head"] if paths["kernel_head"].exists() else None
+        if detector is not None:
+            # another detector: its own thresholds, not the shipped detector's
+            kw.setdefault("conf", PipelineConfig.conf)
+            kw.setdefault("det_tile", None)
         if "conf" not in kw:
             # the shipped detector carries the confidence threshold chosen for it on the val split
 
@@ -269,7 +296,8 @@ class Pipeline:
             thr = read_checkpoint(paths["hr_head"]).get("meta", {}).get("mask_threshold")
             if isinstance(thr, float) and -20 < thr < 20:
                 kw["mask_threshold"] = thr
-        return cls.from_checkpoints(paths["segmenter"], paths["detector"], head, points=points, **kw)
+        return cls.from_checkpoints(paths["segmenter"], paths["detector"], head, lora=lora, points=points,
+                                    img_size=img_size, **kw)
 
     # ------------------------------------------------------------------ calling
     def __call__(self, image, boxes=None, mm_per_px: float | None = None):
@@ -281,6 +309,7 @@ class Pipeline:
         a single image (a list of them for a batch); they replace the
         detector. Returns a :class:`CrackResult`, or a list for batch input.
         """
+        check_mm_per_px(mm_per_px)              # before any work: a bad scale must not cost a run
         images, single = self._split(image)
         if boxes is not None and not single:
             if not isinstance(boxes, (list, tuple)) or len(boxes) != len(images):
@@ -291,14 +320,17 @@ class Pipeline:
         results = [self._run_one(img, b, mm_per_px) for img, b in zip(images, box_list)]
         return results[0] if single else results
 
-    @staticmethod
-    def _split(image) -> tuple[list[np.ndarray], bool]:
+    def _split(self, image) -> tuple[list[np.ndarray], bool]:
         if isinstance(image, (list, tuple)):
             if not image:
                 raise ImageError("empty image list")
             out = []
             for i, im in enumerate(image):
-                parts, _ = Pipeline._split(im)
+                if isinstance(im, (list, tuple)):
+                    raise ImageError(f"image[{i}] is a {type(im).__name__}: a list is a batch of images, each an "
+                                     "(H, W, 3) numpy array or a tensor; convert nested lists with "
+                                     "np.asarray(..., dtype=np.uint8)")
+                parts, _ = self._split(im)
                 out += parts
             return out, False
         if isinstance(image, torch.Tensor):
@@ -307,8 +339,10 @@ class Pipeline:
                 t = t[None]
             if t.dim() != 4 or t.shape[1] != 3:
                 raise ImageError(f"tensor images must be (B, 3, H, W) RGB, got {tuple(image.shape)}")
-            return [as_rgb_uint8(x.permute(1, 2, 0).numpy(), name=f"image[{i}]") for i, x in enumerate(t)], t.shape[0] == 1 and image.dim() == 3
-        return [as_rgb_uint8(image)], True
+            cap = self.config.max_pixels
+            return ([as_rgb_uint8(x.permute(1, 2, 0).numpy(), name=f"image[{i}]", max_pixels=cap)
+                     for i, x in enumerate(t)], t.shape[0] == 1 and image.dim() == 3)
+        return [as_rgb_uint8(image, max_pixels=self.config.max_pixels)], True
 
     @torch.inference_mode()
     def _run_one(self, img: np.ndarray, boxes, mm_per_px) -> CrackResult:
@@ -323,11 +357,7 @@ class Pipeline:
             b, scores, valid = self.core.detect(image)
             b, scores = b[valid], scores[valid]
         else:
-            try:
-                arr = (boxes.detach().double().cpu().numpy() if isinstance(boxes, torch.Tensor)
-                       else np.asarray(boxes, dtype=np.float64))
-            except (TypeError, ValueError) as e:
-                raise PromptError(f"boxes must be a numeric (K, 4) array of XYXY pixels: {e}") from None
+            arr = as_float_array(boxes.detach().cpu() if isinstance(boxes, torch.Tensor) else boxes, "boxes")
             if arr.size == 0:
                 b, scores = torch.zeros(0, 4, device=dev), torch.zeros(0, device=dev)
             else:

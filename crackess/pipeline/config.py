@@ -15,6 +15,7 @@ from typing import Any
 import torch
 
 from .._checks import check_mask_threshold, check_point_variant
+from ..data.io import MAX_PIXELS
 from ..errors import InputError
 from ..refine.engines import check_engine
 from .precision import PRECISIONS
@@ -64,6 +65,7 @@ class PipelineConfig:
     cmrm_engine: str = "auto"
     precision: str = "fp32"
     initial_mask: bool = True
+    max_pixels: int = MAX_PIXELS
 
     def __post_init__(self) -> None:
         check_point_variant(self.points)
@@ -87,6 +89,7 @@ class PipelineConfig:
         if not isinstance(self.precision, str) or self.precision not in PRECISIONS:
             raise InputError(f"precision must be one of {', '.join(repr(p) for p in PRECISIONS)}, "
                              f"got {self.precision!r}")
+        _int_in("max_pixels", self.max_pixels, 1, 2**40)
         if not isinstance(self.initial_mask, bool):
             raise InputError(f"initial_mask must be True or False, got {self.initial_mask!r}")
 

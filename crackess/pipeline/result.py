@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field, fields
 from typing import Any
 
 import cv2
 import numpy as np
 
+from .._files import to_json
 from ..data.boxes import label_cracks
 from ..errors import ImageError
 from ..metrics.measure import CrackMeasurement, measure_labels
@@ -110,7 +110,7 @@ class CrackResult:
         }
 
     def to_json(self, indent: int | None = 1) -> str:
-        return json.dumps(self.to_dict(), indent=indent)
+        return to_json(self.to_dict(), indent=indent)
 
 
 def measure_mask(mask: np.ndarray, mm_per_px: float | None = None, min_area: int = 16,

@@ -15,8 +15,9 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from ..errors import InputError
+from .._files import to_json
 from ..checkpoints import atomic_save, atomic_write_bytes, ensure_writable_dir
+from ..errors import InputError
 
 
 @dataclass
@@ -111,7 +112,7 @@ class MetricsLog:
         self.flush()
 
     def flush(self) -> None:
-        atomic_write_bytes(self.folder / "metrics.json", json.dumps(self.rows, indent=1).encode())
+        atomic_write_bytes(self.folder / "metrics.json", to_json(self.rows, indent=1, nonfinite="null").encode())
         keys: list[str] = []
         for r in self.rows:
             keys += [k for k in r if k not in keys]

@@ -20,7 +20,6 @@ validation crops (Dice of the refined crop masks).
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from typing import Any, Sequence
@@ -29,18 +28,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .._files import to_json
+from ..checkpoints import atomic_write_bytes
 from ..data.boxes import gt_box_prompts
 from ..data.datasets import open_dataset
 from ..errors import DataError, InputError
 from ..metrics.segmentation import SegMetrics
-from ..refine.crops import boxes_to_crop_frame, crop_images, crop_valid_mask, enlarge_boxes, \
-    sample_into_crops
+from ..refine.crops import boxes_to_crop_frame, crop_images, crop_valid_mask, enlarge_boxes, sample_into_crops
 from ..refine.kernel_head import KernelHead
 from ..refine.reference import KERNEL_SIZES
 from ..refine.refiner import DEFAULT_KERNEL, CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from ..segment.transforms import get_preprocess_shape, resize_longest_side
-from ..checkpoints import atomic_write_bytes
 from .common import prepare_run_dir, seed_everything
 from .losses import DiceFocalLoss
 
@@ -259,7 +258,7 @@ def train_kernel_head(cfg: KernelHeadConfig) -> dict[str, Any]:
         results[f"head_{mode}"] = _score(_refine_all(r, val, cfg.batch), val)
     summary = {"points": cfg.points, "train_crops": len(train), "val_crops": len(val), "results": results,
                "seconds": time.perf_counter() - t0}
-    atomic_write_bytes(out / "comparison.json", json.dumps(summary, indent=1).encode())
+    atomic_write_bytes(out / "comparison.json", to_json(summary, indent=1, nonfinite="null").encode())
     log(format_table(results))
     return summary
 

@@ -13,7 +13,6 @@ atomically; ``--resume`` continues from ``last.pt``.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field, fields
@@ -29,6 +28,8 @@ from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
+from .._files import to_json
+from ..checkpoints import atomic_save, atomic_write_bytes, make_checkpoint, read_checkpoint
 from ..data.augment import Compose, RandomScaleCrop, default_train_augment
 from ..data.boxes import gt_box_prompts, jitter_boxes, negative_box
 from ..data.datasets import open_dataset
@@ -39,7 +40,6 @@ from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from ..segment.hr_head import HRMaskHead
 from ..segment.transforms import get_preprocess_shape, resize_longest_side
-from ..checkpoints import atomic_save, atomic_write_bytes, make_checkpoint, read_checkpoint
 from .common import (
     DistInfo,
     MetricsLog,
@@ -493,7 +493,7 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
             bar.update(1)
         bar.close()
         if cfg.log_seen:
-            atomic_write_bytes(Path(cfg.out) / f"seen_rank{dinfo.rank}_epoch{epoch}.json", json.dumps(seen_idx).encode())
+            atomic_write_bytes(Path(cfg.out) / f"seen_rank{dinfo.rank}_epoch{epoch}.json", to_json(seen_idx).encode())
         train_loss = loss_sum / max(steps, 1)
         if dinfo.distributed:
             t = torch.tensor([train_loss], device=dinfo.device)
@@ -533,7 +533,7 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
     summary = {"epochs_run": len(history), "history": history, "counts": counts, "best_val_dice": best,
                "out": str(out)}
     if dinfo.is_main:
-        atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=1, default=str).encode())
+        atomic_write_bytes(out / "summary.json", to_json(summary, indent=1, nonfinite="null", default=str).encode())
     return summary
 
 

@@ -117,14 +117,16 @@ def test_eval_with_gt_and_detector_prompts(tmp_path, data_dir, one_thread, capsy
     monkeypatch.setenv("CRACKESS_DATA", str(data_dir))
     for prompts in ("gt", "detector"):
         out = tmp_path / f"{prompts}.json"
+        det = ["--detector", str(tmp_path / "det.pt")] if prompts == "detector" else []
         assert main(["eval", "--segmenter", str(tmp_path / "seg.pt"), "--data", "uav_crack_kaggle:val",
-                     "--max-images", "2", "--prompts", prompts, "--detector", str(tmp_path / "det.pt"),
-                     "--json", str(out), "--no-progress"]) == 0
+                     "--max-images", "2", "--prompts", prompts, *det, "--json", str(out), "--no-progress"]) == 0
         rep = json.loads(out.read_text())
         assert rep["prompts"] == prompts and rep["n_images"] == 2 and rep["img_size"] == 128
         assert {"per_image", "pooled"} <= set(rep["metrics"])
     assert "pooled" in capsys.readouterr().out
     assert main(["eval", "--data", "uav_crack_kaggle:val", "--prompts", "detector"]) == 1
+    # a detector with ground-truth prompts would be ignored: refused instead
+    assert main(["eval", "--data", "uav_crack_kaggle:val", "--detector", str(tmp_path / "det.pt")]) == 1
 
 
 def test_point_prompts_lie_on_and_off_the_crack_inside_the_box():
