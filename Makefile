@@ -20,6 +20,7 @@ test: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m crackess segment examples/uav_crack.jpg --out out/demo --points 4
+	$(PY) -m crackess inspect examples --out out/demo_inspection --points 4 --report --no-progress
 
 clean:
 	rm -rf $(VENV) out

@@ -18,6 +18,8 @@ def register(sub) -> None:
                                    "rerun one dead rank alone with --rank R --world-size W.")
     p.add_argument("folder")
     p.add_argument("--out", required=True)
+    p.add_argument("--report", action="store_true",
+                   help="write OUT/report.html at the end (the same as `crackess report OUT`)")
     p.add_argument("--rank", type=int, help="run only this share of the folder (with --world-size), no process group")
     p.add_argument("--world-size", type=int, help="number of shares the folder is split into")
     add_pipeline_args(p)
@@ -26,12 +28,17 @@ def register(sub) -> None:
 
 def run(args) -> int:
     # imported when the command runs: `crackess --help` and the other commands start without it
+    from ..errors import DataError
     from ..inspect.distributed import finish, inspect_sharded, local_device, resolve_shard
+    from ..inspect.folder import IMAGE_SUFFIXES
+    from ..inspect.report import write_report
 
     shard = resolve_shard(args.rank, args.world_size)
     try:
         args.device = local_device(args.device)
         pipe = build_pipeline(args)
+        if shard.rank == 0:
+            write_run_file(args, pipe)
         c = inspect_sharded(pipe, args.folder, args.out, shard, mm_per_px=args.mm_per_px,
                             progress=not args.no_progress)
     finally:
@@ -41,4 +48,37 @@ def run(args) -> int:
     if shard.world > 1:
         print("merged the manifest parts into manifest.jsonl" if c["merged"] else
               "manifest parts not all complete yet: rerun the missing ranks (--rank R --world-size W)")
-    return 0
+    if c["total"] == 0 and shard.world == 1:
+        raise DataError(f"no images found in {args.folder} (looked for {', '.join(sorted(IMAGE_SUFFIXES))})")
+    if args.report and (shard.world == 1 or c.get("merged")):
+        info = write_report(args.out, progress=not args.no_progress)
+        print(f"wrote {info.path} ({info.html_bytes / 1e6:.2f} MB page)")
+    # a run that had frames to do and finished none of them did not succeed
+    return 1 if c["error"] and not c["ok"] else 0
+
+
+def write_run_file(args, pipe) -> None:
+    """``OUT/run.json``: what the report shows as the run's settings, weights and source folder."""
+    # imported when the command runs: `crackess --help` and the other commands start without it
+    import dataclasses
+    import os
+    from pathlib import Path
+
+    from .._files import atomic_write_bytes, ensure_writable_dir, to_json
+    from .._version import __version__
+    from ..errors import DataError
+    from ..inspect.folder import _check_out_outside
+    from ..inspect.report import RUN_FILE
+
+    if not Path(args.folder).is_dir():
+        raise DataError(f"input folder not found or not a folder: {args.folder}")
+    _check_out_outside(Path(args.folder), Path(args.out))   # before anything is written
+    settings = {k: (v if isinstance(v, (bool, int, float, str, type(None))) else str(v))
+                for k, v in dataclasses.asdict(pipe.config).items()}
+    weights = {k: (os.path.abspath(v) if v else "shipped") for k, v in
+               (("segmenter", args.segmenter), ("detector", args.detector), ("kernel_head", args.kernel_head),
+                ("lora", args.lora), ("hr_head", args.hr_head))}
+    run = {"crackess": __version__, "folder": str(Path(args.folder).resolve()), "settings": settings,
+           "weights": weights, "mm_per_px": args.mm_per_px}
+    out = ensure_writable_dir(Path(args.out))
+    atomic_write_bytes(out / RUN_FILE, to_json(run, indent=1, nonfinite="null").encode())
