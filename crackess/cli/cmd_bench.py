@@ -1,32 +1,58 @@
-"""``crackess bench <what>``: the benchmarks of :mod:`crackess.bench` (method in ``benchmarks/README.md``).
+"""``crackess bench <what>``: a thin front for the benchmark harness (method in ``benchmarks/README.md``).
 
-Parsers come from :mod:`crackess.bench.options`, which imports no torch;
-the benchmark module itself is imported only when its command runs.
+The harness lives in the source checkout, in ``benchmarks/harness/``, not in the installed
+library (it holds a ViT-B timing model, git calls and kornia's engines). From a checkout (an
+editable install, or a run from its root) this command finds it; elsewhere it says where it is.
+Parsers come from ``benchmarks.harness.options``, which imports no torch; a benchmark module
+itself is imported only when its command runs.
 """
 
 from __future__ import annotations
 
 import importlib
+import sys
+from pathlib import Path
+
+from ..errors import InputError
+
+CHECKOUT = Path(__file__).resolve().parents[2]     # the folder holding crackess/ and benchmarks/
+
+
+def _harness(name: str):
+    """``benchmarks.harness.<name>``, from the path or from this checkout; ``None`` without one."""
+    try:
+        return importlib.import_module(f"benchmarks.harness.{name}")
+    except ModuleNotFoundError as exc:
+        if not (exc.name or "").startswith("benchmarks"):
+            raise
+    if (CHECKOUT / "benchmarks" / "harness" / "__init__.py").is_file():
+        sys.path.insert(0, str(CHECKOUT))
+        return importlib.import_module(f"benchmarks.harness.{name}")
+    return None
 
 
 def _runner(module: str):
     def run(args) -> int:
-        return importlib.import_module(f"crackess.bench.{module}").run_from_args(args)
+        mod = _harness(module)
+        if mod is None:
+            raise InputError("crackess bench runs from a source checkout: its harness is benchmarks/harness/ there, "
+                             "not part of the installed package")
+        return mod.run_from_args(args)
 
     return run
 
 
 def register(sub) -> None:
-    # imported when the command runs: `crackess --help` and the other commands start without it
-    from ..bench.options import (
-        add_cmrm_arguments,
-        add_efficiency_arguments,
-        add_memory_arguments,
-        add_morphology_arguments,
-        add_oracle_arguments,
-        add_speed_arguments,
-        add_variants_arguments,
-    )
+    options = _harness("options")
+    if options is None:
+        stub = sub.add_parser("bench", help="benchmarks (from a source checkout: benchmarks/harness/)")
+        stub.add_argument("rest", nargs="*")
+        stub.set_defaults(func=_runner("options"))
+        return
+    add_cmrm_arguments, add_efficiency_arguments, add_memory_arguments, add_morphology_arguments, \
+        add_oracle_arguments, add_speed_arguments, add_variants_arguments = (
+            getattr(options, f"add_{n}_arguments")
+            for n in ("cmrm", "efficiency", "memory", "morphology", "oracle", "speed", "variants"))
 
     p = sub.add_parser("bench", help="benchmarks: variants, speed, efficiency, memory, oracle, CMRM, erosion engines",
                        description="Timed, seeded benchmarks on real crack masks; each prints a table and "

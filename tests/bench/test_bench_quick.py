@@ -62,7 +62,7 @@ def test_bench_morphology_quick_exact(tmp_path, data_dir, restore_threads):
 
 
 def test_bench_memory_probe_reports_growth():
-    from crackess.bench.morphology import measure_memory
+    from benchmarks.harness.morphology import measure_memory
 
     rep = measure_memory("kornia-unfold", 2, 128, 15)  # (2, 1, 128, 128, 15, 15) float32 windows: ~29 MiB
     assert "error" not in rep, rep

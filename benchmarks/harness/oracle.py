@@ -16,9 +16,10 @@ import time
 
 import torch
 
-from ..data.augment import Compose, RandomScaleCrop
-from ..data.datasets import open_dataset
-from ..train.segmenter import SegmenterTrainConfig, validate_crops
+from crackess.data.augment import Compose, RandomScaleCrop
+from crackess.data.datasets import open_dataset
+from crackess.train.segmenter import SegmenterTrainConfig, validate_crops
+
 from .common import check_json_path, describe_machine, format_table, set_threads
 from .system import bar_chart_png, build_models, finish
 

@@ -9,9 +9,11 @@ each requested variant (``ru_maxrss``, Linux, in MiB).
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -25,7 +27,7 @@ _CHILD = r"""
 import json, resource, sys, time
 import torch
 torch.set_num_threads(int(sys.argv[4]))
-from crackess.bench.system import build_models, make_pipeline, stitched_frame
+from benchmarks.harness.system import build_models, make_pipeline, stitched_frame
 h, w, points, random_w = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[5] == "1"
 rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 models = build_models(random_w)
@@ -44,9 +46,13 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, hw=
     h, w = hw or cfg["hw"]
     t0 = time.perf_counter()
     rows = {}
+    # the child imports this harness from the checkout, wherever it is started
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     for p in points or cfg["points"]:
         out = subprocess.run([sys.executable, "-c", _CHILD, str(h), str(w), str(p), str(threads),
-                              "1" if random_weights else "0"], capture_output=True, text=True)
+                              "1" if random_weights else "0"], capture_output=True, text=True, env=env)
         if out.returncode != 0:
             raise RuntimeError(f"memory probe failed: {out.stderr.strip().splitlines()[-1:]}")
         rows[str(p)] = json.loads(out.stdout.strip().splitlines()[-1])

@@ -27,9 +27,10 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
-from ..layers.common import to_channels_last
-from ..pipeline.precision import bf16_support
-from ..segment import EdgeSAM
+from crackess.layers.common import to_channels_last
+from crackess.pipeline.precision import bf16_support
+from crackess.segment import EdgeSAM
+
 from .common import check_json_path, describe_machine, set_threads, time_call
 from .system import bar_chart_png, finish
 

@@ -27,13 +27,14 @@ import cv2
 import numpy as np
 import torch
 
-from ..data.boxes import gt_box_prompts
-from ..data.datasets import open_dataset
-from ..errors import DataError
-from ..export.ort import OrtPipeline
-from ..export.pipeline_graph import export_pipeline
-from ..pipeline.core import frame_tiles, tile_prompts
-from ..segment import EdgeSAM
+from crackess.data.boxes import gt_box_prompts
+from crackess.data.datasets import open_dataset
+from crackess.errors import DataError
+from crackess.export.ort import OrtPipeline
+from crackess.export.pipeline_graph import export_pipeline
+from crackess.pipeline.core import frame_tiles, tile_prompts
+from crackess.segment import EdgeSAM
+
 from .cmrm import run as cmrm_run
 from .common import check_json_path, describe_machine, fmt_ms, set_threads, time_call
 from .system import bar_chart_png, build_models, finish, make_pipeline, stitched_frame
@@ -109,7 +110,7 @@ def _sam_ratio(repeats, warmup, dev, use_package: bool, size: int = 1024) -> dic
     torch.manual_seed(0)
     ours = EdgeSAM(img_size=size, upsample_mode="bilinear").eval()
     vit = sam_package_encoder() if use_package and size == 1024 else None
-    source = "segment-anything package" if vit is not None else "crackess.bench.vit_b"
+    source = "segment-anything package" if vit is not None else "benchmarks.harness.vit_b"
     vit = (vit or SamViTB(img_size=size)).eval()
     x = torch.randn(1, 3, size, size)
     boxes = torch.tensor([[100.0, 120.0, 600.0, 500.0], [300.0, 50.0, 900.0, 400.0]]) * (size / 1024)

@@ -61,9 +61,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import InputError
-from ..refine.cmrm import erode_ellipse
-from ..refine.reference import KERNEL_SIZES, ellipse_kernel
+from crackess.errors import InputError
+from crackess.refine.cmrm import erode_ellipse
+from crackess.refine.reference import KERNEL_SIZES, ellipse_kernel
+
 from .common import (
     check_json_path,
     check_positive,
@@ -187,7 +188,7 @@ def measure_memory(engine: str, batch: int, side: int, size: int, timeout: float
     pkg_root = str(Path(__file__).resolve().parents[2])     # the folder that holds the crackess package
     env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env["OMP_NUM_THREADS"] = "1"
-    code = ("import json, sys\nfrom crackess.bench.morphology import _probe\n"
+    code = ("import json, sys\nfrom benchmarks.harness.morphology import _probe\n"
             "print('PROBE' + json.dumps(_probe(json.loads(sys.argv[1]))))")
     cfg = {"engine": engine, "batch": batch, "side": side, "kernel": size}
     try:

@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..layers.common import LayerNorm2d
+from crackess.layers.common import LayerNorm2d
 
 
 class _Attention(nn.Module):
@@ -100,7 +100,9 @@ class SamViTB(nn.Module):
 def sam_package_encoder():
     """The ``segment-anything`` package's ViT-B encoder with random weights, or ``None`` if absent."""
     try:
-        from segment_anything.modeling.image_encoder import ImageEncoderViT  # optional: the official package, when installed
+        from segment_anything.modeling.image_encoder import (
+            ImageEncoderViT,  # optional: the official package, when installed
+        )
     except Exception:  # noqa: BLE001 - optional; it also fails without torchvision
         return None
 

@@ -16,13 +16,13 @@ import cv2
 import numpy as np
 import torch
 
-from .._checks import check_device
-from .._files import to_json
-from .._version import __version__
-from ..checkpoints import atomic_write_bytes
-from ..data.datasets import default_data_roots
-from ..data.io import read_mask
-from ..errors import DataError, InputError
+from crackess._checks import check_device
+from crackess._files import to_json
+from crackess._version import __version__
+from crackess.checkpoints import atomic_write_bytes
+from crackess.data.datasets import default_data_roots
+from crackess.data.io import read_mask
+from crackess.errors import DataError, InputError
 
 # ----------------------------------------------------------------------------- arguments
 

@@ -15,12 +15,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .._checks import check_mask_threshold
-from ..data.boxes import gt_box_prompts
-from ..data.datasets import open_dataset
-from ..metrics.segmentation import SegMetrics
-from ..metrics.thin import ThinCrackMetrics
-from ..pipeline.precision import check_precision
+from crackess._checks import check_mask_threshold
+from crackess.data.boxes import gt_box_prompts
+from crackess.data.datasets import open_dataset
+from crackess.metrics.segmentation import SegMetrics
+from crackess.metrics.thin import ThinCrackMetrics
+from crackess.pipeline.precision import check_precision
+
 from .common import check_json_path, describe_machine, format_table, set_threads
 from .system import bar_chart_png, build_models, finish, make_pipeline
 

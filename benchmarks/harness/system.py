@@ -14,13 +14,14 @@ import cv2
 import numpy as np
 import torch
 
-from .._files import atomic_write_bytes
-from ..data.datasets import open_dataset
-from ..detect import YOLOv8
-from ..errors import InputError
-from ..pipeline.chain import Pipeline
-from ..refine.kernel_head import KernelHead
-from ..segment import EdgeSAM
+from crackess._files import atomic_write_bytes
+from crackess.data.datasets import open_dataset
+from crackess.detect import YOLOv8
+from crackess.errors import InputError
+from crackess.pipeline.chain import Pipeline
+from crackess.refine.kernel_head import KernelHead
+from crackess.segment import EdgeSAM
+
 from .common import write_json
 
 

@@ -3,7 +3,7 @@
 What is measured
 ----------------
 * **Inputs.** ``batch`` real ground-truth masks from the shared sets
-  (:func:`~crackess.bench.common.load_crack_masks`), resized to ``size``,
+  (:func:`~benchmarks.harness.common.load_crack_masks`), resized to ``size``,
   dilated by a 5x5 square as ``M``; ``M'`` is a seeded perturbation of ``M``
   (:func:`perturb`); kernel indices are drawn with the same seed from
   sizes 3..9 (indices 0..3): at 256 px, sizes of 15 and more erase most
@@ -47,7 +47,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..refine.cmrm import (
+from crackess.refine.cmrm import (
     POINTS_PER_SET,
     component_table,
     connected_components,
@@ -56,8 +56,9 @@ from ..refine.cmrm import (
     select_candidates,
     slice_candidates,
 )
-from ..refine.engines import extract_prompts_opencv, resolve_engine
-from ..refine.reference import KERNEL_SIZES, reference_cmrm_points
+from crackess.refine.engines import extract_prompts_opencv, resolve_engine
+from crackess.refine.reference import KERNEL_SIZES, reference_cmrm_points
+
 from .common import (
     check_json_path,
     check_positive,

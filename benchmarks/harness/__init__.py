@@ -9,7 +9,7 @@ machine, the library versions and the thread settings next to the numbers,
 including the cells where our code loses.
 
 The modules import torch and OpenCV (kornia, for the erosion comparison, is
-the ``[bench]`` extra); :mod:`crackess.bench.options` imports none of them,
+the ``[bench]`` extra); :mod:`benchmarks.harness.options` imports none of them,
 so ``crackess --help`` stays fast. ``python benchmarks/run.py NAME`` runs
 one from a checkout.
 """
