@@ -109,8 +109,6 @@ def as_float_array(x, name: str) -> np.ndarray:
         raise PromptError(f"{name} must be numeric, got {type(x).__name__}: {exc}") from None
 
 
-_as_float_array = as_float_array
-
 
 def check_boxes(boxes, image_hw: tuple[int, int], name: str = "boxes") -> np.ndarray:
     """Validate XYXY boxes in original-image pixels; return ``(K, 4)`` float64, clipped.
@@ -120,7 +118,7 @@ def check_boxes(boxes, image_hw: tuple[int, int], name: str = "boxes") -> np.nda
     inside the image after clipping raises :class:`~crackess.PromptError`.
     A single box of shape ``(4,)`` is accepted as ``(1, 4)``.
     """
-    arr = _as_float_array(boxes, name)
+    arr = as_float_array(boxes, name)
     if arr.ndim == 1 and arr.shape[0] == 4:
         arr = arr[None]
     if arr.ndim != 2 or arr.shape[1] != 4:
@@ -156,8 +154,8 @@ def check_points(coords, labels, image_hw: tuple[int, int] | None = None,
     """
     if coords is None or labels is None:
         raise PromptError("point_coords and point_labels must be given together")
-    c = _as_float_array(coords, name)
-    lab = _as_float_array(labels, "point_labels")
+    c = as_float_array(coords, name)
+    lab = as_float_array(labels, "point_labels")
     if c.ndim < 2 or c.shape[-1] != 2:
         raise PromptError(f"{name} must have shape (N, 2) as x, y, got {tuple(c.shape)}")
     if lab.shape != c.shape[:-1]:

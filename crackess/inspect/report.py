@@ -231,10 +231,11 @@ def _one_frame(root: Path, files: Path, i: int, key: str, row: dict, source: Pat
     overlay_path = root / (mask_rel[: -len("_mask.png")] + "_overlay.png" if mask_rel.endswith("_mask.png")
                            else f"results/{stem}_overlay.png")
     frame_path = source / key if source is not None else None
-    base = read_image(frame_path) if frame_path is not None and frame_path.is_file() else read_image(overlay_path)
+    overlay = read_image(overlay_path)
+    base = read_image(frame_path) if frame_path is not None and frame_path.is_file() else overlay
     if base.shape[:2] != mask.shape:
         base = cv2.resize(base, (mask.shape[1], mask.shape[0]), interpolation=cv2.INTER_AREA)
-    _write_jpeg(files / "thumbs" / f"{i}.jpg", _resize(read_image(overlay_path), thumb_px), 75)
+    _write_jpeg(files / "thumbs" / f"{i}.jpg", _resize(overlay, thumb_px), 75)
     view = _resize(base, view_px)
     _write_jpeg(files / "views" / f"{i}.jpg", view, 85)
     scale = view.shape[1] / mask.shape[1]

@@ -276,17 +276,14 @@ class Pipeline:
             # another detector: its own thresholds, not the shipped detector's
             kw.setdefault("conf", PipelineConfig.conf)
             kw.setdefault("det_tile", None)
-        if "conf" not in kw:
-            # the shipped detector carries the confidence threshold chosen for it on the val split
-
-            conf = read_checkpoint(paths["detector"]).get("meta", {}).get("conf")
-            if isinstance(conf, float) and 0 < conf < 1:
+        if "conf" not in kw or "det_tile" not in kw:
+            # the shipped detector carries the confidence threshold chosen for it on the val split, and
+            # the tile size at which its training images' scale is matched (sliced detection)
+            meta = read_checkpoint(paths["detector"]).get("meta", {})
+            conf, tile = meta.get("conf"), meta.get("tile")
+            if "conf" not in kw and isinstance(conf, float) and 0 < conf < 1:
                 kw["conf"] = conf
-        if "det_tile" not in kw:
-            # and the tile size at which its training images' scale is matched (sliced detection)
-
-            tile = read_checkpoint(paths["detector"]).get("meta", {}).get("tile")
-            if isinstance(tile, int) and not isinstance(tile, bool) and 32 <= tile <= 8192:
+            if "det_tile" not in kw and isinstance(tile, int) and not isinstance(tile, bool) and 32 <= tile <= 8192:
                 kw["det_tile"] = tile
         if "hr_head" not in kw and paths["hr_head"].exists():
             kw["hr_head"] = paths["hr_head"]
