@@ -61,8 +61,10 @@ def width_samples(pred: Any, gt: Any, tol: float = 3.0) -> tuple[np.ndarray, np.
     if not sk_p.any():
         return np.zeros(0, np.float32), np.zeros(0, np.float32)
     # nearest predicted skeleton pixel of every pixel, by a labelled distance transform
-    dist, lab = cv2.distanceTransformWithLabels((~sk_p).astype(np.uint8), cv2.DIST_L2, 5,
-                                                labelType=cv2.DIST_LABEL_PIXEL)
+    dist, lab_any = cv2.distanceTransformWithLabels((~sk_p).astype(np.uint8), cv2.DIST_L2, 5,
+                                                    labelType=cv2.DIST_LABEL_PIXEL)
+    # OpenCV returns the labels as int32; the stubs leave the dtype open
+    lab = np.asarray(lab_any, dtype=np.int64)
     ys, xs = np.nonzero(sk_p)
     order = np.zeros(int(lab.max()) + 1, np.int64)
     order[lab[ys, xs]] = np.arange(len(ys))

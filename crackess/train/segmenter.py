@@ -479,7 +479,8 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
                                cfg.negatives)
             with torch.autocast(dinfo.device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
                 outs = net(batch.images, batch.boxes, batch.points, batch.point_labels, batch.targets, gen)
-            loss = sum(loss_fn(o.float(), batch.targets) for o in outs) / len(outs)
+            # torch.stack keeps the sum a tensor for the type checker (sum() starts from the int 0)
+            loss = torch.stack([loss_fn(o.float(), batch.targets) for o in outs]).sum() / len(outs)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"loss became {loss.item()} at epoch {epoch + 1} step {steps + 1}")
             optimizer.zero_grad(set_to_none=True)
