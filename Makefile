@@ -1,17 +1,36 @@
-# Two entry points: `make demo` and `make test`. Both create .venv on first use.
+# Two entry points: `make demo` and `make test`. Both create .venv on first use and install the exact
+# versions in requirements-lock.txt, so a release made tomorrow cannot change what they run.
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.crackess-installed
+LOCK   := requirements-lock.txt
+# CPU build on purpose: a plain `torch` requirement pulls a multi-GB CUDA build.
+TORCH  := torch==2.13.0
 
-$(STAMP): pyproject.toml
+# the newest toolchain, in its own environment: `make test-latest`, then `make lock` to adopt it
+LATEST_VENV := .venv-latest
+LATEST_PY   := $(LATEST_VENV)/bin/python
+LATEST_STAMP := $(LATEST_VENV)/.crackess-installed
+
+$(STAMP): pyproject.toml $(LOCK)
 	python3 -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	# CPU build on purpose: a plain `torch` requirement pulls a multi-GB CUDA build.
-	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[dev,bench]'
+	$(PY) -m pip install --quiet -c $(LOCK) pip setuptools
+	$(PY) -m pip install --quiet -c $(LOCK) $(TORCH)
+	# no build isolation: the build backend is the locked setuptools above, not whatever is newest today
+	$(PY) -m pip install --quiet -c $(LOCK) --no-build-isolation -e '.[dev,bench]'
 	touch $(STAMP)
 
-.PHONY: install test demo clean
+$(LATEST_STAMP): pyproject.toml
+	python3 -m venv $(LATEST_VENV)
+	$(LATEST_PY) -m pip install --quiet --upgrade pip setuptools
+	$(LATEST_PY) -m pip install --quiet $(TORCH)
+	# everything else at its newest; torch stays pinned (an unpinned upgrade pulls a CUDA build)
+	echo "$(TORCH)" > $(LATEST_VENV)/torch-pin.txt
+	$(LATEST_PY) -m pip install --quiet --upgrade --upgrade-strategy eager -c $(LATEST_VENV)/torch-pin.txt \
+	    -e '.[dev,bench]'
+	touch $(LATEST_STAMP)
+
+.PHONY: install test demo docs-images test-latest lock clean
 install: $(STAMP)
 
 test: $(STAMP)
@@ -22,5 +41,23 @@ demo: $(STAMP)
 	$(PY) -m crackess segment examples/uav_crack.jpg --out out/demo --points 4
 	$(PY) -m crackess inspect examples --out out/demo_inspection --points 4 --report --no-progress
 
+# the pictures in docs/img/ (tests never write there); needs Debian's chromium and ../shared/data
+docs-images: demo
+	$(PY) docs/img/report_images.py --inspection out/demo_inspection --out docs/img
+	$(PY) docs/img/cmrm_maps.py
+	$(PY) docs/img/detector_boxes.py
+
+# the same suite on the newest releases of every dependency (torch stays the CPU build)
+test-latest:
+	rm -rf $(LATEST_VENV)
+	$(MAKE) $(LATEST_STAMP)
+	$(LATEST_PY) -m mypy
+	$(LATEST_PY) -m pytest -q
+
+# adopt what test-latest installed as the new lock (run after a green `make test-latest`)
+lock: $(LATEST_STAMP)
+	{ echo "# Exact versions that \`make test\` and \`make demo\` install (pip -c). Refresh: \`make test-latest && make lock\` (docs/toolchain.md)."; \
+	  $(LATEST_PY) -m pip freeze --all --exclude-editable | sed 's/^\(torch==[^+]*\)+.*/\1/' | sort -f; } > $(LOCK)
+
 clean:
-	rm -rf $(VENV) out
+	rm -rf $(VENV) $(LATEST_VENV) out
