@@ -1,8 +1,13 @@
-"""Shared test set-up: where the parity fixtures and datasets live.
+"""Shared test set-up: where the parity fixtures and datasets live, and which devices to test on.
 
 They are read from ``../shared`` next to the repository (override with
 ``CRACKESS_SHARED``). Without them the tests that need them are skipped,
 unless ``CRACKESS_REQUIRE_SHARED=1`` (set by CI), where they fail instead.
+Tests that use them carry the ``fixture`` or ``data`` marker, so
+``pytest -m "not data"`` runs the rest.
+
+The ``device`` fixture runs a test once per device: ``cpu`` always, ``cuda`` where
+torch sees a GPU (the path ``cmrm_engine="auto"`` picks there).
 """
 
 from __future__ import annotations
@@ -36,6 +41,24 @@ def fixtures_dir() -> Path:
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     return _need(DATA, "crack datasets")
+
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.fixture(params=DEVICES)
+def device(request) -> torch.device:
+    return torch.device(request.param)
+
+
+def pytest_collection_modifyitems(config, items):
+    # the markers pyproject.toml declares follow from the fixtures a test asks for, directly or not
+    for item in items:
+        names = getattr(item, "fixturenames", ())
+        if "fixtures_dir" in names:
+            item.add_marker(pytest.mark.fixture)
+        if "data_dir" in names:
+            item.add_marker(pytest.mark.data)
 
 
 @pytest.fixture

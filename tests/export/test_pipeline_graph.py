@@ -132,6 +132,27 @@ def test_onnxruntime_matches_pytorch_with_merged_lora(exported, images):
     assert total > 0 and sum(int(r.mask.sum()) for r in eager) > 0
 
 
+def test_the_graph_matches_eager_on_each_device(exported, images, device):
+    """The exported graph (onnxruntime, CPU) against the eager pipeline on ``device``: on a GPU
+    that is the tensor CMRM engine, which ``cmrm_engine="auto"`` picks there."""
+    path, _, eager, pipe = exported
+    if device.type == "cpu":
+        results = eager
+    else:
+        cfg = pipe.config
+        on_dev = Pipeline(pipe.segmenter, pipe.detector, pipe.kernel_head, points=cfg.points, max_boxes=cfg.max_boxes,
+                          conf=cfg.conf, det_imgsz=cfg.det_imgsz, max_downscale=None, det_tile=0, device=device)
+        assert on_dev.active_cmrm_engine == "tensor"
+        results = [on_dev(img) for img in images]
+    ort_pipe = OrtPipeline(path)
+    for img, ref in zip(images, results):
+        raw = ort_pipe.run_raw(img)
+        n = int(raw["num_boxes"][0])
+        assert n == len(ref.boxes)
+        assert np.array_equal(raw["point_labels"][:n], ref.point_labels)
+        assert _iou(raw["mask"][0, 0] > 0.5, ref.mask) >= 0.99
+
+
 def test_fp16_weights_run_and_halve_the_file(exported, images, tmp_path):
     path, report, eager, _ = exported
     p16 = tmp_path / "pipe16.onnx"

@@ -1,9 +1,10 @@
 """The inspection report: one static page with escaped data, lazy thumbnails and per-frame files;
-opened in headless Chromium where it is installed."""
+opened in headless Chromium where it is installed (and always under CI, where a missing browser fails)."""
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -19,7 +20,6 @@ from crackess.inspect.folder import inspect_folder
 from crackess.inspect.report import FILES_DIR, write_report
 from crackess.pipeline.result import CrackResult, measure_mask
 
-ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 HOSTILE = "<script>alert(1)</script>.png"
 
@@ -108,14 +108,33 @@ def test_the_page_stays_small_for_many_frames(inspection, tmp_path):
 
 
 def _chromium(url: str, *extra: str) -> str:
+    # no background networking: on a closed network its connection attempts only slow the start
     cmd = [CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu", "--allow-file-access-from-files",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
            "--virtual-time-budget=5000", *extra, url]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     return out.stdout
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium is not installed (Debian: apt install chromium)")
-def test_the_report_in_a_real_browser(inspection):
+@pytest.fixture
+def browser() -> str:
+    """The Chromium binary; CI (``CI`` set) installs it in ``.ci/run``, so there a missing one fails."""
+    if CHROMIUM is None:
+        msg = "headless Chromium is not installed (Debian: apt install chromium)"
+        if os.environ.get("CI"):
+            pytest.fail(msg + "; under CI the browser test must run")
+        pytest.skip(msg)
+    return CHROMIUM
+
+
+def _not_blank(png: Path) -> None:
+    """A real rendering: a file of some size whose pixels are not one colour."""
+    assert png.is_file() and png.stat().st_size > 10_000
+    img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
+    assert img is not None and img.shape[0] > 500 and float(img.std()) > 5.0
+
+
+def test_the_report_in_a_real_browser(inspection, browser, tmp_path):
     page = write_report(inspection, progress=False).path
     rows = _data(page)["rows"]
     widest = max((r for r in rows if r["status"] == "ok"), key=lambda r: r["max_width"])
@@ -124,14 +143,15 @@ def test_the_report_in_a_real_browser(inspection):
     assert body.count('class="frame-row') == len(rows)                      # one row per frame
     first = re.search(r'<tr class="frame-row[^"]*" data-i="(\d+)"', body)
     assert first and int(first.group(1)) == widest["i"]                     # sorted by maximum width
-    assert 'id="view" role="dialog" aria-modal="true" class="open"' in dom or 'class="open"' in dom
+    view = re.search(r'<[a-z]+ [^>]*id="view"[^>]*>', dom)
+    assert view and re.search(r'class="[^"]*\bopen\b', view.group(0))        # the frame view is open
     assert f'data-loaded="{widest["i"]}"' in dom                            # the frame view opened
     assert dom.count('type="checkbox"') >= 1 and "max width" in dom           # each crack, switchable
     assert "&lt;script&gt;alert(1)&lt;/script&gt;" in dom and "<script>alert" not in body
-    shot = ROOT / "docs" / "img" / "report.png"
-    shot.parent.mkdir(parents=True, exist_ok=True)
+    # screenshots go to a temporary folder: the tracked docs/img/ copies come from `make docs-images`
+    shot, table = tmp_path / "report.png", tmp_path / "report_table.png"
     _chromium(page.as_uri() + f"#sort=max_width:desc&frame={widest['i']}", f"--screenshot={shot}",
               "--window-size=1400,900")
-    assert shot.is_file() and shot.stat().st_size > 10_000
-    _chromium(page.as_uri() + "#sort=max_width:desc", f"--screenshot={ROOT / 'docs' / 'img' / 'report_table.png'}",
-              "--window-size=1400,1000")
+    _not_blank(shot)
+    _chromium(page.as_uri() + "#sort=max_width:desc", f"--screenshot={table}", "--window-size=1400,1000")
+    _not_blank(table)

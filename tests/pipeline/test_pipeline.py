@@ -31,11 +31,13 @@ def models():
 
 
 @pytest.mark.parametrize("points", [0, 4])
-def test_boxes_mode_full_resolution(models, sample, points, one_thread):
+def test_boxes_mode_full_resolution(models, sample, points, one_thread, device):
     seg, det = models
     img, gt = sample
     boxes = gt_box_prompts(gt)
-    r = Pipeline(seg, det, points=points, max_downscale=None)(img, boxes=boxes)   # the paper's per-box layout
+    pipe = Pipeline(seg, det, points=points, max_downscale=None, device=device)   # the paper's per-box layout
+    assert pipe.active_cmrm_engine == ("opencv" if device.type == "cpu" else "tensor")
+    r = pipe(img, boxes=boxes)
     assert isinstance(r, CrackResult)
     assert r.mask.shape == gt.shape and r.mask.dtype == bool and r.initial_mask.shape == gt.shape
     assert np.allclose(r.boxes, boxes) and r.scores.tolist() == [1.0] * len(boxes)

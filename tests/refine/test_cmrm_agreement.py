@@ -16,11 +16,13 @@ def _point_set(points, labels):
 
 
 @pytest.mark.parametrize("points", [2, 4, 6])
-def test_deterministic_agreement_on_real_masks(mask_pairs, points):
-    m = torch.from_numpy(np.stack([a for a, _, _ in mask_pairs]))[:, None]
-    m2 = torch.from_numpy(np.stack([b for _, b, _ in mask_pairs]))[:, None]
-    k = torch.tensor([i for _, _, i in mask_pairs])
+def test_deterministic_agreement_on_real_masks(mask_pairs, points, device):
+    m = torch.from_numpy(np.stack([a for a, _, _ in mask_pairs]))[:, None].to(device)
+    m2 = torch.from_numpy(np.stack([b for _, b, _ in mask_pairs]))[:, None].to(device)
+    k = torch.tensor([i for _, _, i in mask_pairs], device=device)
     out = extract_prompts(m, m2, k, points)
+    assert out.points.device.type == device.type
+    out = type(out)(**{f: v.cpu() if isinstance(v, torch.Tensor) else v for f, v in vars(out).items()})
     assert out.points.shape == (len(mask_pairs), points, 2) and out.labels.shape == (len(mask_pairs), points)
     agree = 0
     for i, (a, b, ki) in enumerate(mask_pairs):
