@@ -37,6 +37,12 @@ def register(tsub) -> None:
                         "full size, with no boxes (the sets hold no crack-free images; default 0)")
     p.add_argument("--markings", type=float, default=0.0, metavar="P",
                    help="paint road-marking bands on this fraction of training images (hard negatives; default 0)")
+    p.add_argument("--crop", type=int, default=0, metavar="PX",
+                   help="cut a random window of about PX pixels at native scale out of every image larger than "
+                        "it, as the sliced detector sees a frame (use the detector's tile, e.g. 448; default 0: "
+                        "whole images)")
+    p.add_argument("--keep-epochs", action="store_true",
+                   help="also keep every epoch's weights as epoch_<n>.pt, to choose one later on full frames")
     p.set_defaults(func=_run)
 
 
@@ -53,7 +59,7 @@ def _run(args: argparse.Namespace) -> int:
         batch=args.batch, lr=args.lr, weight_decay=args.weight_decay, warmup_steps=args.warmup_steps,
         seed=args.seed, weights=args.weights, augment=not args.no_augment, max_steps=args.max_steps,
         limit=args.limit, val_limit=args.val_limit, progress=not args.no_progress, negatives=args.negatives,
-        markings=args.markings)
+        markings=args.markings, crop=args.crop, keep_epochs=args.keep_epochs)
     res = train_detector(cfg, resume=args.resume, data_root=args.data_root)
     last = res.history[-1] if res.history else None
     if last is not None:

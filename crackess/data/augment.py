@@ -48,9 +48,15 @@ def _check_prob(name: str, p: float) -> float:
     return float(p)
 
 
-def _replace(sample: Sample, image: np.ndarray, mask: np.ndarray) -> Sample:
+def _replace(sample: Sample, image: np.ndarray, mask: np.ndarray,
+             geometry: Callable[[np.ndarray], np.ndarray] | None = None) -> Sample:
+    """``sample`` with a new image and mask; ``geometry`` (the same pixel move as the mask's)
+    is applied to its ignore map, which a photometric change keeps as it is."""
+    ig = sample.ignore
+    if ig is not None and geometry is not None:
+        ig = np.ascontiguousarray(geometry(ig))
     return Sample(image=np.ascontiguousarray(image), mask=np.ascontiguousarray(mask), stem=sample.stem,
-                  source=sample.source)
+                  source=sample.source, ignore=ig)
 
 
 class Compose:
@@ -84,11 +90,10 @@ class RandomFlip:
         im, m = sample.image, sample.mask
         # Always draw both numbers so later transforms see the same stream.
         fh, fv = rng.random() < self.p_h, rng.random() < self.p_v
-        if fh:
-            im, m = im[:, ::-1], m[:, ::-1]
-        if fv:
-            im, m = im[::-1], m[::-1]
-        return _replace(sample, im, m) if (fh or fv) else sample
+        def move(a: np.ndarray) -> np.ndarray:
+            a = a[:, ::-1] if fh else a
+            return a[::-1] if fv else a
+        return _replace(sample, move(im), move(m), move) if (fh or fv) else sample
 
     def __repr__(self) -> str:
         return f"RandomFlip(p_h={self.p_h}, p_v={self.p_v})"
@@ -108,7 +113,9 @@ class RandomRot90:
         go, k = rng.random() < self.p, int(rng.integers(1, 4))
         if not go:
             return sample
-        return _replace(sample, np.rot90(sample.image, k, axes=(0, 1)), np.rot90(sample.mask, k, axes=(0, 1)))
+        def move(a: np.ndarray) -> np.ndarray:
+            return np.rot90(a, k, axes=(0, 1))
+        return _replace(sample, move(sample.image), move(sample.mask), move)
 
     def __repr__(self) -> str:
         return f"RandomRot90(p={self.p})"
@@ -118,8 +125,13 @@ def _resize_pair(image: np.ndarray, mask: np.ndarray, h: int, w: int) -> tuple[n
     down = h < image.shape[0] or w < image.shape[1]
     interp = cv2.INTER_AREA if down else cv2.INTER_LINEAR
     im = cv2.resize(image, (w, h), interpolation=interp)
-    m = cv2.resize(mask.astype(np.float32), (w, h), interpolation=interp) >= 0.5
-    return im, m
+    return im, _resize_bool(mask, h, w, interp)
+
+
+def _resize_bool(mask: np.ndarray, h: int, w: int, interp: int | None = None) -> np.ndarray:
+    if interp is None:
+        interp = cv2.INTER_AREA if (h < mask.shape[0] or w < mask.shape[1]) else cv2.INTER_LINEAR
+    return cv2.resize(mask.astype(np.float32), (w, h), interpolation=interp) >= 0.5
 
 
 class Resize:
@@ -133,7 +145,7 @@ class Resize:
         if sample.mask.shape == (h, w):
             return sample
         im, m = _resize_pair(sample.image, sample.mask, h, w)
-        return _replace(sample, im, m)
+        return _replace(sample, im, m, lambda a: _resize_bool(a, h, w))
 
     def __repr__(self) -> str:
         return f"Resize(size={self.size})"
@@ -190,9 +202,9 @@ class RandomScaleCrop:
                                                                                       h2, w2)
         th, tw = self.size
         ph, pw = max(0, th - h2), max(0, tw - w2)
+        pad = ((ph // 2, ph - ph // 2), (pw // 2, pw - pw // 2))
         if ph or pw:
             # numpy's reflect handles pads longer than the side (and a 1-pixel side).
-            pad = ((ph // 2, ph - ph // 2), (pw // 2, pw - pw // 2))
             im = np.pad(im, pad + ((0, 0),), mode="reflect")
             m = np.pad(m, pad, mode="reflect")
         h3, w3 = m.shape
@@ -203,7 +215,12 @@ class RandomScaleCrop:
             x = int(rng.integers(0, w3 - tw + 1))
             if not want_crack or m[y:y + th, x:x + tw].any():
                 break
-        return _replace(sample, im[y:y + th, x:x + tw], m[y:y + th, x:x + tw])
+
+        def move(a: np.ndarray) -> np.ndarray:
+            a = a if (h2, w2) == (H, W) else _resize_bool(a, h2, w2)
+            a = np.pad(a, pad, mode="reflect") if (ph or pw) else a
+            return a[y:y + th, x:x + tw]
+        return _replace(sample, im[y:y + th, x:x + tw], m[y:y + th, x:x + tw], move)
 
     def __repr__(self) -> str:
         return f"RandomScaleCrop(size={self.size}, scale={self.scale}, prefer_crack={self.prefer_crack})"
@@ -230,24 +247,25 @@ class ColorJitter:
     def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
         _check_rng(rng)
         go = rng.random() < self.p
-        fb, fc, fs = (rng.uniform(1 - v, 1 + v) for v in (self.brightness, self.contrast, self.saturation))
+        # float32 factors keep the image float32 (NumPy's stubs widen a Python float to float64)
+        fb, fc, fs = (np.float32(rng.uniform(1 - v, 1 + v)) for v in (self.brightness, self.contrast, self.saturation))
         fh = rng.uniform(-self.hue, self.hue)
         if not go:
             return sample
         im = sample.image.astype(np.float32)
         im *= fb
         gray_w = np.array([0.299, 0.587, 0.114], np.float32)
-        mean = float((im @ gray_w).mean())
+        mean = np.float32((im @ gray_w).mean())
         im = (im - mean) * fc + mean
         gray = (im @ gray_w)[:, :, None]
         im = (im - gray) * fs + gray
         im = np.clip(im, 0, 255)
         if fh != 0.0:
             hsv = cv2.cvtColor(im.astype(np.float32) / 255.0, cv2.COLOR_RGB2HSV)  # H in degrees
-            hsv[:, :, 0] = np.mod(hsv[:, :, 0] + fh * 360.0, 360.0)
-            im = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * 255.0
+            hsv[:, :, 0] = np.mod(hsv[:, :, 0] + np.float32(fh * 360.0), np.float32(360.0))
+            im = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * np.float32(255.0)
         out = np.rint(np.clip(im, 0, 255)).astype(np.uint8)
-        return Sample(image=out, mask=sample.mask, stem=sample.stem, source=sample.source)
+        return _replace(sample, out, sample.mask)
 
     def __repr__(self) -> str:
         return (f"ColorJitter(brightness={self.brightness}, contrast={self.contrast}, "
@@ -301,7 +319,7 @@ class PaintedMarkings:
             im = im * (1 - alpha) + colour * alpha
             mask &= ~(band > 0.5)
         out = np.ascontiguousarray(np.rint(np.clip(im, 0, 255)).astype(np.uint8))
-        return Sample(image=out, mask=mask, stem=sample.stem, source=sample.source)
+        return _replace(sample, out, mask)
 
     def __repr__(self) -> str:
         return f"PaintedMarkings(p={self.p}, width={self.width}, max_bands={self.max_bands})"

@@ -7,6 +7,8 @@ Layouts
     <set>/images/<stem>.jpg      RGB image
     <set>/masks/<stem>.png       mask, 0 = background, 255 = crack
     <set>/splits/<split>.txt     one stem per line (optional)
+    <set>/classes/<stem>.png     class map (optional): pixels of the codes in
+                                 ``IGNORE_CLASSES`` become ``Sample.ignore``
 
 ``KhanhhaDataset`` (Khanhha's crack_segmentation_dataset)::
 
@@ -43,9 +45,12 @@ import numpy as np
 import torch.utils.data
 
 from ..errors import DataError
-from .io import image_size, read_image, read_mask
+from .io import image_size, read_class_map, read_image, read_mask
 from .sample import Sample
 
+#: Class-map codes that are labelled as regions rather than crack pixels (PaveSeg's alligator-crack
+#: areas, code 150): neither crack nor background, so they are left out of losses and box targets.
+IGNORE_CLASSES = (150,)
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 # A mask may exist in several formats only by accident; PNG wins because it is lossless.
 _MASK_PREFERENCE = (".png", ".bmp", ".tif", ".tiff", ".webp", ".jpg", ".jpeg")
@@ -256,6 +261,22 @@ class CrackDataset(PairDataset):
         self.root = root
         self.split = split
         self.skipped = missing
+        classes = root / "classes"
+        self.class_maps = _index_folder(classes, "classes", _MASK_PREFERENCE) if classes.is_dir() else {}
+
+    def load(self, index: int) -> Sample:
+        """Item ``index`` without the transform; ``ignore`` from the class map where the set has one."""
+        sample = super().load(index)
+        path = self.class_maps.get(sample.stem)
+        if path is None:
+            return sample
+        codes = read_class_map(path)
+        if codes.shape != sample.mask.shape:
+            raise DataError(f"{self.name}: class map {path.name} is {codes.shape[1]}x{codes.shape[0]} but the mask "
+                            f"is {sample.mask.shape[1]}x{sample.mask.shape[0]} (width x height)")
+        ignore = np.isin(codes, IGNORE_CLASSES) & ~sample.mask
+        return Sample(image=sample.image, mask=sample.mask, stem=sample.stem, source=sample.source,
+                      ignore=ignore if ignore.any() else None)
 
     @staticmethod
     def available_splits(root: str | os.PathLike) -> list[str]:

@@ -370,6 +370,22 @@ def read_mask(path: str | os.PathLike, *, max_pixels: int = MAX_PIXELS) -> np.nd
     return a > half
 
 
+def read_class_map(path: str | os.PathLike, *, max_pixels: int = MAX_PIXELS) -> np.ndarray:
+    """Read a single-channel class map (one integer code per pixel) as ``(H, W)`` int32.
+
+    Raises:
+        ImageReadError: as :func:`read_image`, or a file with colour channels that differ
+            (a class map holds one code per pixel).
+    """
+    p = _check_file(path, "class map")
+    a = _decode(p, "class map", max_pixels)
+    if a.ndim == 3:
+        if any(not np.array_equal(a[:, :, 0], a[:, :, c]) for c in range(1, min(a.shape[2], 3))):
+            raise ImageReadError(f"class map {p.name} has colour channels that differ; expected one code per pixel")
+        a = a[:, :, 0]
+    return a.astype(np.int32)
+
+
 def write_png_atomic(path: str | os.PathLike, array: Any) -> Path:
     """Write an array as PNG, atomically (temporary file, fsync, rename).
 
@@ -440,6 +456,7 @@ __all__ = [
     "as_bool_mask",
     "read_image",
     "read_mask",
+    "read_class_map",
     "write_png_atomic",
     "image_size",
 ]

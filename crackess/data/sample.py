@@ -18,6 +18,10 @@ class Sample:
         mask: ``(H, W)`` bool, True = crack, in the same pixel frame as ``image``.
         stem: file name without extension, unique within its dataset split.
         source: where it came from, ``"<dataset>"`` or ``"<dataset>:<split>"``.
+        ignore: ``(H, W)`` bool or None; True marks pixels that are neither crack nor
+            background (regions labelled as areas, such as alligator-crack networks) and
+            are left out of every loss and box target. Geometric transforms move it with
+            the mask.
 
     Construction checks the shapes and dtypes and raises :class:`InputError`.
     """
@@ -26,6 +30,7 @@ class Sample:
     mask: np.ndarray
     stem: str
     source: str
+    ignore: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         im, m = self.image, self.mask
@@ -35,6 +40,11 @@ class Sample:
             raise InputError(f"Sample.mask must be (H, W) bool, got {_desc(m)}")
         if im.shape[:2] != m.shape:
             raise InputError(f"Sample {self.stem!r}: image {im.shape[:2]} and mask {m.shape} differ in size")
+        ig = self.ignore
+        if ig is not None:
+            if not isinstance(ig, np.ndarray) or ig.dtype != bool or ig.shape != m.shape:
+                raise InputError(f"Sample {self.stem!r}: ignore must be (H, W) bool like the mask {m.shape}, "
+                                 f"got {_desc(ig)}")
 
     @property
     def size(self) -> tuple[int, int]:

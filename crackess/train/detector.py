@@ -56,6 +56,10 @@ class DetectorTrainConfig:
     name in ``data`` means its ``train`` split when it has one; when ``val`` is
     None the ``val`` splits of the same sets are used, and ``[]`` skips validation. ``max_steps`` stops
     early (tests, smoke runs); ``limit`` keeps only the first N training images.
+    ``crop`` > 0 cuts a random window of about ``crop`` pixels (x0.8..1.25) at the image's own
+    scale out of every image larger than it, as the sliced detector sees a survey frame (its
+    ``tile``); 0 places whole images. ``keep_epochs`` also keeps every epoch's EMA weights as
+    ``epoch_<n>.pt``, so checkpoints can be chosen afterwards on full frames.
     """
 
     data: list[str]
@@ -80,6 +84,8 @@ class DetectorTrainConfig:
     min_area: int = 16
     negatives: float = 0.0
     markings: float = 0.0
+    crop: int = 0
+    keep_epochs: bool = False
 
 
 @dataclass
@@ -143,7 +149,7 @@ class DetectionSet(torch.utils.data.Dataset):
 
     def __init__(self, specs: Sequence[str], imgsz: int, augment: bool, seed: int = 0, limit: int | None = None,
                  merge_gap: int = 10, min_area: int = 16, data_root=None, negatives: float = 0.0,
-                 markings: float = 0.0):
+                 markings: float = 0.0, crop: int = 0):
         photo = Compose([RandomFlip(), RandomRot90(), ColorJitter()]) if augment else None
         self.base = open_dataset(list(specs), data_root=data_root, transform=photo, seed=seed)
         self.n = len(self.base) if limit is None else min(limit, len(self.base))
@@ -151,6 +157,9 @@ class DetectionSet(torch.utils.data.Dataset):
         self.merge_gap, self.min_area = merge_gap, min_area
         self.negatives = float(negatives) if augment else 0.0
         self.markings = PaintedMarkings(p=markings) if (augment and markings) else None
+        if crop < 0:
+            raise InputError(f"crop must be >= 0 (0: whole images), got {crop}")
+        self.crop = int(crop)
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -163,6 +172,9 @@ class DetectionSet(torch.utils.data.Dataset):
     def __getitem__(self, i: int):
         s = self.base[i]
         rng = np.random.default_rng((self.seed, self.epoch, i, 7)) if self.augment else None
+        if self.crop:
+            crng = np.random.default_rng((self.seed, self.epoch, i, 13) if self.augment else (self.seed, i, 13))
+            s = native_window(s, self.crop, crng)
         if rng is not None:
             nrng = np.random.default_rng((self.seed, self.epoch, i, 11))
             if self.negatives and nrng.random() < self.negatives:
@@ -191,6 +203,38 @@ def crack_free_sample(s: Sample, rng: np.random.Generator, min_side: float = 0.2
     row = np.concatenate([crop if k % 2 == 0 else crop[:, ::-1] for k in range(reps[1])], axis=1)
     full = np.concatenate([row if k % 2 == 0 else row[::-1] for k in range(reps[0])], axis=0)[:h, :w]
     return Sample(image=np.ascontiguousarray(full), mask=np.zeros((h, w), bool), stem=s.stem, source=s.source)
+
+
+def native_window(s: Sample, size: int, rng: np.random.Generator, prefer_crack: float = 0.6, tries: int = 8
+                  ) -> Sample:
+    """A random square window of about ``size`` px (x0.8..1.25) at the sample's own scale, or the
+    sample itself when a side is under 1.25 ``size``.
+
+    With probability ``prefer_crack`` the first of ``tries`` positions that holds a crack is kept
+    (survey frames are mostly background). Windows whose ignore pixels (area labels, neither crack
+    nor background) cover over 0.5 % are redrawn; what ignore remains is painted with the window's
+    median colour, so it teaches neither class. The result has no ignore map."""
+    h, w = s.mask.shape
+    side = int(round(size * float(np.exp(rng.uniform(np.log(0.8), np.log(1.25))))))
+    if min(h, w) < 1.25 * size:
+        return s
+    side = min(side, h, w)
+    want_crack = bool(s.mask.any()) and rng.random() < prefer_crack
+    ig = s.ignore
+    y = x = 0
+    for _ in range(tries):
+        y, x = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
+        if ig is not None and ig[y:y + side, x:x + side].mean() > 0.005:
+            continue
+        if not want_crack or s.mask[y:y + side, x:x + side].any():
+            break
+    image = np.ascontiguousarray(s.image[y:y + side, x:x + side])
+    mask = np.ascontiguousarray(s.mask[y:y + side, x:x + side])
+    if ig is not None and ig[y:y + side, x:x + side].any():
+        win = ig[y:y + side, x:x + side]
+        image = image.copy()
+        image[win] = np.median(image[~win], axis=0).astype(np.uint8) if (~win).any() else 114
+    return Sample(image=image, mask=mask, stem=s.stem, source=s.source)
 
 
 def _collate(items):
@@ -308,7 +352,7 @@ def train_detector(cfg: DetectorTrainConfig, resume: str | os.PathLike | None = 
     train_specs = _split_specs(cfg.data, "train", data_root)
     val_specs = list(cfg.val) if cfg.val is not None else _split_specs(cfg.data, "val", data_root)
     ds = DetectionSet(train_specs, cfg.imgsz, cfg.augment, cfg.seed, cfg.limit, cfg.merge_gap, cfg.min_area,
-                      data_root, negatives=cfg.negatives, markings=cfg.markings)
+                      data_root, negatives=cfg.negatives, markings=cfg.markings, crop=cfg.crop)
     if len(ds) == 0:
         raise DataError("no training images")
     steps_per_epoch = math.ceil(len(ds) / cfg.batch)
@@ -375,11 +419,11 @@ def train_detector(cfg: DetectorTrainConfig, resume: str | os.PathLike | None = 
         loss, box, cls, dfl = (float(x) for x in mean)
         rec = EpochRecord(epoch, n_b, loss, box, cls, dfl, ap, metrics.get("recall"), time.time() - t0)
         history.append(rec)
-        if cfg.progress:
-            msg = f"epoch {epoch + 1}: loss {mean[0]:.4f}"
-            if ap is not None:
-                msg += f"  val AP50 {ap:.4f}  recall {metrics['recall']:.4f}"
-            print(msg, flush=True)
+        # one line per epoch whether or not the bars are shown: a background run's log says how far it got
+        msg = f"epoch {epoch + 1}/{cfg.epochs}: loss {mean[0]:.4f} ({rec.seconds:.0f} s)"
+        if ap is not None:
+            msg += f"  val AP50 {ap:.4f}  recall {metrics['recall']:.4f}"
+        print(msg, flush=True)
         is_best = fit > best_fit
         best_fit = max(best_fit, fit)
         run_cfg = {"scale": cfg.scale, "nc": 1, "names": {0: "crack"}, "imgsz": cfg.imgsz, "train": asdict(cfg)}
@@ -392,6 +436,9 @@ def train_detector(cfg: DetectorTrainConfig, resume: str | os.PathLike | None = 
                              "ema": ck["state_dict"], "ema_updates": ema.updates, "optimizer": opt.state_dict(),
                              "torch_rng": torch.get_rng_state(), "history": [asdict(h) for h in history]}
         atomic_save(ck, last_path)
+        if cfg.keep_epochs:
+            keep = make_checkpoint(ARCH, ck["state_dict"], config=run_cfg, meta=meta)
+            atomic_save(keep, out / f"epoch_{epoch + 1}.pt")
     return DetectorTrainResult(history, last_path, best_path, step, losses)
 
 

@@ -38,6 +38,12 @@ Numerics: ``log p`` and ``log(1 - p)`` come from ``logsigmoid(x)`` and
 so neither term overflows or loses precision at large ``|x|``. The loss is
 computed in float32 (or float64 for float64 input) even under autocast.
 
+**Ignored pixels.** An optional ``weight`` of the target's shape, 1 where the
+pixel counts and 0 where it is neither crack nor background (a region labelled
+as an area), removes pixels from both terms: the focal mean runs over the
+weighted pixels, and the Dice sums take ``w p`` and ``w g``. All-ones weights
+give the unweighted loss exactly.
+
 Reduction: each sample gets its own Dice (over all its pixels) and its own
 focal mean; ``reduction`` then averages (``"mean"``), adds (``"sum"``) or
 returns (``"none"``) the per-sample losses. ``batch_dice=True`` instead pools
@@ -56,17 +62,17 @@ from ..errors import InputError
 _REDUCTIONS = ("mean", "sum", "none")
 
 
-def _check(logits: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _check(logits: torch.Tensor, target: torch.Tensor, name: str = "target") -> tuple[torch.Tensor, torch.Tensor]:
     if not isinstance(logits, torch.Tensor) or not isinstance(target, torch.Tensor):
         raise InputError(
-            f"logits and target must be tensors, got {type(logits).__name__} and {type(target).__name__}"
+            f"logits and {name} must be tensors, got {type(logits).__name__} and {type(target).__name__}"
         )
     if not logits.is_floating_point():
         raise InputError(f"logits must be floating point, got {logits.dtype}")
     if logits.ndim < 2:
         raise InputError(f"logits must be (B, ...) with at least 2 dims, got shape {tuple(logits.shape)}")
     if target.shape != logits.shape:
-        raise InputError(f"target shape {tuple(target.shape)} differs from logits shape {tuple(logits.shape)}")
+        raise InputError(f"{name} shape {tuple(target.shape)} differs from logits shape {tuple(logits.shape)}")
     if logits.shape[0] == 0 or logits[0].numel() == 0:
         raise InputError(f"logits are empty, shape {tuple(logits.shape)}")
     dtype = torch.float64 if logits.dtype == torch.float64 else torch.float32
@@ -75,7 +81,7 @@ def _check(logits: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, to
     if not target.dtype == torch.bool:
         lo, hi = torch.aminmax(g)
         if bool(lo < 0) or bool(hi > 1):
-            raise InputError(f"target must lie in [0, 1], got values in [{float(lo):.4g}, {float(hi):.4g}]")
+            raise InputError(f"{name} must lie in [0, 1], got values in [{float(lo):.4g}, {float(hi):.4g}]")
     return x.flatten(1), g.flatten(1)
 
 
@@ -91,21 +97,32 @@ def _check_params(lambda_dice: float, lambda_focal: float, gamma: float, smooth:
         raise InputError("batch_dice=True gives one Dice per batch; use reduction='mean' or 'sum'")
 
 
-def focal_loss_per_sample(x: torch.Tensor, g: torch.Tensor, gamma: float) -> torch.Tensor:
-    """Eq. 2-3 averaged over pixels: ``(B, N)`` logits and targets -> ``(B,)``."""
+def _pixel_mean(v: torch.Tensor, w: torch.Tensor | None) -> torch.Tensor:
+    if w is None:
+        return v.mean(dim=1)
+    return (v * w).sum(dim=1) / w.sum(dim=1).clamp_min(1.0)
+
+
+def focal_loss_per_sample(x: torch.Tensor, g: torch.Tensor, gamma: float, w: torch.Tensor | None = None
+                          ) -> torch.Tensor:
+    """Eq. 2-3 averaged over pixels: ``(B, N)`` logits and targets (and optional pixel weights)
+    -> ``(B,)``."""
     log_p = F.logsigmoid(x)
     log_q = F.logsigmoid(-x)  # log(1 - p)
     ce = -(g * log_p + (1 - g) * log_q)
     if gamma == 0:
-        return ce.mean(dim=1)
+        return _pixel_mean(ce, w)
     # log(1 - p_t) = log(g (1-p) + (1-g) p); at g in {0,1} one branch is log(0) = -inf,
     # which logaddexp turns into the other branch exactly (and gives it all the gradient).
     log_1m_pt = torch.logaddexp(torch.log(g) + log_q, torch.log1p(-g) + log_p)
-    return (torch.exp(gamma * log_1m_pt) * ce).mean(dim=1)
+    return _pixel_mean(torch.exp(gamma * log_1m_pt) * ce, w)
 
 
-def _dice_sums(x: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _dice_sums(x: torch.Tensor, g: torch.Tensor, w: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
     p = torch.sigmoid(x)
+    if w is not None:
+        p, g = p * w, g * w
     inter = (p * g).sum(dim=1)
     denom = (p * p).sum(dim=1) + (g * g).sum(dim=1)
     return inter, denom
@@ -135,6 +152,7 @@ def dice_focal_loss(
     smooth: float = 1e-5,
     reduction: str = "mean",
     batch_dice: bool = False,
+    weight: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The paper's DiceFocalLoss (Eq. 5); definitions in the module docstring.
 
@@ -146,6 +164,8 @@ def dice_focal_loss(
         smooth: added to the Dice numerator and denominator.
         reduction: ``"mean"`` | ``"sum"`` | ``"none"`` over samples.
         batch_dice: pool the Dice sums over the batch.
+        weight: None, or the target's shape with values in [0, 1]: 0 leaves a pixel out
+            of both terms (ignored regions).
 
     Returns:
         A scalar, or ``(B,)`` for ``reduction="none"``, in float32 (float64
@@ -157,12 +177,15 @@ def dice_focal_loss(
     """
     _check_params(lambda_dice, lambda_focal, gamma, smooth, reduction, batch_dice)
     x, g = _check(logits, target)
+    w = None
+    if weight is not None:
+        _, w = _check(logits, weight, "weight")
     per_sample = x.new_zeros(x.shape[0])
     if lambda_focal:
-        per_sample = per_sample + lambda_focal * focal_loss_per_sample(x, g, float(gamma))
+        per_sample = per_sample + lambda_focal * focal_loss_per_sample(x, g, float(gamma), w)
     dice_scalar = None
     if lambda_dice:
-        inter, denom = _dice_sums(x, g)
+        inter, denom = _dice_sums(x, g, w)
         if batch_dice:
             dice_scalar = 1 - (2 * inter.sum() + smooth) / (denom.sum() + smooth)
         else:
@@ -194,10 +217,11 @@ class DiceFocalLoss(nn.Module):
         self.reduction = reduction
         self.batch_dice = bool(batch_dice)
 
-    def forward(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    def forward(self, logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None
+                ) -> torch.Tensor:
         return dice_focal_loss(logits, target, lambda_dice=self.lambda_dice, lambda_focal=self.lambda_focal,
                                gamma=self.gamma, smooth=self.smooth, reduction=self.reduction,
-                               batch_dice=self.batch_dice)
+                               batch_dice=self.batch_dice, weight=weight)
 
     def extra_repr(self) -> str:
         return (f"lambda_dice={self.lambda_dice}, lambda_focal={self.lambda_focal}, gamma={self.gamma}, "

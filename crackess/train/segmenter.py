@@ -117,13 +117,16 @@ def _collate(items):
 class Batch:
     """A model-ready batch. ``images``: ``(B, 3, S, S)`` normalised and padded;
     ``boxes``: ``(B, 4)`` XYXY in the model frame; ``targets``: ``(B, 1, S, S)``
-    soft crack masks in [0, 1] (zero outside the prompt box and in the padding)."""
+    soft crack masks in [0, 1] (zero outside the prompt box and in the padding); ``weights``:
+    ``(B, 1, S, S)`` pixel weights of the loss, 0 on ignored regions (``Sample.ignore``), or None
+    when no sample of the batch has any."""
 
     images: torch.Tensor
     boxes: torch.Tensor
     targets: torch.Tensor
     points: torch.Tensor | None = None
     point_labels: torch.Tensor | None = None
+    weights: torch.Tensor | None = None
 
 
 def sample_points(target: np.ndarray, box: np.ndarray, count: int, rng: np.random.Generator
@@ -161,7 +164,7 @@ def make_batch(items, model: EdgeSAM, seed: int, epoch: int, jitter: bool, devic
     ``point_prompts``, point prompts for half of the samples). With probability ``negatives``
     the box is a crack-free one (:func:`negative_box`) and the target is empty."""
     s = model.img_size
-    imgs, boxes, targets, points, labels = [], [], [], [], []
+    imgs, boxes, targets, points, labels, weights = [], [], [], [], [], []
     for index, sample in items:
         h, w = sample.mask.shape
         nh, nw = get_preprocess_shape(h, w, s)
@@ -190,6 +193,11 @@ def make_batch(items, model: EdgeSAM, seed: int, epoch: int, jitter: bool, devic
         imgs.append(torch.from_numpy(np.array(img, copy=True)).permute(2, 0, 1).float())
         boxes.append(torch.from_numpy(bm))
         targets.append(torch.from_numpy(t))
+        wt = np.ones((s, s), np.float32)
+        if sample.ignore is not None:
+            # a pixel more than half ignored after the area resize is left out of the loss
+            wt[:nh, :nw] = cv2_resize_area(sample.ignore.astype(np.float32), nw, nh) < 0.5
+        weights.append(torch.from_numpy(wt))
         if point_prompts:
             pts, labs = np.zeros((point_prompts, 2), np.float32), np.full(point_prompts, -1, np.int64)
             if rng.random() < 0.5:
@@ -198,6 +206,8 @@ def make_batch(items, model: EdgeSAM, seed: int, epoch: int, jitter: bool, devic
             labels.append(torch.from_numpy(labs))
     x = torch.stack([model.preprocess(i[None].to(device))[0] for i in imgs])
     batch = Batch(x, torch.stack(boxes).to(device), torch.stack(targets)[:, None].to(device))
+    if any(sample.ignore is not None for _, sample in items):
+        batch.weights = torch.stack(weights)[:, None].to(device)
     if point_prompts:
         batch.points, batch.point_labels = torch.stack(points).to(device), torch.stack(labels).to(device)
     return batch
@@ -480,7 +490,7 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
             with torch.autocast(dinfo.device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
                 outs = net(batch.images, batch.boxes, batch.points, batch.point_labels, batch.targets, gen)
             # torch.stack keeps the sum a tensor for the type checker (sum() starts from the int 0)
-            loss = torch.stack([loss_fn(o.float(), batch.targets) for o in outs]).sum() / len(outs)
+            loss = torch.stack([loss_fn(o.float(), batch.targets, batch.weights) for o in outs]).sum() / len(outs)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"loss became {loss.item()} at epoch {epoch + 1} step {steps + 1}")
             optimizer.zero_grad(set_to_none=True)

@@ -158,3 +158,24 @@ def test_painted_markings_bad_settings(kw):
 def test_default_augment_paints_markings_only_when_asked():
     assert "PaintedMarkings" not in repr(default_train_augment(64))
     assert "PaintedMarkings" in repr(default_train_augment(64, markings=0.3))
+
+
+def test_ignore_moves_with_the_mask_through_every_geometric_transform():
+    s = _marked(60, 80)
+    # the ignore map is the mask itself, so any transform that moves them apart shows
+    s = Sample(s.image, s.mask, s.stem, s.source, ignore=s.mask.copy())
+    for seed in range(6):
+        t = Compose([RandomFlip(), RandomRot90(), RandomScaleCrop(48, scale=(0.6, 1.6)), ColorJitter(p=1.0)])
+        out = t(s, np.random.default_rng(seed))
+        assert out.ignore is not None and out.ignore.shape == out.mask.shape
+        assert np.array_equal(out.ignore, out.mask)
+    out = Resize((31, 17))(s)
+    assert out.ignore is not None and np.array_equal(out.ignore, out.mask)
+
+
+def test_sample_refuses_a_bad_ignore_map():
+    s = _marked()
+    with pytest.raises(InputError, match="ignore"):
+        Sample(s.image, s.mask, "x", "t", ignore=np.zeros((3, 3), bool))
+    with pytest.raises(InputError, match="ignore"):
+        Sample(s.image, s.mask, "x", "t", ignore=s.mask.astype(np.uint8))

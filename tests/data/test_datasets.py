@@ -201,3 +201,29 @@ def test_sample_checks():
         Sample(img, np.zeros((4, 5), np.uint8), "s", "x")
     with pytest.raises(InputError, match="uint8"):
         Sample(img.astype(np.float32), np.zeros((4, 5), bool), "s", "x")
+
+
+def test_class_maps_mark_area_labels_as_ignored(tmp_path):
+    root = tmp_path / "pave"
+    _write_pair(root / "images", root / "masks", "a", size=(12, 10))
+    _write_pair(root / "images", root / "masks", "b", size=(12, 10))
+    (root / "classes").mkdir()
+    codes = np.zeros((10, 12), np.uint8)
+    codes[2:4, 1:6] = 30        # the crack itself: never ignored
+    codes[6:9, 0:4] = 150       # an area label (alligator cracking): ignored
+    codes[6:9, 8:12] = 90       # a sealed crack: a hard negative, background
+    Image.fromarray(codes).save(root / "classes" / "a.png")
+    ds = CrackDataset(root)
+    a, b = ds[0], ds[1]
+    assert a.ignore is not None and a.ignore.sum() == 12 and a.ignore[6:9, 0:4].all()
+    assert not (a.ignore & a.mask).any()
+    assert b.ignore is None                    # no class map: nothing ignored
+    Image.fromarray(np.zeros((4, 4), np.uint8)).save(root / "classes" / "b.png")
+    with pytest.raises(DataError, match="class map"):
+        CrackDataset(root)[1]
+
+
+def test_the_shared_survey_frames_carry_their_alligator_areas(data_dir):
+    ds = CrackDataset(data_dir / "paveseg_preview", "train")
+    with_ignore = [s for s in (ds.load(i) for i in range(len(ds))) if s.ignore is not None]
+    assert with_ignore and all(not (s.ignore & s.mask).any() for s in with_ignore)

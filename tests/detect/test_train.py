@@ -134,3 +134,34 @@ def test_negative_and_marking_probabilities_are_checked(data_dir, tmp_path, caps
     rc = main(["train", "detector", "--data", "crackforest_cfd", "--data-root", str(data_dir), flag, "1.5",
                "--out", str(tmp_path / "o")])
     assert rc == 1 and "probability" in capsys.readouterr().err
+
+
+def test_native_windows_keep_the_frame_scale_and_avoid_ignored_areas():
+    from crackess.data.sample import Sample
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (700, 900, 3), dtype=np.uint8)
+    mask = np.zeros((700, 900), bool)
+    mask[100:103, 50:850] = True
+    ignore = np.zeros_like(mask)
+    ignore[400:, :] = True                      # the lower part is an area label
+    s = Sample(img, mask, "f", "t", ignore=ignore)
+    for seed in range(10):
+        w = td.native_window(s, 256, np.random.default_rng(seed))
+        side = w.mask.shape[0]
+        assert w.mask.shape == (side, side) and 0.8 * 256 - 1 <= side <= 1.25 * 256 + 1
+        assert w.ignore is None and w.image.shape[:2] == w.mask.shape
+        # a window at the frame's own pixels: find it in the frame
+        ys, xs = np.nonzero((img[:, :, 0] == w.image[0, 0, 0]) & (img[:, :, 1] == w.image[0, 0, 1]))
+        assert any(np.array_equal(img[y:y + 4, x:x + 4], w.image[:4, :4]) for y, x in zip(ys, xs))
+    small = Sample(img[:300, :300].copy(), mask[:300, :300].copy(), "s", "t")
+    assert td.native_window(small, 256, np.random.default_rng(0)) is small   # under 1.25 x the window: whole
+
+
+def test_crop_option_builds_windows_of_large_frames(data_dir):
+    ds = DetectionSet(["paveseg_preview:train"], 160, True, crop=448, limit=4, data_root=data_dir)
+    for i in range(4):
+        im, boxes, _ = ds[i]
+        assert im.shape == (3, 160, 160)
+    with pytest.raises(Exception, match="crop"):
+        DetectionSet(["paveseg_preview:train"], 160, True, crop=-1, limit=1, data_root=data_dir)

@@ -157,3 +157,20 @@ def test_bad_input():
         DiceFocalLoss(lambda_dice=float("nan"))
     with pytest.raises(InputError, match="empty"):
         dice_focal_loss(torch.zeros(0, 4), torch.zeros(0, 4))
+
+
+def test_weights_leave_pixels_out_of_both_terms():
+    torch.manual_seed(0)
+    logits = torch.randn(2, 1, 6, 6, dtype=torch.float64)
+    target = (torch.rand(2, 1, 6, 6) > 0.6).double()
+    w = torch.ones_like(target)
+    assert torch.allclose(dice_focal_loss(logits, target, weight=w), dice_focal_loss(logits, target))
+    w[:, :, :, 3:] = 0
+    left = dice_focal_loss(logits[..., :3].contiguous(), target[..., :3].contiguous(), reduction="none")
+    assert torch.allclose(dice_focal_loss(logits, target, weight=w, reduction="none"), left)
+    # what the ignored pixels hold changes nothing
+    noisy = target.clone()
+    noisy[..., 3:] = 1 - noisy[..., 3:]
+    assert torch.allclose(DiceFocalLoss()(logits, noisy, w), DiceFocalLoss()(logits, target, w))
+    with pytest.raises(InputError, match="weight"):
+        dice_focal_loss(logits, target, weight=w[..., :2])

@@ -202,6 +202,29 @@ def test_negative_boxes_have_empty_targets(data_dir):
     assert not np.allclose(pos.boxes.numpy(), neg.boxes.numpy())
 
 
+def test_ignored_areas_get_zero_loss_weight():
+    import numpy as np
+
+    from crackess.data.sample import Sample
+    from crackess.segment.edge_sam import EdgeSAM
+    from crackess.train.segmenter import make_batch
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)
+    mask = np.zeros((64, 64), bool)
+    mask[10:12, 5:60] = True
+    ignore = np.zeros_like(mask)
+    ignore[40:, :32] = True
+    model = EdgeSAM(img_size=64)
+    plain = make_batch([(0, Sample(img, mask, "a", "t"))], model, 0, 0, False, "cpu")
+    assert plain.weights is None
+    both = make_batch([(0, Sample(img, mask, "a", "t")), (1, Sample(img, mask, "b", "t", ignore=ignore))],
+                      model, 0, 0, False, "cpu")
+    assert both.weights is not None and both.weights.shape == both.targets.shape
+    assert (both.weights[0] == 1).all()
+    assert (both.weights[1, 0, 40:, :32] == 0).all() and (both.weights[1, 0, :40] == 1).all()
+
+
 @pytest.mark.parametrize("field,value", [("negatives", -0.1), ("markings", 2.0), ("point_rounds", 17),
                                          ("point_rounds", -1)])
 def test_negative_and_marking_settings_are_checked(tmp_path, field, value):
