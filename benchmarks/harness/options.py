@@ -97,6 +97,10 @@ def add_variants_arguments(p: argparse.ArgumentParser) -> None:
                    help="a packed weights folder (crackess weights pack) instead of the shipped one")
     p.add_argument("--precision", nargs="+", choices=["fp32", "bf16"], default=["fp32"],
                    help="segmenter precisions to compare side by side (bf16 needs native bf16 hardware)")
+    p.add_argument("--conf", type=float, nargs="+", metavar="C",
+                   help="detector confidence thresholds to compare side by side (default: the weights' own)")
+    p.add_argument("--fuse-boxes", type=float, nargs="+", metavar="F",
+                   help="box fusion thresholds to compare side by side (0: off; default: the pipeline's)")
 
 
 def add_oracle_arguments(p: argparse.ArgumentParser) -> None:

@@ -18,8 +18,10 @@ from tqdm import tqdm
 from crackess._checks import check_mask_threshold
 from crackess.data.boxes import gt_box_prompts
 from crackess.data.datasets import open_dataset
+from crackess.metrics.detection import BoxStats
 from crackess.metrics.segmentation import SegMetrics
 from crackess.metrics.thin import ThinCrackMetrics
+from crackess.pipeline.config import PipelineConfig
 from crackess.pipeline.precision import check_precision
 
 from .common import check_json_path, describe_machine, format_table, set_threads
@@ -32,7 +34,7 @@ QUICK: dict[str, Any] = {"max_images": 3, "points": (0, 4)}
 def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detector"), max_images: int | None = None,
         quick: bool = False, random_weights: bool = False, threads: int = 2, data_root=None,
         progress: bool = True, fallback: str | None = None, layouts=("native",), thresholds=None,
-        weights_dir=None, precisions=("fp32",)) -> dict:
+        weights_dir=None, precisions=("fp32",), confs=None, fuses=None) -> dict:
     """``thresholds``: mask thresholds (logits) to run side by side (default: the weights' own);
     ``weights_dir``: a packed weights folder instead of the shipped one; ``precisions``: segmenter
     precisions (``"fp32"``, ``"bf16"``) to run side by side."""
@@ -52,13 +54,19 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
     samples = [ds[i] for i in range(n)]
     results: dict[str, dict] = {}
     t_start = time.perf_counter()
-    runs = [(pr, lay, src, p, thr) for pr in precisions for lay in layouts for thr in thresholds
-            for src in prompts for p in points]
-    for pr, lay, src, p, thr in runs:
-        kw = {"max_downscale": None, "det_tile": 0} if lay == "paper" else {}
+    confs = tuple(confs) if confs else (models[5],)
+    fuses = tuple(fuses) if fuses else (PipelineConfig().fuse_boxes,)
+    runs = [(pr, lay, src, p, thr, cf, fu) for pr in precisions for lay in layouts for thr in thresholds
+            for cf in confs for fu in fuses for src in prompts for p in points]
+    for pr, lay, src, p, thr, cf, fu in runs:
+        kw: dict[str, Any] = {"max_downscale": None, "det_tile": 0} if lay == "paper" else {}
+        kw.update(conf=cf, fuse_boxes=fu)
         pipe = make_pipeline(models, p, fallback=fallback, mask_threshold=thr, precision=pr, **kw)
         met = SegMetrics()
+        cracked = SegMetrics()           # frames holding a crack only
         thin = ThinCrackMetrics()
+        box_stats = BoxStats()
+        free_with_cracks = 0
         stages: dict[str, float] = {}
         elapsed = 0.0
         boxes_used = 0
@@ -70,6 +78,11 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
             boxes_used += len(r.boxes)
             met.update(r.mask, s.mask)
             thin.update(r.mask, s.mask)
+            box_stats.update(r.boxes, s.mask)
+            if s.mask.any():
+                cracked.update(r.mask, s.mask)
+            else:
+                free_with_cracks += int(len(r.cracks) > 0)
             for k, v in r.timings.items():
                 stages[k] = stages.get(k, 0.0) + v
         scores = met.compute()
@@ -78,11 +91,19 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
             key = f"t{thr:g}/{key}"
         if len(precisions) > 1:
             key = f"{pr}/{key}"
+        if len(confs) > 1:
+            key = f"c{cf:g}/{key}"
+        if len(fuses) > 1:
+            key = f"f{fu:g}/{key}"
         results[key] = {"layout": lay, "prompts": src, "points": p, "mask_threshold": float(thr), "images": n,
+                        "conf": float(cf), "fuse_boxes": float(fu),
                         "boxes": boxes_used,
                         "fps": n / elapsed if elapsed > 0 else float("inf"),
                         "stage_s": {k: v / max(n, 1) for k, v in stages.items()},
-                        **thin.compute(),
+                        **thin.compute(), **box_stats.compute(),
+                        "free_frames_with_cracks": free_with_cracks,
+                        "dice_crack_frames": _flat(cracked.compute()).get("dice_per_image", float("nan"))
+                        if len(cracked) else float("nan"),
                         **{k: float(v) for k, v in _flat(scores).items()},
                         "dtype": pr}
     return {"benchmark": "variants", "data": data, "quick": bool(quick), "weights": models[4],
@@ -109,15 +130,22 @@ def table(report: dict) -> str:
     for v in report["variants"].values():
         rows.append([v.get("layout", "paper"), v.get("dtype", "fp32"),
                      f"{v.get('mask_threshold', report.get('mask_threshold', 0.0)):g}",
+                     f"{v.get('conf', float('nan')):g}", f"{v.get('fuse_boxes', 0.0):g}",
                      v["prompts"], v["points"], v["images"], v["boxes"], f"{v.get('precision_per_image', float('nan')):.4f}",
                      f"{v.get('recall_per_image', float('nan')):.4f}", f"{v.get('iou_per_image', float('nan')):.4f}",
                      f"{v.get('dice_per_image', float('nan')):.4f}", f"{v.get('dice_pooled', float('nan')):.4f}",
                      f"{v.get('component_recall', float('nan')):.3f}", f"{v.get('width_ratio', float('nan')):.2f}",
+                     f"{v.get('dice_crack_frames', float('nan')):.4f}",
+                     f"{v.get('box_recall', float('nan')):.3f}", f"{v.get('boxes_per_crack', float('nan')):.2f}",
+                     f"{v.get('false_boxes', float('nan')):.0f}",
+                     f"{v.get('free_frames_with_cracks', 0)}/{v.get('free_frames', 0):.0f}",
                      f"{v['fps']:.3f}", " ".join(f"{k} {t:.2f}" for k, t in v.get("stage_s", {}).items())])
     head = (f"variants on {report['data']} ({report['weights']} weights, segmenter {report['img_size']} px, "
             f"{report['threads']} threads)")
-    return head + "\n" + format_table(["layout", "dtype", "thr", "prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
-                                       "comp. recall", "width ratio", "FPS", "s per stage"], rows)
+    return head + "\n" + format_table(["layout", "dtype", "thr", "conf", "fuse", "prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
+                                       "comp. recall", "width ratio", "Dice (crack frames)", "box recall",
+                                       "boxes/crack", "false boxes", "free frames w/ cracks", "FPS",
+                                       "s per stage"], rows)
 
 
 def plot(report: dict, path: str) -> str:
@@ -134,7 +162,8 @@ def run_from_args(args) -> int:
     check_json_path(args.json)
     rep = run(args.data, args.points, args.prompts, args.max_images, args.quick, args.random_weights, args.threads,
               args.data_root, progress=not args.no_progress, fallback=args.fallback, layouts=tuple(args.layout),
-              thresholds=args.mask_threshold, weights_dir=args.weights, precisions=tuple(args.precision))
+              thresholds=args.mask_threshold, weights_dir=args.weights, precisions=tuple(args.precision),
+              confs=args.conf, fuses=args.fuse_boxes)
     return finish(args, rep, table, plot)
 
 

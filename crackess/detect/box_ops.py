@@ -60,3 +60,54 @@ def ciou(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-7) -> torch.Tensor:
 
 
 __all__ = ["xywh_to_xyxy", "xyxy_to_xywh", "box_iou", "ciou"]
+
+
+def fuse_contained(boxes: torch.Tensor, scores: torch.Tensor, valid: torch.Tensor, threshold: float = 0.5
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One box per crack from the overlapping boxes of neighbouring slices.
+
+    Args:
+        boxes: ``(K, 4)`` xyxy, rows in falling score order with the valid rows first (NMS output).
+        scores: ``(K,)``; valid: ``(K,)`` bool.
+        threshold: a box joins a higher-scoring one when their intersection covers more than
+            this share of the smaller box (intersection over the smaller area).
+
+    Returns:
+        ``(boxes, scores, valid)`` of the same shapes: each group of joined boxes becomes the
+        union box of its members with the score of its best member, kept in that member's row;
+        the other members' rows turn invalid and move behind the valid ones (zero boxes and
+        scores), so the order stays valid first by falling score.
+
+    A box's *parent* is the first (highest-scoring) valid box it joins; groups are the trees of
+    parents, found by pointer doubling, so all steps are fixed-size tensor ops (the exported graph
+    runs the same code). Plain NMS keeps both boxes of a crack cut by a slice border, because the
+    border box is small and its IoU with the whole-crack box is low; their intersection over the
+    smaller box is high.
+    """
+    # a Python int: the graph's box count is fixed, and TensorRT needs TopK's K as a constant
+    k = int(boxes.shape[0])
+    if k == 0:
+        return boxes, scores, valid
+    lt = torch.maximum(boxes[:, None, :2], boxes[None, :, :2])
+    rb = torch.minimum(boxes[:, None, 2:], boxes[None, :, 2:])
+    inter = (rb - lt).clamp(min=0).prod(-1)                                       # (K, K)
+    area = (boxes[:, 2:] - boxes[:, :2]).clamp(min=0).prod(-1)
+    smaller = torch.minimum(area[:, None], area[None, :]).clamp(min=1e-9)
+    idx = torch.arange(k, device=boxes.device)
+    earlier = idx[:, None] < idx[None, :]                                         # row i before column j
+    joins = (inter / smaller > threshold) & earlier & valid[:, None] & valid[None, :]
+    # first joining row per column: argmax of a strictly decreasing row weight over the joining rows
+    weight = joins.to(boxes.dtype) * (k - idx[:, None]).to(boxes.dtype)
+    has_parent = joins.any(0)
+    parent = torch.where(has_parent, weight.argmax(0), idx)
+    for _ in range(max(1, math.ceil(math.log2(k)))):
+        parent = parent[parent]
+    member = (parent[None, :] == idx[:, None]) & valid[None, :]                   # (root, member)
+    big = torch.finfo(boxes.dtype).max
+    lo = torch.where(member[..., None], boxes[None, :, :2], torch.full_like(boxes[None, :, :2], big)).amin(1)
+    hi = torch.where(member[..., None], boxes[None, :, 2:], torch.full_like(boxes[None, :, 2:], -big)).amax(1)
+    keep = valid & (parent == idx)
+    fused = torch.cat([lo, hi], -1) * keep[:, None].to(boxes.dtype)
+    # valid rows first, in falling score order (TopK: what the exported graph and TensorRT run)
+    order = torch.topk(keep.to(scores.dtype) * 2 + scores * keep.to(scores.dtype), k).indices
+    return fused[order], (scores * keep.to(scores.dtype))[order], keep[order]

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from ..data.boxes import as_boxes
+from ..data.boxes import as_boxes, label_cracks
 from ..errors import InputError
 
 
@@ -211,4 +211,65 @@ class DetMetrics:
         )
 
 
-__all__ = ["box_iou", "match_image", "average_precision_101", "DetReport", "DetMetrics"]
+@dataclass
+class BoxStats:
+    """How a detector's boxes sit on the cracks of full frames, pooled over images.
+
+    Per image the ground-truth cracks are the mask's components by the crack rule
+    (:func:`crackess.data.boxes.label_cracks`). A crack is *boxed* when the union of the
+    predicted boxes covers at least ``cover`` of its pixels. A box is *on a crack* when it holds
+    a crack pixel, else it is a *false box*. ``compute()`` gives:
+
+    - ``box_recall``: boxed cracks / cracks;
+    - ``boxes_per_crack``: boxes on a crack / boxed cracks (1 is one box per crack);
+    - ``false_boxes``: boxes on no crack, and ``false_box_share`` of all boxes;
+    - ``free_frames`` and ``free_frames_with_boxes``: frames without a crack, and how many got
+      any box. Boxes are xyxy in mask pixels.
+    """
+
+    cover: float = 0.5
+    cracks: int = 0
+    boxed: int = 0
+    boxes: int = 0
+    on_crack: int = 0
+    free_frames: int = 0
+    free_frames_with_boxes: int = 0
+
+    def update(self, boxes: Any, gt: Any) -> None:
+        g = np.asarray(gt, bool)
+        if g.ndim != 2:
+            raise InputError(f"gt must be an (H, W) mask, got shape {g.shape}")
+        b = _boxes(boxes, "boxes")
+        h, w = g.shape
+        covered = np.zeros((h, w), bool)
+        hits = 0
+        for x0, y0, x1, y1 in b:
+            xa, ya = max(int(np.floor(x0)), 0), max(int(np.floor(y0)), 0)
+            xb, yb = min(int(np.ceil(x1)), w), min(int(np.ceil(y1)), h)
+            if xb <= xa or yb <= ya:
+                continue
+            covered[ya:yb, xa:xb] = True
+            hits += bool(g[ya:yb, xa:xb].any())
+        labels, n = label_cracks(g)
+        self.boxes += len(b)
+        self.on_crack += hits
+        if n == 0:
+            self.free_frames += 1
+            self.free_frames_with_boxes += int(len(b) > 0)
+            return
+        area = np.bincount(labels.ravel(), minlength=n + 1)[1:]
+        inside = np.bincount(labels[covered].ravel(), minlength=n + 1)[1:]
+        self.cracks += n
+        self.boxed += int((inside >= self.cover * np.maximum(area, 1)).sum())
+
+    def compute(self) -> dict[str, float]:
+        nan = float("nan")
+        return {"box_recall": self.boxed / self.cracks if self.cracks else nan,
+                "boxes_per_crack": self.on_crack / self.boxed if self.boxed else nan,
+                "false_boxes": float(self.boxes - self.on_crack),
+                "false_box_share": (self.boxes - self.on_crack) / self.boxes if self.boxes else nan,
+                "gt_cracks": float(self.cracks), "free_frames": float(self.free_frames),
+                "free_frames_with_boxes": float(self.free_frames_with_boxes)}
+
+
+__all__ = ["box_iou", "match_image", "average_precision_101", "DetReport", "DetMetrics", "BoxStats"]

@@ -157,7 +157,7 @@ class Pipeline:
         seg_tile = 0 if md is None else max(32, int(round(segmenter.img_size * md)))
         self.core = PipelineCore(infer, self.refiner, self.detector, post, imgsz, det_tile=int(cfg.det_tile or 0),
                                  seg_tile=seg_tile, hr_head=hr_infer, precision=cfg.precision,
-                                 keep_initial=cfg.initial_mask)
+                                 keep_initial=cfg.initial_mask, fuse_boxes=cfg.fuse_boxes)
 
     # The settings, read from the one config (``pipe.config``); change them by building a new
     # pipeline from ``dataclasses.replace(pipe.config, ...)``.

@@ -66,6 +66,7 @@ class PipelineConfig:
     precision: str = "fp32"
     initial_mask: bool = True
     max_pixels: int = MAX_PIXELS
+    fuse_boxes: float = 0.5
 
     def __post_init__(self) -> None:
         check_point_variant(self.points)
@@ -90,6 +91,7 @@ class PipelineConfig:
             raise InputError(f"precision must be one of {', '.join(repr(p) for p in PRECISIONS)}, "
                              f"got {self.precision!r}")
         _int_in("max_pixels", self.max_pixels, 1, 2**40)
+        _unit("fuse_boxes (0: off)", self.fuse_boxes)
         if not isinstance(self.initial_mask, bool):
             raise InputError(f"initial_mask must be True or False, got {self.initial_mask!r}")
 

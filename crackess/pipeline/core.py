@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..detect.box_ops import fuse_contained
 from ..detect.letterbox import PAD_VALUE, Letterbox, boxes_to_original, letterbox_params
 from ..detect.postprocess import YOLOv8Postprocess
 from ..errors import InputError
@@ -333,13 +334,18 @@ class PipelineCore(nn.Module):
             batch, NonZero); ``False`` runs every tile of the grid (static shapes throughout).
         keep_initial: with CMRM and the high-resolution head, also give each tile's mask before
             CMRM at full resolution (a second head pass); ``False`` gives the refined one there.
+        fuse_boxes: > 0 joins the detector's boxes whose intersection covers more than this share
+            of the smaller one into their union box (:func:`~crackess.detect.box_ops.fuse_contained`:
+            one box per crack out of overlapping slices); 0 keeps the NMS boxes.
     """
 
     def __init__(self, segmenter: EdgeSAM, refiner: CrackMaskRefiner, detector: nn.Module | None = None,
                  postprocess: YOLOv8Postprocess | None = None, det_imgsz: int = 640, det_tile: int = 0,
                  seg_tile: int = 0, hr_head: nn.Module | None = None, tile_batch: int = 8,
-                 precision: str = "fp32", dynamic_tiles: bool = True, keep_initial: bool = True):
+                 precision: str = "fp32", dynamic_tiles: bool = True, keep_initial: bool = True,
+                 fuse_boxes: float = 0.0):
         super().__init__()
+        self.fuse_boxes = float(fuse_boxes)
         self.precision = precision
         self.keep_initial = bool(keep_initial)
         self.dynamic_tiles = bool(dynamic_tiles)
@@ -367,7 +373,12 @@ class PipelineCore(nn.Module):
 
     def detect(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(1, 3, H, W)`` -> ``boxes (K, 4)`` original pixels (zeros in unused rows),
-        ``scores (K,)`` descending (0 unused), ``valid (K,)`` bool (valid rows first)."""
+        ``scores (K,)`` descending (0 unused), ``valid (K,)`` bool (valid rows first); with
+        ``fuse_boxes``, overlapping boxes joined into one per crack."""
+        out = self._detect(image)
+        return fuse_contained(*out, self.fuse_boxes) if self.fuse_boxes > 0 else out
+
+    def _detect(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         if self.det_tile > 0:
             return self.detect_sliced(image)
         detector, post = self._detector()
