@@ -22,7 +22,7 @@ from ..metrics.measure import check_mm_per_px
 from ..pipeline.result import CrackResult, measure_mask
 
 PIPELINE_INPUT = "image"
-PIPELINE_OUTPUTS = ("mask", "boxes", "scores", "num_boxes", "points", "point_labels")
+PIPELINE_OUTPUTS = ("mask", "boxes", "scores", "num_boxes", "points", "point_labels", "point_rows")
 
 
 class OrtPipeline:
@@ -56,8 +56,10 @@ class OrtPipeline:
         inputs = self.session.get_inputs()
         outputs = [o.name for o in self.session.get_outputs()]
         if len(inputs) != 1 or inputs[0].name != PIPELINE_INPUT or tuple(outputs) != PIPELINE_OUTPUTS:
+            old = tuple(outputs) == PIPELINE_OUTPUTS[:-1]
             raise CheckpointError(f"{p} is not a crackess pipeline graph: inputs {[i.name for i in inputs]}, "
-                                  f"outputs {outputs}; expected ['image'] and {list(PIPELINE_OUTPUTS)}")
+                                  f"outputs {outputs}; expected ['image'] and {list(PIPELINE_OUTPUTS)}"
+                                  + ("; it was exported before point_rows existed: export it again" if old else ""))
         shape = inputs[0].shape
         if len(shape) != 4 or not all(isinstance(v, int) for v in shape[2:]):
             raise CheckpointError(f"{p}: the image input must have a static (1, 3, H, W) shape, got {shape}")
@@ -108,8 +110,10 @@ class OrtPipeline:
         n = int(out["num_boxes"][0])
         scale = np.array([sx, sy, sx, sy], np.float32)
         boxes = out["boxes"][:n].astype(np.float32) * scale
-        labels = out["point_labels"][:n].astype(np.int64)
-        points = out["points"][:n].astype(np.float32) * scale[:2]
+        # the rows eager calls return: the boxes', or (native-scale tiles) the tiles that hold a box
+        rows = out["point_rows"].astype(bool)
+        labels = out["point_labels"][rows].astype(np.int64)
+        points = out["points"][rows].astype(np.float32) * scale[:2]
         points[labels < 0] = 0.0
         t = time.perf_counter()
         cracks = measure_mask(mask, mm_per_px, min_area=self.min_crack_area, merge_gap=self.merge_gap)

@@ -13,12 +13,14 @@ name                      shape, dtype            meaning
 ``num_boxes``             (1,) int32              valid rows (they come first)
 ``points``                (K, P, 2) float32       CMRM prompts, original pixels
 ``point_labels``          (K, P) int32            1 positive, 0 negative, -1 unused
+``point_rows``            (K,) int32              1 on the rows an eager call returns
 ========================  ======================  ==========================================
 
 With native-scale tiles (``Pipeline(max_downscale=...)``, the default), the
 prompts belong to the frame's fixed grid of ``N`` segmenter tiles:
 ``points`` is ``(N, P, 2)`` and ``point_labels`` ``(N, P)``, -1 on tiles
-that hold no box. The detector then runs on its own fixed tile grid too.
+that hold no box, and ``point_rows (N,)`` is 1 on the tiles that hold one: the
+rows, in grid order, that the eager pipeline returns. The detector then runs on its own fixed tile grid too.
 
 Inside: letterbox, YOLOv8, fixed top-K NMS, the full image through the
 encoder and all K boxes through the decoder, K ROI crops (GridSample) through
@@ -80,7 +82,7 @@ class PipelineGraph(nn.Module):
         rows = segd.tile_valid if segd.tiled else valid       # points belong to tiles in tiled mode
         labels = torch.where(rows[:, None], segd.labels, torch.full_like(segd.labels, -1)).to(torch.int32)
         points = segd.points * rows[:, None, None].to(segd.points.dtype)
-        return mask, boxes, scores * valid.to(scores.dtype), num, points, labels
+        return mask, boxes, scores * valid.to(scores.dtype), num, points, labels, rows.to(torch.int32)
 
 
 @dataclass

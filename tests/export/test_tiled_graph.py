@@ -69,6 +69,12 @@ def test_graph_matches_eager_tile_for_tile(tiled, tiles):
     assert union == 0 or (a & b).sum() / union >= 0.99
     # one point row per tile of the fixed grid; unused tiles are labelled -1
     assert raw["points"].shape[1:] == (4, 2) and raw["point_labels"].shape == raw["points"].shape[:2]
+    # the runner returns the rows of the tiles that hold a box, point for point as eager code does
+    ref = pipe(img)
+    res = OrtPipeline(path)(img)
+    assert res.point_labels.shape == ref.point_labels.shape and (ref.point_labels >= 0).sum() > 0
+    assert np.array_equal(res.point_labels, ref.point_labels)
+    assert np.abs(res.points - ref.points).max() < 0.5
 
 
 def test_dynamic_tiles_run_only_the_tiles_with_boxes(tiled):
