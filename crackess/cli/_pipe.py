@@ -35,6 +35,9 @@ def add_pipeline_args(p) -> None:
     p.add_argument("--conf", type=float,
                    help="detector confidence threshold (default: the shipped detector's, else 0.25)")
     p.add_argument("--mm-per-px", type=float, help="ground sampling distance, for lengths and widths in mm")
+    p.add_argument("--fuse-boxes", type=float,
+                   help="join detector boxes whose intersection covers more than this share of the smaller one "
+                        "(one box per crack; default 0.5; 0: off)")
     p.add_argument("--cmrm-engine", default="auto", choices=["auto", "tensor", "opencv"],
                    help="code that extracts CMRM's points: OpenCV on a CPU, the tensor code on CUDA (auto); "
                         "both give the same points")
@@ -58,6 +61,8 @@ def build_pipeline(args):
               initial_mask=False)   # the commands write the final mask only: skip the pre-CMRM head pass
     if args.conf is not None:
         kw["conf"] = args.conf
+    if getattr(args, "fuse_boxes", None) is not None:
+        kw["fuse_boxes"] = args.fuse_boxes
     if args.det_tile is not None:
         kw["det_tile"] = args.det_tile
     if args.mask_threshold is not None:

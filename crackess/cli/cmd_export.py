@@ -44,6 +44,13 @@ def run_onnx(args) -> int:
     if args.cmrm_engine == "opencv":
         raise InputError("--cmrm-engine opencv cannot be exported: a graph holds the tensor CMRM code "
                          "(leave the flag out, or pass auto or tensor)")
+    # a flag the graph would not honour is refused, never accepted and dropped
+    if args.mm_per_px is not None:
+        raise InputError("--mm-per-px does not apply to an exported graph: it returns pixels; pass the scale to "
+                         "the runner instead (OrtPipeline(...)(image, mm_per_px=...))")
+    if str(args.device) != "cpu":
+        raise InputError(f"--device {args.device} does not apply to an export: the graph is traced on the CPU and "
+                         "runs wherever ONNX Runtime or TensorRT runs it")
     if args.precision != "fp32":
         raise InputError("--precision bf16 applies to eager runs; an exported graph is fp32 (use --fp16 for half "
                          "the file, and let TensorRT choose its precision)")

@@ -15,6 +15,9 @@ Conversion rules (files and arrays alike)
 - **Palette** images are expanded through their palette (transparency
   dropped as above). CMYK, YCbCr, LAB and HSV files are converted to RGB by
   Pillow.
+- **One image per file.** A file holding several pages or frames (a multi-page
+  TIFF, an animated GIF, WebP or PNG) is refused, naming how many it holds:
+  reading only the first would lose the others without a word.
 - **EXIF orientation is not applied.** The pixels are returned as stored,
   because masks are aligned with the stored pixels, not with the rotated view.
 - **Size limit**: a file whose header declares more than
@@ -24,8 +27,11 @@ Conversion rules (files and arrays alike)
 
 Array rules (:func:`as_rgb_uint8`)
 ----------------------------------
-- Shapes ``(H, W)``, ``(H, W, 1)``, ``(H, W, 3)`` (taken as RGB: a BGR array
-  cannot be told apart and stays BGR) and ``(H, W, 4)`` (alpha dropped).
+- Shapes ``(H, W)``, ``(H, W, 1)``, ``(H, W, 2)`` (gray and alpha; alpha
+  dropped), ``(H, W, 3)`` (taken as RGB: a BGR array cannot be told apart and
+  stays BGR) and ``(H, W, 4)`` (alpha dropped).
+- **Byte order** never changes a value: a big-endian array is read as the
+  same numbers in the machine's order first (``>u2`` is scaled like ``uint16``).
   Channel-first ``(3, H, W)`` is refused with a hint, never guessed.
 - ``uint8``: as is. ``bool``: False -> 0, True -> 255. ``uint16``: scaled as
   above. Other integer dtypes: accepted when every value lies in [0, 255].
@@ -128,20 +134,26 @@ def as_rgb_uint8(array: Any, *, name: str = "image", max_pixels: int = MAX_PIXEL
                          f"the cap of {max_pixels / 1e6:.0f} MP; pass max_pixels= to allow more")
     if a.size == 0:
         raise ImageError(f"{name} is empty ({_describe(a)})")
-    if a.ndim == 3 and a.shape[2] not in (1, 3, 4):
+    if a.ndim == 3 and a.shape[2] not in (1, 2, 3, 4):
         hint = ""
-        if a.shape[0] in (1, 3, 4):
+        if a.shape[0] in (1, 2, 3, 4):
             hint = "; it looks channel-first, transpose it to (H, W, C)"
-        raise ImageError(f"{name} must have 1, 3 or 4 channels last, got {_describe(a)}{hint}")
-    a = _values_to_uint8(a, name)
+        raise ImageError(f"{name} must have 1, 2, 3 or 4 channels last, got {_describe(a)}{hint}")
+    a = _values_to_uint8(_native_order(a), name)
     if a.ndim == 2:
         a = a[:, :, None]
     c = a.shape[2]
-    if c == 1:
-        a = np.repeat(a, 3, axis=2)
+    if c in (1, 2):
+        a = np.repeat(a[:, :, :1], 3, axis=2)
     elif c == 4:
         a = a[:, :, :3]
     return np.ascontiguousarray(a)
+
+
+def _native_order(a: np.ndarray) -> np.ndarray:
+    """The same values in the machine's byte order (dtype comparisons such as ``== np.uint16``
+    are False for a big-endian array, which then took the wrong conversion rule)."""
+    return a if a.dtype.isnative else a.astype(a.dtype.newbyteorder("="))
 
 
 def _values_to_uint8(a: np.ndarray, name: str) -> np.ndarray:
@@ -209,6 +221,7 @@ def as_bool_mask(mask: Any, *, name: str = "mask") -> np.ndarray:
         raise InputError(f"{name} must be 2-D (H, W), got {_describe(m)}")
     if m.size == 0:
         raise InputError(f"{name} is empty ({_describe(m)})")
+    m = _native_order(m)
     kind = m.dtype.kind
     if kind == "b":
         return m
@@ -269,6 +282,12 @@ def _decode(p: Path, what: str, max_pixels: int) -> np.ndarray:
             raise ImageReadError(
                 f"{what} {p} declares {w}x{h} = {w * h / 1e6:.1f} MP, above the limit of "
                 f"{max_pixels / 1e6:.0f} MP (possible decompression bomb); nothing was decoded"
+            )
+        frames = int(getattr(im, "n_frames", 1) or 1)
+        if frames > 1:
+            raise ImageReadError(
+                f"{what} {p} holds {frames} pages or frames ({im.format}); crackess reads one image per file: "
+                f"split it into single-page files"
             )
         try:
             with warnings.catch_warnings():

@@ -35,7 +35,7 @@ import struct
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import torch
 
@@ -434,6 +434,25 @@ def _short(x: Any) -> str:
     return f"a {type(x).__name__}"
 
 
+def _agreed_nc(declared: Sequence[tuple[str, Any]], names: Mapping[int, str], source: str) -> int | None:
+    """The one class count a file's metadata states (each ``nc`` field and the number of
+    ``names``), or None when it states none. Fields that disagree are refused: the weights then
+    decide nothing silently."""
+    counts: list[tuple[str, int]] = []
+    for what, v in declared:
+        if v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= MAX_CLASSES:
+            raise CheckpointError(f"{source}: field {what} must be an integer in [1, {MAX_CLASSES}], got {_short(v)}")
+        counts.append((what, int(v)))
+    if names:
+        counts.append(("the class names", len(names)))
+    if len({c for _, c in counts}) > 1:
+        said = ", ".join(f"{what} {c}" for what, c in counts)
+        raise CheckpointError(f"{source}: the metadata disagrees on the number of classes ({said})")
+    return counts[0][1] if counts else None
+
+
 def check_names(raw: Any, source: str) -> dict[int, str]:
     """A file's class ``names`` (a mapping of class index to name, or a list of names) as
     ``{int: str}``, or :class:`CheckpointError` naming the field. Keys must be integers (or
@@ -516,13 +535,11 @@ def read_trainer_checkpoint(path: str | os.PathLike) -> TrainerCheckpoint:
     names_raw = st.get("names")
     yaml_raw = st.get("yaml")
     yaml: Mapping[str, Any] = yaml_raw if isinstance(yaml_raw, Mapping) else {}
-    nc = st.get("nc", yaml.get("nc"))
     names = check_names(names_raw, p.name)
+    nc = _agreed_nc(((f"'nc'", st.get("nc")), ("the model yaml's 'nc'", yaml.get("nc"))), names, p.name)
     stride = st.get("stride")
     stride_list = check_stride(stride, p.name) if stride is not None else [8.0, 16.0, 32.0]
     imgsz = _args_imgsz(obj.get("train_args"), p.name) or _args_imgsz(st.get("args"), p.name)
-    if nc is not None and (isinstance(nc, bool) or not isinstance(nc, int) or not 1 <= nc <= MAX_CLASSES):
-        raise CheckpointError(f"{p.name}: field 'nc' must be an integer in [1, {MAX_CLASSES}], got {_short(nc)}")
     epoch = obj.get("epoch") if isinstance(obj.get("epoch"), int) else None
     version = obj.get("version") if isinstance(obj.get("version"), str) else None
     scale = yaml.get("scale") if isinstance(yaml.get("scale"), str) else None
@@ -587,7 +604,8 @@ def read_detector_file(path: str | os.PathLike) -> DetectorFile:
         if not isinstance(cfg, Mapping):
             raise CheckpointError(f"{name}: config must be a mapping, got {type(cfg).__name__}")
         names = check_names(cfg.get("names"), name) or None
-        return DetectorFile(extract_state_dict(obj, source=name), "crackess", names=names,
+        nc = _agreed_nc((("config 'nc'", cfg.get("nc")),), names or {}, name)
+        return DetectorFile(extract_state_dict(obj, source=name), "crackess", names=names, nc=nc,
                             imgsz=check_imgsz(cfg.get("imgsz"), name) or 640,
                             info={"format": "crackess", "meta": dict(obj.get("meta") or {})})
     return DetectorFile(extract_state_dict(obj, source=name), "state_dict", info={"format": "state_dict"})

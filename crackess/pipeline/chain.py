@@ -57,7 +57,10 @@ class Pipeline:
         detector: a :class:`crackess.detect.YOLOv8`; optional when every call passes ``boxes``.
         kernel_head: CMRM's kernel head; without it CMRM uses ``fixed_kernel``.
         points: 0 (no refinement), 2, 4 or 6.
-        max_boxes: detector boxes kept per image (top scores).
+        max_boxes: detector boxes kept per image (top scores), and the most boxes a call may
+            pass: more caller boxes raise :class:`~crackess.InputError` (never cut silently).
+        fuse_boxes: join detector boxes whose intersection covers more than this share of the
+            smaller one into their union (one box per crack; 0: off). Caller boxes are kept as given.
         conf, iou: detector thresholds.
         paste_chunk: initial (full-image) masks pasted back per step, for
             ``result.initial_mask`` (bounds memory on large images: one step
@@ -362,7 +365,12 @@ class Pipeline:
                 scores = torch.ones(len(b), device=dev)
             # degenerate boxes (zero width or height) cannot be segmented
             keep = ((b[:, 2] - b[:, 0]) >= 1) & ((b[:, 3] - b[:, 1]) >= 1)
-            b, scores = b[keep][: self.max_boxes], scores[keep][: self.max_boxes]
+            b, scores = b[keep], scores[keep]
+            if len(b) > self.max_boxes:
+                # never cut silently: the caller chose every one of these boxes
+                raise InputError(f"{len(b)} boxes given, but this pipeline segments at most max_boxes="
+                                 f"{self.max_boxes} per image; build it with a larger max_boxes "
+                                 f"(Pipeline(..., max_boxes={len(b)})) or pass fewer boxes")
         timings["detect"] = time.perf_counter() - t
         k = len(b)
         p = max(self.points, 0)

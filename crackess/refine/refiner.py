@@ -148,7 +148,7 @@ class CrackMaskRefiner(nn.Module):
                                 inter=m[:, 0] & m2[:, 0])
             return RefineOutput(m_low, empty, m_low.new_zeros(bsz, 0, 2), kernel_index, logits)
         if self.soft == "mixture" and logits is not None:
-            return self._mixture(crop_embeddings, crop_boxes, m_low, m, m2, logits, generator)
+            return self._mixture(crop_embeddings, crop_boxes, m_low, m2_low, m, m2, logits, generator)
         kernel_arg = kernel_index
         soft = bool(self.soft and logits is not None)
         if soft and logits is not None:
@@ -174,8 +174,9 @@ class CrackMaskRefiner(nn.Module):
         return RefineOutput(out, prompts, points_model, kernel_index, logits)
 
 
-    def _mixture(self, emb, boxes, m_low, m, m2, logits, generator) -> RefineOutput:
-        """Refine with every kernel of the bank and mix the probabilities by the head's softmax."""
+    def _mixture(self, emb, boxes, m_low, m2_low, m, m2, logits, generator) -> RefineOutput:
+        """Refine with every kernel of the bank and mix the probabilities by the head's softmax;
+        a kernel that finds no point keeps what ``fallback`` names, as the hard selection does."""
         bsz, nk = m.shape[0], logits.shape[-1]
         rep = lambda t: t[:, None].expand(bsz, nk, *t.shape[1:]).reshape(bsz * nk, *t.shape[1:])  # noqa: E731
         kidx = torch.arange(nk, device=m.device).repeat(bsz)
@@ -187,7 +188,8 @@ class CrackMaskRefiner(nn.Module):
         pts = torch.where(prompts.labels[..., None] >= 0, pts, torch.zeros_like(pts))
         refined, _ = self.segmenter.decode(rep(emb), points=(pts, prompts.labels), boxes=rep(boxes),
                                            multimask_output=False, dense_extra=self._dense(pts, prompts.labels))
-        per_kernel = torch.where(prompts.refine[:, None, None, None], refined, rep(m_low))
+        keep = m2_low if self.fallback == "recrop" else m_low
+        per_kernel = torch.where(prompts.refine[:, None, None, None], refined, rep(keep))
         w = torch.softmax(logits / self.temperature, dim=-1)
         prob = (torch.sigmoid(per_kernel).reshape(bsz, nk, *m_low.shape[1:]) * w[:, :, None, None, None]).sum(1)
         prob = prob.clamp(1e-6, 1 - 1e-6)

@@ -208,7 +208,7 @@ def test_as_rgb_uint8_shapes_and_dtypes():
         (np.zeros((5,), np.uint8), "2 or 3 dimensions"),
         (np.zeros((2, 5, 5, 3), np.uint8), "2 or 3 dimensions"),
         (np.zeros((3, 8, 8), np.uint8), "channel-first"),
-        (np.zeros((8, 8, 2), np.uint8), "1, 3 or 4 channels"),
+        (np.zeros((8, 8, 5), np.uint8), "1, 2, 3 or 4 channels"),
         (np.array([[0.0, np.nan]]), "1 NaN"),
         (np.array([[0.0, np.inf]]), "1 Inf"),
         (np.array([[0.0, 0.7]]), "0..1 image"),
@@ -222,6 +222,32 @@ def test_as_rgb_uint8_shapes_and_dtypes():
 def test_as_rgb_uint8_refuses(array, match):
     with pytest.raises(ImageError, match=match):
         as_rgb_uint8(array)
+
+
+def test_gray_alpha_and_big_endian_arrays_mean_what_they_hold():
+    la = np.stack([np.array([[10, 200]], np.uint8), np.array([[0, 255]], np.uint8)], -1)    # (1, 2, 2)
+    assert as_rgb_uint8(la).tolist() == [[[10, 10, 10], [200, 200, 200]]]
+    little = np.array([[0, 257, 65535]], "<u2")
+    big = little.astype(">u2")
+    assert as_rgb_uint8(big).tolist() == as_rgb_uint8(little).tolist() == [[[0] * 3, [1] * 3, [255] * 3]]
+    assert as_rgb_uint8(np.array([[3, 200]], ">i4")).tolist() == [[[3] * 3, [200] * 3]]
+    assert as_bool_mask(np.array([[0, 256]], ">u2")).tolist() == [[False, True]]
+
+
+def test_gray_alpha_png_and_multi_page_files(tmp_path):
+    from PIL import Image
+
+    la = np.zeros((6, 7, 2), np.uint8)
+    la[..., 0] = 90
+    la[..., 1] = 255
+    Image.fromarray(la, "LA").save(tmp_path / "la.png")
+    assert (read_image(tmp_path / "la.png") == 90).all()
+    pages = [Image.fromarray(np.full((5, 5), v, np.uint8)) for v in (10, 20, 30)]
+    pages[0].save(tmp_path / "pages.tif", save_all=True, append_images=pages[1:])
+    with pytest.raises(ImageReadError, match="3 pages"):
+        read_image(tmp_path / "pages.tif")
+    pages[0].save(tmp_path / "one.tif")
+    assert read_image(tmp_path / "one.tif").shape == (5, 5, 3)
 
 
 def test_as_bool_mask():

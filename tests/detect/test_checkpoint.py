@@ -193,3 +193,22 @@ def test_prefix_is_not_assumed(tmp_path, ref_model, ref_state):
     p = build_trainer_file(tmp_path / "x.pt", ref_model, "final84")
     (tmp_path / "y.pt").write_bytes(rename_prefix(p.read_bytes(), "some_stem"))
     _same_weights(YOLOv8.from_checkpoint(tmp_path / "y.pt"), ref_state)
+
+
+def test_metadata_that_disagrees_with_itself_or_the_weights_is_refused(tmp_path, ref_model):
+    import copy
+
+    m80 = copy.deepcopy(ref_model)
+    m80.nc = 80                                   # nc fields say 80, the names and the head say 1
+    p = build_trainer_file(tmp_path / "t.pt", m80, "final84")
+    with pytest.raises(CheckpointError, match="disagrees on the number of classes"):
+        YOLOv8.from_checkpoint(p)
+    sd = YOLOv8("n", nc=1).state_dict()
+    torch.save(make_checkpoint("yolov8", sd, config={"nc": 80, "names": {0: "crack"}}), tmp_path / "c.pt")
+    with pytest.raises(CheckpointError, match="disagrees"):
+        YOLOv8.from_checkpoint(tmp_path / "c.pt")
+    torch.save(make_checkpoint("yolov8", sd, config={"nc": 80}), tmp_path / "c80.pt")
+    with pytest.raises(CheckpointError, match="nc=80 but the class head has 1"):
+        YOLOv8.from_checkpoint(tmp_path / "c80.pt")
+    torch.save(make_checkpoint("yolov8", sd, config={"nc": 1, "names": {0: "crack"}}), tmp_path / "ok.pt")
+    assert YOLOv8.from_checkpoint(tmp_path / "ok.pt").nc == 1

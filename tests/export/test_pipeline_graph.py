@@ -210,6 +210,15 @@ def test_export_cli_knows_the_unrolled_rounds_flag():
     assert args.unrolled_cc and not args.static_tiles
 
 
+@pytest.mark.parametrize("flags,match", [(["--mm-per-px", "0.5"], "mm-per-px"), (["--device", "cuda"], "device")])
+def test_export_cli_refuses_flags_the_graph_ignores(tmp_path, capsys, flags, match):
+    from crackess.cli.main import main
+
+    out = tmp_path / "g.onnx"
+    rc = main(["export", "onnx", "--out", str(out), "--height", "64", "--width", "64", *flags])
+    assert rc != 0 and match in capsys.readouterr().err and not out.exists()
+
+
 def test_ort_runner_needs_no_torch():
     code = ("import sys; import crackess.export.ort as o; from crackess.pipeline import CrackResult; "
             "assert 'torch' not in sys.modules, 'torch was imported'")

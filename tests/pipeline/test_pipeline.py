@@ -147,6 +147,16 @@ def test_bad_settings_and_boxes(models, sample):
         Pipeline(seg, det)([img, img], boxes=np.zeros((1, 4)))
 
 
+def test_more_caller_boxes_than_the_cap_are_refused_not_cut(models, sample):
+    seg, det = models
+    img, _ = sample
+    boxes = np.array([[i, i, i + 40, i + 40] for i in range(0, 60, 10)], np.float32)    # 6 boxes
+    with pytest.raises(crackess.InputError, match="6 boxes given.*max_boxes=4"):
+        Pipeline(seg, det, points=0, max_boxes=4)(img, boxes=boxes)
+    r = Pipeline(seg, det, points=0, max_boxes=6)(img, boxes=boxes)
+    assert len(r.boxes) == 6
+
+
 def test_from_pretrained_without_shipped_weights_says_so(tmp_path):
     with pytest.raises(crackess.CheckpointError, match="shipped weights not found"):
         Pipeline.from_pretrained(weights_dir=tmp_path)

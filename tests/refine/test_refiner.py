@@ -141,6 +141,19 @@ def test_mixture_selection_mixes_every_kernel_and_trains_the_head(seg):
     assert torch.equal(mix > 0, hard > 0)
 
 
+def test_mixture_honours_the_recrop_fallback(seg):
+    m, m2 = _masks()                           # crop 1: empty M, so no kernel finds a point there
+    emb = torch.randn(2, 256, 16, 16)
+    boxes = torch.tensor([[20.0, 20.0, 160.0, 240.0]] * 2)
+    with torch.no_grad():
+        for fallback, kept in (("initial", m), ("recrop", m2)):
+            ref = CrackMaskRefiner(seg, points=4, kernel_head=_head(), soft="mixture", work_size=64,
+                                   fallback=fallback)
+            out = ref(emb, boxes, m, m2)
+            assert not out.prompts.refine[1]
+            assert torch.equal(out.low_res[1] > 0, kept[1] > 0)
+
+
 def test_recrop_fallback_keeps_m_prime_where_no_point_was_found(seg):
     m, m2 = _masks()
     emb = torch.randn(2, 256, 16, 16)
