@@ -82,12 +82,15 @@ def _write_jpeg(path: Path, rgb: np.ndarray, quality: int = 80) -> None:
 
 
 def _outlines(mask: np.ndarray, cracks: list[dict], scale: float) -> list[str]:
-    """One SVG path (view pixels) per crack: the outer contours of its pixels inside its box."""
+    """One SVG path (view pixels) per crack: every boundary of its pixels inside its box, outer
+    ones and those of holes (intact concrete a crack network encloses), drawn with the even-odd
+    fill rule so that a hole stays a hole."""
     paths = []
     for c in cracks:
         x0, y0, x1, y1 = (int(round(v)) for v in c["bbox_xyxy"])
         sub = np.ascontiguousarray(mask[y0:y1, x0:x1]).astype(np.uint8)
-        contours, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        # two levels (outer boundaries and hole boundaries); the page fills the path even-odd
+        contours, _ = cv2.findContours(sub, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
         parts = []
         budget = MAX_CONTOUR_POINTS
         for cnt in sorted(contours, key=cv2.contourArea, reverse=True):

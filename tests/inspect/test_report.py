@@ -155,3 +155,50 @@ def test_the_report_in_a_real_browser(inspection, browser, tmp_path):
     _not_blank(shot)
     _chromium(page.as_uri() + "#sort=max_width:desc", f"--screenshot={table}", "--window-size=1400,1000")
     _not_blank(table)
+
+
+def _ring_frame() -> np.ndarray:
+    img = np.full((160, 200, 3), 200, np.uint8)
+    cv2.circle(img, (100, 80), 45, (20, 20, 20), 8)          # a closed loop of crack around intact concrete
+    return img
+
+
+def _path_polygons(path: str) -> list[np.ndarray]:
+    return [np.array([[float(v) for v in pt.split(",")] for pt in part.strip("Z").split("L")])
+            for part in path.split("M")[1:]]
+
+
+def test_outlines_keep_the_holes_of_a_crack_network():
+    from crackess.inspect.report import _outlines
+
+    img = _ring_frame()
+    mask = img.mean(2) < 60
+    cracks = [{"bbox_xyxy": [0, 0, mask.shape[1], mask.shape[0]]}]
+    (path,) = _outlines(mask, cracks, 1.0)
+    polys = _path_polygons(path)
+    assert len(polys) == 2                                    # the ring's outer and inner boundary
+    drawn = np.zeros(mask.shape, np.uint8)
+    cv2.fillPoly(drawn, [np.round(p).astype(np.int32) for p in polys], 1)   # even-odd, as the page fills
+    assert drawn[80, 100] == 0                                # the enclosed concrete is not crack
+    inter, union = (drawn.astype(bool) & mask).sum(), (drawn.astype(bool) | mask).sum()
+    assert inter / union > 0.8
+
+
+def test_a_ring_shaped_crack_is_drawn_as_a_ring_in_the_browser(tmp_path, browser):
+    src = tmp_path / "frames"
+    src.mkdir()
+    cv2.imwrite(str(src / "ring.png"), _ring_frame())
+    out = tmp_path / "inspection"
+    inspect_folder(_LinePipe(), src, out, progress=False)
+    page = write_report(out, progress=False).path
+    shot = tmp_path / "ring.png"
+    _chromium(page.as_uri() + "#frame=0", f"--screenshot={shot}", "--window-size=1000,800")
+    img = cv2.imread(str(shot))
+    assert img is not None
+    b, g, r = (img[..., k].astype(int) for k in range(3))
+    red = (r - g > 60) & (r - b > 60)                         # the crack fill and outline
+    ys, xs = np.nonzero(red)
+    assert len(ys) > 200
+    cy, cx = (ys.min() + ys.max()) // 2, (xs.min() + xs.max()) // 2
+    # the middle of the drawn ring shows the concrete, not the crack colour
+    assert not red[cy - 3:cy + 4, cx - 3:cx + 4].any()
