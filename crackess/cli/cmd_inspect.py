@@ -22,6 +22,9 @@ def register(sub) -> None:
                    help="write OUT/report.html at the end (the same as `crackess report OUT`)")
     p.add_argument("--rank", type=int, help="run only this share of the folder (with --world-size), no process group")
     p.add_argument("--world-size", type=int, help="number of shares the folder is split into")
+    p.add_argument("--new-settings", action="store_true",
+                   help="OUT holds results made with other settings or weights: move them to "
+                        "OUT/superseded-<time>/ and start over (without it such a run is refused)")
     add_pipeline_args(p)
     p.set_defaults(func=run)
 
@@ -44,7 +47,12 @@ def run(args) -> int:
     finally:
         finish(shard)
     who = f"rank {shard.rank} of {shard.world}: " if shard.world > 1 else ""
-    print(f"{who}inspected {c['ok']} image(s), {c['error']} error(s), {c['skipped']} already done, of {c['total']}")
+    redone = c.get("redone") or {}
+    why = ", ".join(f"{n} {reason}" for reason, n in sorted(redone.items()))
+    print(f"{who}inspected {c['ok']} image(s), {c['error']} error(s), {c['skipped']} already done (checked), of "
+          f"{c['total']}" + (f"; redone: {why}" if why else ""))
+    for sub in c.get("skipped_run_folders") or ():
+        print(f"note: skipped {sub}: it holds a crackess run, not frames")
     if shard.world > 1:
         print("merged the manifest parts into manifest.jsonl" if c["merged"] else
               "manifest parts not all complete yet: rerun the missing ranks (--rank R --world-size W)")
@@ -53,8 +61,8 @@ def run(args) -> int:
     if args.report and (shard.world == 1 or c.get("merged")):
         info = write_report(args.out, progress=not args.no_progress)
         print(f"wrote {info.path} ({info.html_bytes / 1e6:.2f} MB page)")
-    # a run that had frames to do and finished none of them did not succeed
-    return 1 if c["error"] and not c["ok"] else 0
+    # a run whose frames all failed did not succeed (frames done before count: they are checked)
+    return 1 if c["error"] and not (c["ok"] or c["skipped"]) else 0
 
 
 def write_run_file(args, pipe) -> None:
@@ -64,11 +72,10 @@ def write_run_file(args, pipe) -> None:
     import os
     from pathlib import Path
 
-    from .._files import atomic_write_bytes, ensure_writable_dir, to_json
+    from .._files import ensure_writable_dir
     from .._version import __version__
     from ..errors import DataError
-    from ..inspect.folder import _check_out_outside
-    from ..inspect.report import RUN_FILE
+    from ..inspect.folder import _check_out_outside, image_key, start_run
 
     if not Path(args.folder).is_dir():
         raise DataError(f"input folder not found or not a folder: {args.folder}")
@@ -78,7 +85,11 @@ def write_run_file(args, pipe) -> None:
     weights = {k: (os.path.abspath(v) if v else "shipped") for k, v in
                (("segmenter", args.segmenter), ("detector", args.detector), ("kernel_head", args.kernel_head),
                 ("lora", args.lora), ("hr_head", args.hr_head))}
-    run = {"crackess": __version__, "folder": str(Path(args.folder).resolve()), "settings": settings,
-           "weights": weights, "mm_per_px": args.mm_per_px}
+    folder = Path(args.folder).resolve()
+    # escaped like image keys: a folder name that is not UTF-8 stays one-to-one and valid JSON
+    run = {"crackess": __version__, "folder": "/" + image_key(folder, Path("/")),
+           "settings": settings, "weights": weights, "mm_per_px": args.mm_per_px}
     out = ensure_writable_dir(Path(args.out))
-    atomic_write_bytes(out / RUN_FILE, to_json(run, indent=1, nonfinite="null").encode())
+    moved = start_run(out, run, new_settings=bool(getattr(args, "new_settings", False)))
+    if moved:
+        print(f"--new-settings: the earlier results moved to {out / moved}")

@@ -38,9 +38,8 @@ from .._files import atomic_write_bytes, ensure_writable_dir
 from .._version import __version__
 from ..data.io import read_image, read_mask
 from ..errors import CrackessError, DataError, OutputError
-from .folder import _stem_for, read_manifest
+from .folder import RUN_FILE, _stem_for, key_path, printable, read_manifest
 
-RUN_FILE = "run.json"
 FILES_DIR = "report_files"
 MAX_CONTOUR_POINTS = 400     # per crack outline: keeps a frame file small at any image size
 
@@ -59,7 +58,7 @@ class ReportInfo:
 
 def _safe_json(obj: Any) -> str:
     """JSON that can sit inside ``<script>``: no ``</script>``, no ``<!--`` can close or open anything."""
-    text = json.dumps(obj, allow_nan=False, separators=(",", ":"))
+    text = printable(json.dumps(obj, allow_nan=False, separators=(",", ":"), ensure_ascii=False))
     return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
 
 
@@ -107,10 +106,34 @@ def _outlines(mask: np.ndarray, cracks: list[dict], scale: float) -> list[str]:
     return paths
 
 
-def _measure(c: dict, key: str) -> tuple[float | None, str]:
-    """A crack's ``key`` (``length`` or ``max_width``) in mm when the run had a scale, else pixels."""
-    mm = c.get(f"{key}_mm")
-    return (float(mm), "mm") if mm is not None else (float(c.get(f"{key}_px") or 0.0), "px")
+def _measure(c: dict, key: str, unit: str) -> float | None:
+    """A crack's ``key`` (``length``, ``max_width``, ``mean_width``) in the report's one ``unit``."""
+    v = c.get(f"{key}_{unit}")
+    return float(v) if v is not None else None
+
+
+def _report_unit(root: Path, rows: list[dict]) -> tuple[str, str]:
+    """The one unit of the whole report and a note: ``mm`` only when every finished frame was
+    measured with a scale, else ``px`` (every result has pixels), so no figure mixes the two."""
+    scales = set()
+    for row in rows:
+        if row.get("status") != "ok":
+            continue
+        if "mm_per_px" in row:
+            scales.add(row["mm_per_px"])
+            continue
+        try:
+            res = json.loads((root / str(row.get("json") or f"results/{_stem_for(str(row.get('image')))}.json"))
+                             .read_text(encoding="utf-8"))
+            scales.add(res.get("mm_per_px"))
+        except (OSError, ValueError):
+            continue
+    if scales and None not in scales:
+        note = "" if len(scales) == 1 else f" (frames measured at {len(scales)} scales)"
+        return "mm", "lengths and widths in mm" + note
+    if scales - {None}:
+        return "px", "lengths and widths in px: some frames were measured without a mm scale"
+    return "px", "lengths and widths in px"
 
 
 def _histogram_svg(widths: list[float], unit: str, bins: int = 20) -> str:
@@ -171,11 +194,14 @@ def write_report(inspection_dir: str | os.PathLike, out: str | os.PathLike | Non
             run = json.loads((root / RUN_FILE).read_text(encoding="utf-8"))
         except ValueError:
             run = {}
-    source = Path(run["folder"]) if isinstance(run.get("folder"), str) else None
+    # run.json writes the folder escaped like the image keys (bytes that are not UTF-8 as %XX)
+    folder = run.get("folder")
+    source = (key_path(folder[1:], Path("/")) if folder.startswith("/") else Path(folder)) \
+        if isinstance(folder, str) else None
     rows = sorted(read_manifest(manifest).values(), key=lambda r: str(r.get("image", "")))
     table: list[dict] = []
     widths: list[float] = []
-    unit = "px"
+    unit, unit_note = _report_unit(root, rows)
     total_len = {"px": 0.0, "mm": 0.0}
     widest: tuple[float, str, str] | None = None
     for i, row in enumerate(tqdm(rows, desc="report", disable=not progress, dynamic_ncols=True)):
@@ -184,14 +210,13 @@ def write_report(inspection_dir: str | os.PathLike, out: str | os.PathLike | Non
         if source is not None:
             error = error.replace(str(source) + os.sep, "")      # frame names relative to the run's folder
         entry: dict[str, Any] = {"i": i, "image": key, "status": row.get("status", "error"),
-                                 "cracks": 0, "longest": None, "max_width": None, "unit": "px", "error": error}
+                                 "cracks": 0, "longest": None, "max_width": None, "unit": unit, "error": error}
         if entry["status"] == "ok":
             try:
-                entry.update(_one_frame(root, files, i, key, row, source, thumb_px, view_px))
+                entry.update(_one_frame(root, files, i, key, row, source, thumb_px, view_px, unit))
             except (CrackessError, OSError, ValueError, KeyError) as exc:
                 entry.update(status="error", error=f"report: {type(exc).__name__}: {exc}")
         if entry["status"] == "ok":
-            unit = entry["unit"]
             widths += entry.pop("widths")
             total_len[unit] += entry.pop("total_length")
             if entry["max_width"] is not None and (widest is None or entry["max_width"] > widest[0]):
@@ -204,7 +229,8 @@ def write_report(inspection_dir: str | os.PathLike, out: str | os.PathLike | Non
     weights = run.get("weights") if isinstance(run.get("weights"), dict) else {}
     summary = [("frames inspected", str(len(table))), ("frames with cracks", str(with_cracks)),
                ("errors", str(errors)), ("total crack length", _fmt(total_len[unit], unit)),
-               ("widest crack", "–" if widest is None else f"{_fmt(widest[0], widest[1])} ({widest[2]})")]
+               ("widest crack", "–" if widest is None else f"{_fmt(widest[0], widest[1])} ({widest[2]})"),
+               ("unit", unit_note)]
     summary_html = "".join(f"<div class=\"card\"><div class=\"v\">{html.escape(v)}</div>"
                            f"<div class=\"k\">{html.escape(k)}</div></div>" for k, v in summary)
     details = {"settings": settings, "weights": weights, "crackess": run.get("crackess", __version__),
@@ -212,7 +238,7 @@ def write_report(inspection_dir: str | os.PathLike, out: str | os.PathLike | Non
     template = string.Template(resources.files("crackess.inspect").joinpath("report_template.html")
                                .read_text(encoding="utf-8"))
     text = template.substitute(
-        title=html.escape(f"crackess inspection: {root.resolve().name}"),
+        title=html.escape(printable(f"crackess inspection: {root.resolve().name}")),
         summary=summary_html,
         histogram=_histogram_svg(widths, unit),
         width_unit=html.escape(unit),
@@ -224,7 +250,7 @@ def write_report(inspection_dir: str | os.PathLike, out: str | os.PathLike | Non
 
 
 def _one_frame(root: Path, files: Path, i: int, key: str, row: dict, source: Path | None,
-               thumb_px: int, view_px: int) -> dict:
+               thumb_px: int, view_px: int, unit: str) -> dict:
     stem = _stem_for(key)
     res_path = root / str(row.get("json") or f"results/{stem}.json")
     result = json.loads(res_path.read_text(encoding="utf-8"))
@@ -233,7 +259,7 @@ def _one_frame(root: Path, files: Path, i: int, key: str, row: dict, source: Pat
     mask = read_mask(root / mask_rel)
     overlay_path = root / (mask_rel[: -len("_mask.png")] + "_overlay.png" if mask_rel.endswith("_mask.png")
                            else f"results/{stem}_overlay.png")
-    frame_path = source / key if source is not None else None
+    frame_path = key_path(key, source) if source is not None else None
     overlay = read_image(overlay_path)
     base = read_image(frame_path) if frame_path is not None and frame_path.is_file() else overlay
     if base.shape[:2] != mask.shape:
@@ -246,11 +272,10 @@ def _one_frame(root: Path, files: Path, i: int, key: str, row: dict, source: Pat
     measured: list[dict[str, Any]] = []
     lengths: list[float] = []
     widths: list[float] = []
-    unit = "mm" if result.get("mm_per_px") else "px"
     for n, (c, path) in enumerate(zip(cracks, outlines)):
-        length, unit = _measure(c, "length")
-        width, _ = _measure(c, "max_width")
-        mean, _ = _measure(c, "mean_width")
+        length = _measure(c, "length", unit)
+        width = _measure(c, "max_width", unit)
+        mean = _measure(c, "mean_width", unit)
         lengths.append(round(length or 0.0, 2))
         widths.append(round(width or 0.0, 3))
         measured.append({"n": n + 1, "path": path, "length": lengths[-1], "max_width": widths[-1],

@@ -56,7 +56,8 @@ def test_disk_full_stops_typed_keeps_work_and_resumes(frames, tiny_pipe, referen
     assert stray == [] and v["corrupt"] == 0
     # space is back: resume finishes cleanly
     c = inspect_folder(tiny_pipe, folder, out, progress=False)
-    assert c["skipped"] == len(done)
+    # finished frames are skipped; frames that failed are tried again
+    assert c["skipped"] == sum(r["status"] == "ok" for r in done.values())
     v = H.verify(folder, out, keys)
     assert v["problems"] == [] and v["lost"] == 0
     assert H.masks(out, keys["good"]) == reference[1]

@@ -19,6 +19,8 @@ def test_kill9_then_resume(frames, weights, reference, tmp_path):
     assert v["problems"] == [] and v["lost"] == 0 and v["corrupt"] == 0
     # a resumed run reproduces the uninterrupted one bit for bit
     assert H.masks(out, keys["good"]) == reference[1]
-    # and a further rerun does nothing
+    # and a further rerun checks and keeps the finished frames, and retries only the failed ones
     again = H.run_to_end(argv)
-    assert f"{len(keys['good']) + len(keys['bad'])} already done" in again.stdout
+    assert f"{len(keys['good'])} already done" in again.stdout
+    assert f"redone: {len(keys['bad'])} failed before" in again.stdout
+    assert H.masks(out, keys["good"]) == reference[1]

@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from crackess.cli.main import main
+from crackess.inspect.folder import read_manifest
 from crackess.detect import YOLOv8
 from crackess.segment import EdgeSAM
 
@@ -73,10 +74,16 @@ def test_inspect_lists_bad_files_and_resumes(tmp_path, ckpts, folder):
         assert by[bad]["status"] == "error" and "ImageReadError" in by[bad]["error"]
     assert by["sub/nested.jpg"]["status"] == "ok"
     assert (out / "summary.csv").exists() and cv2.imread(str(out / "summary.png")) is not None
-    # a second run finds everything done and changes nothing
-    before = (out / "manifest.jsonl").read_text()
+    # a second run keeps every finished frame as it was and tries the failed ones again
+    before = read_manifest(out / "manifest.jsonl")
     assert main(["inspect", str(folder), "--out", str(out), *_args(ckpts)]) == 0
-    assert (out / "manifest.jsonl").read_text() == before
+    after = read_manifest(out / "manifest.jsonl")
+    assert set(after) == set(before)
+    for k, row in before.items():
+        if row["status"] == "ok":
+            assert after[k] == row
+        else:
+            assert after[k]["status"] == "error" and after[k]["error"] == row["error"]
 
 
 def test_inspect_kill_9_then_resume(tmp_path, ckpts, folder):
@@ -135,3 +142,29 @@ def test_cmrm_engine_flag_gives_the_same_masks_and_export_refuses_opencv(tmp_pat
                "--cmrm-engine", "opencv", *_args(ckpts)])
     assert rc != 0 and not (tmp_path / "g.onnx").exists()
     assert "cannot be exported" in capsys.readouterr().err
+
+
+def test_inspect_into_a_folder_of_other_settings_is_refused_or_started_over(tmp_path, ckpts, folder, capsys):
+    small = tmp_path / "in"
+    small.mkdir()
+    for f in sorted(folder.glob("*.jpg"))[:2]:
+        if f.name not in ("notes.jpg", "truncated.jpg"):
+            shutil.copy(f, small / f.name)
+    out = tmp_path / "out"
+    base = ["inspect", str(small), "--out", str(out), *_args(ckpts)]
+    assert main(base) == 0
+    run_before = (out / "run.json").read_text()
+    manifest_before = (out / "manifest.jsonl").read_text()
+    capsys.readouterr()
+    assert main([*base, "--points", "0", "--mm-per-px", "0.5"]) == 1
+    err = capsys.readouterr().err
+    assert "settings.points: 2 -> 0" in err and "mm_per_px: None -> 0.5" in err and "--new-settings" in err
+    assert (out / "run.json").read_text() == run_before                     # nothing claimed, nothing mixed
+    assert (out / "manifest.jsonl").read_text() == manifest_before
+    assert main([*base, "--points", "0", "--mm-per-px", "0.5", "--new-settings"]) == 0
+    assert "moved to" in capsys.readouterr().out
+    run = json.loads((out / "run.json").read_text())
+    assert run["settings"]["points"] == 0 and run["mm_per_px"] == 0.5
+    rows = read_manifest(out / "manifest.jsonl")
+    assert rows and all(r.get("mm_per_px") == 0.5 for r in rows.values())
+    assert len(list(out.glob("superseded-*/manifest.jsonl"))) == 1
