@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -67,6 +68,7 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
         thin = ThinCrackMetrics()
         box_stats = BoxStats()
         free_with_cracks = 0
+        point_dist: dict[int, list[float]] = {0: [], 1: []}     # label -> distance to the true crack
         stages: dict[str, float] = {}
         elapsed = 0.0
         boxes_used = 0
@@ -79,6 +81,8 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
             met.update(r.mask, s.mask)
             thin.update(r.mask, s.mask)
             box_stats.update(r.boxes, s.mask)
+            if p and s.mask.any():
+                _point_distances(r.points, r.point_labels, s.mask, point_dist)
             if s.mask.any():
                 cracked.update(r.mask, s.mask)
             else:
@@ -101,7 +105,7 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
                         "fps": n / elapsed if elapsed > 0 else float("inf"),
                         "stage_s": {k: v / max(n, 1) for k, v in stages.items()},
                         **thin.compute(), **box_stats.compute(),
-                        "free_frames_with_cracks": free_with_cracks,
+                        "free_frames_with_cracks": free_with_cracks, **_point_summary(point_dist),
                         "dice_crack_frames": _flat(cracked.compute()).get("dice_per_image", float("nan"))
                         if len(cracked) else float("nan"),
                         **{k: float(v) for k, v in _flat(scores).items()},
@@ -110,6 +114,28 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
             "img_size": models[0].img_size, "threads": threads, "fallback": fallback, "mask_threshold": models[8],
             "mask_thresholds": [float(t) for t in thresholds], "precisions": list(precisions), "variants": results,
             "layouts": list(layouts), "machine": describe_machine(torch.device("cpu")), "wall_s": time.perf_counter() - t_start}
+
+
+def _point_distances(points: np.ndarray, labels: np.ndarray, gt: np.ndarray, acc: dict[int, list[float]]) -> None:
+    """Where CMRM's points land: each labelled point's distance (px) to the nearest true crack pixel."""
+    dist = cv2.distanceTransform((~gt).astype(np.uint8), cv2.DIST_L2, 5)
+    h, w = gt.shape
+    for xy, lab in zip(points.reshape(-1, 2), labels.reshape(-1)):
+        if lab < 0:
+            continue
+        x, y = min(max(int(xy[0]), 0), w - 1), min(max(int(xy[1]), 0), h - 1)
+        acc[int(lab)].append(float(dist[y, x]))
+
+
+def _point_summary(acc: dict[int, list[float]]) -> dict[str, float]:
+    """Shares of positive points on the crack (within 2 px) and of negative points next to it (within 5 px:
+    where a negative point tells the decoder to thin a crack it found rightly)."""
+    pos, neg = np.asarray(acc[1]), np.asarray(acc[0])
+    nan = float("nan")
+    return {"pos_points": int(len(pos)), "neg_points": int(len(neg)),
+            "pos_on_crack": float((pos <= 2).mean()) if len(pos) else nan,
+            "neg_near_crack": float((neg <= 5).mean()) if len(neg) else nan,
+            "neg_median_dist": float(np.median(neg)) if len(neg) else nan}
 
 
 def _flat(scores) -> dict[str, float]:
@@ -139,12 +165,14 @@ def table(report: dict) -> str:
                      f"{v.get('box_recall', float('nan')):.3f}", f"{v.get('boxes_per_crack', float('nan')):.2f}",
                      f"{v.get('false_boxes', float('nan')):.0f}",
                      f"{v.get('free_frames_with_cracks', 0)}/{v.get('free_frames', 0):.0f}",
+                     f"{v.get('pos_on_crack', float('nan')):.2f}", f"{v.get('neg_near_crack', float('nan')):.2f}",
                      f"{v['fps']:.3f}", " ".join(f"{k} {t:.2f}" for k, t in v.get("stage_s", {}).items())])
     head = (f"variants on {report['data']} ({report['weights']} weights, segmenter {report['img_size']} px, "
             f"{report['threads']} threads)")
     return head + "\n" + format_table(["layout", "dtype", "thr", "conf", "fuse", "prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
                                        "comp. recall", "width ratio", "Dice (crack frames)", "box recall",
-                                       "boxes/crack", "false boxes", "free frames w/ cracks", "FPS",
+                                       "boxes/crack", "false boxes", "free frames w/ cracks", "+pts on crack",
+                                       "-pts near crack", "FPS",
                                        "s per stage"], rows)
 
 
