@@ -99,6 +99,8 @@ def add_variants_arguments(p: argparse.ArgumentParser) -> None:
                    help="segmenter precisions to compare side by side (bf16 needs native bf16 hardware)")
     p.add_argument("--conf", type=float, nargs="+", metavar="C",
                    help="detector confidence thresholds to compare side by side (default: the weights' own)")
+    p.add_argument("--neg-clearance", type=int, nargs="+", metavar="R",
+                   help="CMRM negative-point clearances from M' to compare side by side (0: every point)")
     p.add_argument("--fuse-boxes", type=float, nargs="+", metavar="F",
                    help="box fusion thresholds to compare side by side (0: off; default: the pipeline's)")
 

@@ -152,6 +152,7 @@ class Pipeline:
         self.config: PipelineConfig = cfg
         self.refiner = CrackMaskRefiner(infer, points=cfg.points, kernel_head=self.kernel_head,
                                         fixed_kernel=cfg.fixed_kernel, fallback=cfg.fallback or "recrop",
+                                        neg_clearance=cfg.neg_clearance,
                                         engine=cfg.cmrm_engine)
         if hr_infer is not None and hr_infer.point_prompt is not None:
             self.refiner.point_prompt = hr_infer.point_prompt

@@ -67,6 +67,7 @@ class PipelineConfig:
     initial_mask: bool = True
     max_pixels: int = MAX_PIXELS
     fuse_boxes: float = 0.5
+    neg_clearance: int = 0
 
     def __post_init__(self) -> None:
         check_point_variant(self.points)
@@ -92,6 +93,7 @@ class PipelineConfig:
                              f"got {self.precision!r}")
         _int_in("max_pixels", self.max_pixels, 1, 2**40)
         _unit("fuse_boxes (0: off)", self.fuse_boxes)
+        _int_in("neg_clearance (0: every CMRM point)", self.neg_clearance, 0, 64)
         if not isinstance(self.initial_mask, bool):
             raise InputError(f"initial_mask must be True or False, got {self.initial_mask!r}")
 

@@ -8,7 +8,7 @@ bottom/right). Boxes are in the crop's model frame (1024 pixels).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -62,6 +62,11 @@ class CrackMaskRefiner(nn.Module):
         engine: which code extracts the points (:mod:`crackess.refine.engines`): ``"auto"``
             (OpenCV on a CPU in eager mode, the tensor code on CUDA and in traced graphs),
             ``"tensor"`` or ``"opencv"``. Both give the same points; see :attr:`active_engine`.
+        neg_clearance: > 0 drops the negative points that lie within this many work-size pixels
+            of ``M'`` (the re-segmented crop). At native scale ``M`` and ``M'`` differ mostly by a
+            pixel along the crack's edges, so such a point sits on the edge of a crack both passes
+            found and tells the decoder to thin it; negatives away from ``M'`` mark false blobs.
+            0 keeps every point (the paper).
         work_size: CMRM works on masks of this side. The decoder's masks
             (``img_size / 4``) are resized to it first: kernel sizes 3..31
             and the area threshold 50 are in its pixels, and a 64 x 64 mask
@@ -71,8 +76,11 @@ class CrackMaskRefiner(nn.Module):
     def __init__(self, segmenter: EdgeSAM, points: int = 4, kernel_head: KernelHead | None = None,
                  fixed_kernel: int = DEFAULT_KERNEL, deterministic: bool = True, soft: bool | str = False,
                  temperature: float = 1.0, capacity: int = 32, cc_iterations: int | None = None,
-                 work_size: int = 256, fallback: str = "initial", engine: str = "auto"):
+                 work_size: int = 256, fallback: str = "initial", engine: str = "auto", neg_clearance: int = 0):
         super().__init__()
+        if isinstance(neg_clearance, bool) or not isinstance(neg_clearance, int) or not 0 <= neg_clearance <= 64:
+            raise InputError(f"neg_clearance must be an integer in [0, 64], got {neg_clearance!r}")
+        self.neg_clearance = neg_clearance
         points = check_point_variant(points)
         if fixed_kernel not in KERNEL_SIZES:
             raise InputError(f"fixed_kernel must be one of {KERNEL_SIZES}, got {fixed_kernel!r}")
@@ -162,6 +170,8 @@ class CrackMaskRefiner(nn.Module):
                 prompts = extract_prompts(m, m2, kernel_arg.float() if soft else kernel_arg, self.points,
                                           capacity=self.capacity, deterministic=self.deterministic,
                                           generator=generator, cc_iterations=self.cc_iterations)
+        if self.neg_clearance > 0 and not soft:
+            prompts = clear_negatives(prompts, m2, self.neg_clearance)
         pts = prompts.soft_points if (self.soft and prompts.soft_points is not None) else prompts.points.float()
         scale = self.segmenter.img_size / low
         # Centre of low-res pixel p in model pixels (the prompt encoder adds the other 0.5 itself).
@@ -201,4 +211,17 @@ class CrackMaskRefiner(nn.Module):
         return RefineOutput(low, chosen_prompts, pts[pick], chosen, logits)
 
 
-__all__ = ["CrackMaskRefiner", "RefineOutput", "DEFAULT_KERNEL"]
+def clear_negatives(prompts: CMRMPrompts, m2: torch.Tensor, clearance: int) -> CMRMPrompts:
+    """``prompts`` with every negative point within ``clearance`` pixels (chessboard distance) of
+    ``m2`` (``(B, 1, H, W)`` bool, the prompts' pixel frame) relabelled -1; a crop left with no
+    point no longer refines. One step after any engine, so every engine keeps the same points."""
+    b, _, h, w = m2.shape
+    near = F.max_pool2d(m2.float(), 2 * clearance + 1, stride=1, padding=clearance).reshape(b, h * w)
+    xy = prompts.points.long()
+    idx = xy[..., 1].clamp(0, h - 1) * w + xy[..., 0].clamp(0, w - 1)               # (B, P)
+    hit = torch.gather(near, 1, idx) > 0.5
+    labels = torch.where((prompts.labels == 0) & hit, torch.full_like(prompts.labels, -1), prompts.labels)
+    return replace(prompts, labels=labels, refine=prompts.refine & (labels >= 0).any(1))
+
+
+__all__ = ["CrackMaskRefiner", "RefineOutput", "DEFAULT_KERNEL", "clear_negatives"]

@@ -165,3 +165,25 @@ def test_recrop_fallback_keeps_m_prime_where_no_point_was_found(seg):
     assert torch.equal(recrop.low_res[0], paper.low_res[0])     # refined crops are the same
     with pytest.raises(crackess.InputError, match="fallback"):
         CrackMaskRefiner(seg, points=4, fallback="best")
+
+
+def test_negative_points_next_to_m_prime_are_dropped():
+    from crackess.refine.cmrm import CMRMPrompts
+    from crackess.refine.refiner import clear_negatives
+
+    m2 = torch.zeros(2, 1, 32, 32, dtype=torch.bool)
+    m2[:, :, 10:12, 4:28] = True                       # the crack both passes found
+    pts = torch.tensor([[[8, 14], [20, 30], [6, 11], [0, 0]],      # a negative 3 px below it, one far, a positive
+                        [[9, 13], [0, 0], [0, 0], [0, 0]]])        # crop 1: its only point is a near negative
+    labels = torch.tensor([[0, 0, 1, -1], [0, -1, -1, -1]])
+    p = CMRMPrompts(points=pts, labels=labels, refine=torch.tensor([True, True]),
+                    diff=torch.zeros(2, 32, 32, dtype=torch.bool), inter=torch.zeros(2, 32, 32, dtype=torch.bool))
+    out = clear_negatives(p, m2, 4)
+    assert out.labels.tolist() == [[-1, 0, 1, -1], [-1, -1, -1, -1]]
+    assert out.refine.tolist() == [True, False]          # nothing left to prompt crop 1 with: it keeps its mask
+    assert clear_negatives(p, m2, 1).labels.tolist() == [[0, 0, 1, -1], [0, -1, -1, -1]]   # 2-3 px away: kept
+
+
+def test_neg_clearance_is_checked(seg):
+    with pytest.raises(crackess.InputError, match="neg_clearance"):
+        CrackMaskRefiner(seg, points=4, neg_clearance=-1)
