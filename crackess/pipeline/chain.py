@@ -61,6 +61,8 @@ class Pipeline:
             pass: more caller boxes raise :class:`~crackess.InputError` (never cut silently).
         fuse_boxes: join detector boxes whose intersection covers more than this share of the
             smaller one into their union (one box per crack; 0: off). Caller boxes are kept as given.
+        neg_clearance: drop CMRM's negative points within this many work-size pixels of ``M'``
+            (default 8; 0: the paper's points; :class:`~crackess.refine.CrackMaskRefiner`).
         conf, iou: detector thresholds.
         paste_chunk: initial (full-image) masks pasted back per step, for
             ``result.initial_mask`` (bounds memory on large images: one step

@@ -67,7 +67,7 @@ class PipelineConfig:
     initial_mask: bool = True
     max_pixels: int = MAX_PIXELS
     fuse_boxes: float = 0.5
-    neg_clearance: int = 0
+    neg_clearance: int = 8
 
     def __post_init__(self) -> None:
         check_point_variant(self.points)
