@@ -18,20 +18,11 @@ from crackess import DataError
 from crackess.cli.main import main
 from crackess.inspect.folder import inspect_folder
 from crackess.inspect.report import FILES_DIR, write_report
-from crackess.pipeline.result import CrackResult, measure_mask
+
+from .helpers import DarkPipe
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 HOSTILE = "<script>alert(1)</script>.png"
-
-
-class _LinePipe:
-    """A Pipeline stand-in: the frame's dark pixels are the crack (no model needed)."""
-
-    def __call__(self, img, mm_per_px=None):
-        mask = img.mean(2) < 60
-        e = np.zeros((0, 4), np.float32)
-        return CrackResult(mask, mask.copy(), e, np.zeros(0, np.float32), np.zeros((0, 0, 2), np.float32),
-                           np.zeros((0, 0), np.int64), measure_mask(mask, mm_per_px), {}, mm_per_px)
 
 
 def _frame(width: int) -> np.ndarray:
@@ -51,7 +42,7 @@ def inspection(tmp_path_factory):
         cv2.imwrite(str(src / name), _frame(w))
     (src / "broken.jpg").write_bytes(b"not a jpeg")
     out = base / "inspection"
-    inspect_folder(_LinePipe(), src, out, mm_per_px=0.5, progress=False)
+    inspect_folder(DarkPipe(), src, out, mm_per_px=0.5, progress=False)
     (out / "run.json").write_text(json.dumps({"folder": str(src), "settings": {"points": 4}, "weights": {}}))
     return out
 
@@ -189,7 +180,7 @@ def test_a_ring_shaped_crack_is_drawn_as_a_ring_in_the_browser(tmp_path, browser
     src.mkdir()
     cv2.imwrite(str(src / "ring.png"), _ring_frame())
     out = tmp_path / "inspection"
-    inspect_folder(_LinePipe(), src, out, progress=False)
+    inspect_folder(DarkPipe(), src, out, progress=False)
     page = write_report(out, progress=False).path
     shot = tmp_path / "ring.png"
     _chromium(page.as_uri() + "#frame=0", f"--screenshot={shot}", "--window-size=1000,800")

@@ -16,17 +16,8 @@ from crackess import OutputError
 from crackess.inspect.folder import (image_key, inspect_folder, key_path, list_images, read_manifest,
                                      run_differences, start_run)
 from crackess.inspect.report import write_report
-from crackess.pipeline.result import CrackResult, measure_mask
 
-
-class _DarkPipe:
-    """A Pipeline stand-in: dark pixels are crack."""
-
-    def __call__(self, img, mm_per_px=None):
-        mask = img.mean(2) < 60
-        e = np.zeros((0, 4), np.float32)
-        return CrackResult(mask, mask.copy(), e, np.zeros(0, np.float32), np.zeros((0, 0, 2), np.float32),
-                           np.zeros((0, 0), np.int64), measure_mask(mask, mm_per_px), {}, mm_per_px)
+from .helpers import DarkPipe
 
 
 def _frame(y: int) -> np.ndarray:
@@ -52,7 +43,7 @@ def _mask(out: Path, key: str) -> np.ndarray:
 def test_resume_retries_failures_and_repairs_missing_and_changed_results(frames, tmp_path):
     out = tmp_path / "out"
     (frames / "late.png").write_bytes(b"\x89PNG\r\n\x1a\n half copied")      # still being copied
-    c = inspect_folder(_DarkPipe(), frames, out, progress=False)
+    c = inspect_folder(DarkPipe(), frames, out, progress=False)
     assert (c["ok"], c["error"]) == (3, 1)
     cv2.imwrite(str(frames / "late.png"), _frame(40))                         # the copy finished
     row_b = read_manifest(out / "manifest.jsonl")["b.png"]
@@ -60,7 +51,7 @@ def test_resume_retries_failures_and_repairs_missing_and_changed_results(frames,
     old_c = _mask(out, "c.png")
     time.sleep(0.01)
     cv2.imwrite(str(frames / "c.png"), _frame(15))                            # a frame replaced by another photo
-    c = inspect_folder(_DarkPipe(), frames, out, progress=False)
+    c = inspect_folder(DarkPipe(), frames, out, progress=False)
     assert c["redone"] == {"failed before": 1, "result files missing": 1, "source changed": 1}
     assert (c["ok"], c["error"], c["skipped"]) == (3, 0, 1)
     rows = read_manifest(out / "manifest.jsonl")
@@ -80,13 +71,13 @@ def test_resume_retries_failures_and_repairs_missing_and_changed_results(frames,
         data[-20] ^= 0xFF
     (frames / "a.png").write_bytes(bytes(data))
     os.utime(frames / "a.png", ns=(st.st_atime_ns, st.st_mtime_ns))
-    c = inspect_folder(_DarkPipe(), frames, out, progress=False)
+    c = inspect_folder(DarkPipe(), frames, out, progress=False)
     assert c["redone"] == {"source changed": 1}
 
 
 def test_an_earlier_run_inside_the_input_is_not_inspected(frames):
-    c1 = inspect_folder(_DarkPipe(), frames, frames / "run1", progress=False)
-    c2 = inspect_folder(_DarkPipe(), frames, frames / "run2", progress=False)
+    c1 = inspect_folder(DarkPipe(), frames, frames / "run1", progress=False)
+    c2 = inspect_folder(DarkPipe(), frames, frames / "run2", progress=False)
     assert c1["total"] == c2["total"] == 3
     assert c2["skipped_run_folders"] == ["run1"]
     assert not any("run1" in str(p) for p in list_images(frames))
@@ -101,7 +92,7 @@ def test_a_file_name_that_is_not_utf8_works_end_to_end(frames, tmp_path):
     key = image_key(path, frames)
     assert key == "caf%E9 50%25.png" and key_path(key, frames) == path
     out = tmp_path / "out"
-    c = inspect_folder(_DarkPipe(), frames, out, progress=False)
+    c = inspect_folder(DarkPipe(), frames, out, progress=False)
     assert (c["ok"], c["error"]) == (4, 0)
     rows = read_manifest(out / "manifest.jsonl")
     assert rows[key]["status"] == "ok"
@@ -111,19 +102,19 @@ def test_a_file_name_that_is_not_utf8_works_end_to_end(frames, tmp_path):
     info = write_report(out, progress=False)
     page = info.path.read_text(encoding="utf-8")
     assert "caf%E9 50%25.png" in page and info.errors == 0
-    assert inspect_folder(_DarkPipe(), frames, out, progress=False)["skipped"] == 4
+    assert inspect_folder(DarkPipe(), frames, out, progress=False)["skipped"] == 4
 
 
 def test_one_run_has_one_scale(frames, tmp_path):
     out = tmp_path / "out"
-    inspect_folder(_DarkPipe(), frames, out, progress=False)
+    inspect_folder(DarkPipe(), frames, out, progress=False)
     with pytest.raises(OutputError, match="one run has one unit"):
-        inspect_folder(_DarkPipe(), frames, out, mm_per_px=0.5, progress=False)
+        inspect_folder(DarkPipe(), frames, out, mm_per_px=0.5, progress=False)
 
 
 def test_the_report_never_mixes_units(frames, tmp_path):
     out = tmp_path / "out"
-    inspect_folder(_DarkPipe(), frames, out, mm_per_px=0.5, progress=False)
+    inspect_folder(DarkPipe(), frames, out, mm_per_px=0.5, progress=False)
     mm = write_report(out, progress=False).path.read_text(encoding="utf-8")
     assert "lengths and widths in mm" in mm
     # a folder an older version filled at two scales: the report falls back to pixels and says so
