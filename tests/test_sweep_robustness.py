@@ -113,7 +113,8 @@ def test_inspect_keeps_every_result_set(tmp_path):
     counts = inspect_folder(_EmptyPipe(), src, tmp_path / "out", progress=False)
     assert counts["ok"] == len(names)
     rows = [json.loads(line) for line in (tmp_path / "out/manifest.jsonl").read_text().splitlines()]
-    assert sorted(r["image"] for r in rows) == sorted(names)
+    # keys are the relative paths, with a literal % written %25 (one-to-one with undecodable bytes as %XX)
+    assert sorted(r["image"] for r in rows) == sorted(n.replace("%", "%25") for n in names)
     masks = [r["mask"] for r in rows]
     assert len(set(masks)) == len(names) and all((tmp_path / "out" / m).is_file() for m in masks)
 

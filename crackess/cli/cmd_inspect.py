@@ -40,7 +40,17 @@ def run(args) -> int:
     try:
         args.device = local_device(args.device)
         pipe = build_pipeline(args)
-        if shard.rank == 0:
+        # every rank checks the folder's settings (a rank rerun alone must not mix them); under
+        # torchrun rank 0 goes first, so the others compare with the record it wrote
+        if shard.group:
+            import torch.distributed as dist  # only under torchrun: a plain run never initialises it
+
+            if shard.rank == 0:
+                write_run_file(args, pipe)
+            dist.barrier()
+            if shard.rank != 0:
+                write_run_file(args, pipe)
+        else:
             write_run_file(args, pipe)
         c = inspect_sharded(pipe, args.folder, args.out, shard, mm_per_px=args.mm_per_px,
                             progress=not args.no_progress)

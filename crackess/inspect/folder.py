@@ -413,7 +413,9 @@ def start_run(out: Path, run: dict, new_settings: bool = False) -> str | None:
     """
     out = Path(out)
     run_file = out / RUN_FILE
-    has_results = any(out.glob("manifest*.jsonl")) or (out / "results").is_dir()
+    # an empty manifest part or results folder is another rank of this run starting up
+    has_results = any(m.stat().st_size > 0 for m in out.glob("manifest*.jsonl")) or \
+        ((out / "results").is_dir() and any((out / "results").iterdir()))
     old: dict | None = None
     if run_file.is_file():
         try:

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from crackess.errors import CrackessError
+from crackess.errors import CrackessError, InputError
 
 from . import cases as C
 
@@ -40,11 +40,13 @@ def test_extreme_shapes_within_aspect_limit(tiny_pipes, shape, with_boxes):
     assert r.mask.shape == shape[:2] and r.mask.dtype == bool
 
 
-def test_long_box_list_is_capped(tiny_pipes):
+def test_a_long_box_list_is_refused_not_cut(tiny_pipes):
     img = np.random.default_rng(2).integers(0, 256, (32, 32, 3), dtype=np.uint8)
     rng = np.random.default_rng(3)
     xy = rng.uniform(0, 20, (5000, 2))
-    r = tiny_pipes[0](img, boxes=np.hstack([xy, xy + 8]))
+    with pytest.raises(InputError, match="5000 boxes given.*max_boxes=4"):
+        tiny_pipes[0](img, boxes=np.hstack([xy, xy + 8]))
+    r = tiny_pipes[0](img, boxes=np.hstack([xy, xy + 8])[:4])
     assert len(r.boxes) == 4 and r.mask.shape == (32, 32)
 
 

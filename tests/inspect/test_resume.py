@@ -156,5 +156,8 @@ def test_start_run_refuses_other_settings_and_can_start_over(tmp_path):
     other = tmp_path / "other"
     other.mkdir()
     (other / "manifest.jsonl").write_text("")
+    assert start_run(other, first) is None                 # an empty manifest: another rank starting up
+    (other / "run.json").unlink()
+    (other / "manifest.jsonl").write_text('{"image": "a.png", "status": "ok"}\n')
     with pytest.raises(OutputError, match="no run.json"):
         start_run(other, first)
