@@ -37,6 +37,10 @@ $PY -m crackess train detector --data crack500_448 uav_crack_kaggle uav75 crackf
     --val crack500_448:val --val-limit 50 --imgsz 320 --epochs 15 --batch 8 --lr 0.001 --warmup-steps 20 \
     --threads 1 --weights $RUNS/det_neg/best.pt --negatives 0.4 --markings 0.4 --out $RUNS/det_neg2 --no-progress
 
+# 1d. Detector on survey frames (this release): examples/train_survey.sh steps 1 and 1b (native 448-px windows
+#     of the paveseg_preview frames, 10 + 14 epochs from 1c's best.pt, about 85 min on one thread). Epoch 10 of
+#     step 1b ($RUNS/det_pave2/epoch_10.pt) is shipped, with confidence 0.15 (crackess/weights/MODEL_CARD.md).
+
 # 2. Segmenter: EdgeSAM from random init (no pretrained EdgeSAM exists offline), the whole model, 256 px,
 #    box prompts. Launched for 30 epochs and stopped after 14 for time (about 5 min an epoch); best.pt is
 #    the epoch with the best val Dice. The learning-rate schedule is per-step Adam without decay, so
@@ -78,8 +82,8 @@ $PY -m crackess train kernel-head --segmenter $RUNS/segpts/best.pt --data uav_cr
 #    detector's confidence threshold and sliced-detection tile (448 px: the scale of its training images at
 #    its 320 px input), and the mask threshold (a logit; 1.0 was chosen by one sweep on the full validation frames,
 #    which are never trained on). The shipped segmenter and head are the best box-only val epoch of step 3b.
-#    The confidence threshold 0.1 was chosen among 0.05, 0.08, 0.1 and 0.15 on the same validation frames: the
-#    highest Dice whose component recall stays at or above 0.90.
+#    The confidence threshold 0.15 and the detector epoch were chosen on nha12d_dev and paveseg_preview:val
+#    together (MODEL_CARD.md): level with the previous detector on the first, most gain on the second.
 $PY -m crackess weights pack --segmenter $RUNS/seg_pm/best.pt --hr-head $RUNS/seg_pm/hr_head_best.pt \
-    --detector $RUNS/det_neg2/best.pt --kernel-head $RUNS/kh/kernel_head_huber.pt --conf 0.1 --tile 448 \
+    --detector $RUNS/det_pave2/epoch_10.pt --kernel-head $RUNS/kh/kernel_head_huber.pt --conf 0.15 --tile 448 \
     --mask-threshold 1.0 --out crackess/weights
