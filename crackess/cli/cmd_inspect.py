@@ -42,16 +42,11 @@ def run(args) -> int:
         pipe = build_pipeline(args)
         # every rank checks the folder's settings (a rank rerun alone must not mix them); under
         # torchrun rank 0 goes first, so the others compare with the record it wrote
-        if shard.group:
-            import torch.distributed as dist  # only under torchrun: a plain run never initialises it
-
-            if shard.rank == 0:
-                write_run_file(args, pipe)
-            dist.barrier()
-            if shard.rank != 0:
-                write_run_file(args, pipe)
-        else:
-            write_run_file(args, pipe)
+        if shard.group and shard.rank != 0:
+            _barrier()                  # wait for rank 0's record
+        write_run_file(args, pipe)
+        if shard.group and shard.rank == 0:
+            _barrier()
         c = inspect_sharded(pipe, args.folder, args.out, shard, mm_per_px=args.mm_per_px,
                             progress=not args.no_progress)
     finally:
@@ -73,6 +68,12 @@ def run(args) -> int:
         print(f"wrote {info.path} ({info.html_bytes / 1e6:.2f} MB page)")
     # a run whose frames all failed did not succeed (frames done before count: they are checked)
     return 1 if c["error"] and not (c["ok"] or c["skipped"]) else 0
+
+
+def _barrier() -> None:
+    import torch.distributed as dist  # only under torchrun: a plain run never initialises it
+
+    dist.barrier()
 
 
 def write_run_file(args, pipe) -> None:

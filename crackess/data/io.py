@@ -30,9 +30,9 @@ Array rules (:func:`as_rgb_uint8`)
 - Shapes ``(H, W)``, ``(H, W, 1)``, ``(H, W, 2)`` (gray and alpha; alpha
   dropped), ``(H, W, 3)`` (taken as RGB: a BGR array cannot be told apart and
   stays BGR) and ``(H, W, 4)`` (alpha dropped).
+  Channel-first ``(3, H, W)`` is refused with a hint, never guessed.
 - **Byte order** never changes a value: a big-endian array is read as the
   same numbers in the machine's order first (``>u2`` is scaled like ``uint16``).
-  Channel-first ``(3, H, W)`` is refused with a hint, never guessed.
 - ``uint8``: as is. ``bool``: False -> 0, True -> 255. ``uint16``: scaled as
   above. Other integer dtypes: accepted when every value lies in [0, 255].
 - Floating point: **on the 0..255 scale** (the scale of uint8 images and of

@@ -59,9 +59,6 @@ def ciou(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-7) -> torch.Tensor:
     return iou - (rho2 / c2 + v * alpha)
 
 
-__all__ = ["xywh_to_xyxy", "xyxy_to_xywh", "box_iou", "ciou"]
-
-
 def fuse_contained(boxes: torch.Tensor, scores: torch.Tensor, valid: torch.Tensor, threshold: float = 0.5
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One box per crack from the overlapping boxes of neighbouring slices.
@@ -111,3 +108,6 @@ def fuse_contained(boxes: torch.Tensor, scores: torch.Tensor, valid: torch.Tenso
     # valid rows first, in falling score order (TopK: what the exported graph and TensorRT run)
     order = torch.topk(keep.to(scores.dtype) * 2 + scores * keep.to(scores.dtype), k).indices
     return fused[order], (scores * keep.to(scores.dtype))[order], keep[order]
+
+
+__all__ = ["xywh_to_xyxy", "xyxy_to_xywh", "box_iou", "ciou", "fuse_contained"]

@@ -536,7 +536,7 @@ def read_trainer_checkpoint(path: str | os.PathLike) -> TrainerCheckpoint:
     yaml_raw = st.get("yaml")
     yaml: Mapping[str, Any] = yaml_raw if isinstance(yaml_raw, Mapping) else {}
     names = check_names(names_raw, p.name)
-    nc = _agreed_nc(((f"'nc'", st.get("nc")), ("the model yaml's 'nc'", yaml.get("nc"))), names, p.name)
+    nc = _agreed_nc((("'nc'", st.get("nc")), ("the model yaml's 'nc'", yaml.get("nc"))), names, p.name)
     stride = st.get("stride")
     stride_list = check_stride(stride, p.name) if stride is not None else [8.0, 16.0, 32.0]
     imgsz = _args_imgsz(obj.get("train_args"), p.name) or _args_imgsz(st.get("args"), p.name)

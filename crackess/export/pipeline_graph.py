@@ -20,7 +20,8 @@ With native-scale tiles (``Pipeline(max_downscale=...)``, the default), the
 prompts belong to the frame's fixed grid of ``N`` segmenter tiles:
 ``points`` is ``(N, P, 2)`` and ``point_labels`` ``(N, P)``, -1 on tiles
 that hold no box, and ``point_rows (N,)`` is 1 on the tiles that hold one: the
-rows, in grid order, that the eager pipeline returns. The detector then runs on its own fixed tile grid too.
+rows, in grid order, that the eager pipeline returns. The detector then runs on
+its own fixed tile grid too.
 
 Inside: letterbox, YOLOv8, fixed top-K NMS, the full image through the
 encoder and all K boxes through the decoder, K ROI crops (GridSample) through

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import InputError
-from .folder import _key, _rewrite_manifest, inspect_folder, list_images, read_manifest, write_summary
+from .folder import _rewrite_manifest, image_key, inspect_folder, list_images, read_manifest, write_summary
 
 #: Barrier timeout under torchrun: ranks that finish early wait for the slowest.
 BARRIER_TIMEOUT = datetime.timedelta(hours=float(os.environ.get("CRACKESS_BARRIER_HOURS", "72")))
@@ -95,7 +95,7 @@ def merge_parts(folder, out_dir, world: int, manifest_name: str = "manifest.json
     merge is an atomic rewrite, so doing it twice, or from two processes, is harmless.
     """
     root, out = Path(folder), Path(out_dir)
-    keys = sorted(_key(p, root) for p in list_images(root, exclude=out))
+    keys = sorted(image_key(p, root) for p in list_images(root, exclude=out))
     merged: dict[str, dict] = {}
     for r in range(world):
         part = read_manifest(out / part_name(r, world))
@@ -120,7 +120,7 @@ def inspect_sharded(pipe, folder, out_dir, shard: Shard, *, mm_per_px: float | N
         c = inspect_folder(pipe, folder, out_dir, mm_per_px=mm_per_px, progress=progress)
         return {**c, "merged": True}
     root = Path(folder)
-    keys = [_key(p, root) for p in list_images(root, exclude=out_dir)]
+    keys = [image_key(p, root) for p in list_images(root, exclude=out_dir)]
     mine = shard_keys(keys, shard.rank, shard.world)
     counts = inspect_folder(pipe, folder, out_dir, mm_per_px=mm_per_px, keys=mine, manifest_name=shard.part,
                             progress=progress and shard.rank == 0, summarise=False)

@@ -167,9 +167,6 @@ def _is_hex(s: str) -> bool:
     return len(s) == 2 and all(c in "0123456789abcdefABCDEF" for c in s)
 
 
-_key = image_key
-
-
 def source_fingerprint(path: Path) -> dict:
     """``size``, ``mtime_ns`` and ``hash`` (BLAKE2b of the size and the first and last 64 KiB) of a
     source file: what a resume compares before it trusts an earlier result."""
@@ -372,11 +369,14 @@ def _inspect(pipe, root: Path, images: list[Path], out: Path, mm_per_px, keys, m
             _append(manifest, row)
         except OSError as exc:
             raise OutputError(f"cannot append to {manifest}: {exc.strerror or exc}") from None
-    if any(done.get(k) is not None for k in todo):
-        # a redone image has a newer line: keep one line per image
-        _rewrite_manifest(manifest, read_manifest(manifest).values())
-    if summarise:
-        write_summary(out, read_manifest(manifest).values())
+    redid = any(done.get(k) is not None for k in todo)
+    if redid or summarise:
+        final = read_manifest(manifest)
+        if redid:
+            # a redone image has a newer line: keep one line per image
+            _rewrite_manifest(manifest, final.values())
+        if summarise:
+            write_summary(out, final.values())
     return counts
 
 
@@ -426,7 +426,7 @@ def start_run(out: Path, run: dict, new_settings: bool = False) -> str | None:
     diffs = run_differences(old, run) if old is not None else (["no run.json says how they were made"]
                                                                  if has_results else [])
     moved = None
-    if diffs and (has_results or old is not None):
+    if diffs:
         if not new_settings:
             raise OutputError(f"{out} holds results of another run: " + "; ".join(diffs[:8])
                               + (f" (+{len(diffs) - 8} more)" if len(diffs) > 8 else "")

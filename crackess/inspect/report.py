@@ -112,6 +112,11 @@ def _measure(c: dict, key: str, unit: str) -> float | None:
     return float(v) if v is not None else None
 
 
+def _result_json(root: Path, row: dict) -> Path:
+    """A manifest row's result JSON (rows of older versions name no file: the default name)."""
+    return root / str(row.get("json") or f"results/{_stem_for(str(row.get('image', '')))}.json")
+
+
 def _report_unit(root: Path, rows: list[dict]) -> tuple[str, str]:
     """The one unit of the whole report and a note: ``mm`` only when every finished frame was
     measured with a scale, else ``px`` (every result has pixels), so no figure mixes the two."""
@@ -123,8 +128,7 @@ def _report_unit(root: Path, rows: list[dict]) -> tuple[str, str]:
             scales.add(row["mm_per_px"])
             continue
         try:
-            res = json.loads((root / str(row.get("json") or f"results/{_stem_for(str(row.get('image')))}.json"))
-                             .read_text(encoding="utf-8"))
+            res = json.loads(_result_json(root, row).read_text(encoding="utf-8"))
             scales.add(res.get("mm_per_px"))
         except (OSError, ValueError):
             continue
@@ -252,8 +256,7 @@ def write_report(inspection_dir: str | os.PathLike, out: str | os.PathLike | Non
 def _one_frame(root: Path, files: Path, i: int, key: str, row: dict, source: Path | None,
                thumb_px: int, view_px: int, unit: str) -> dict:
     stem = _stem_for(key)
-    res_path = root / str(row.get("json") or f"results/{stem}.json")
-    result = json.loads(res_path.read_text(encoding="utf-8"))
+    result = json.loads(_result_json(root, row).read_text(encoding="utf-8"))
     cracks = list(result.get("cracks") or [])
     mask_rel = str(row.get("mask") or f"results/{stem}_mask.png")
     mask = read_mask(root / mask_rel)
