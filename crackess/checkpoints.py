@@ -11,6 +11,18 @@ Our own files are plain dicts::
 
     {"format": "crackess", "format_version": 1, "arch": "edgesam",
      "config": {...}, "state_dict": {...}, "meta": {...}}
+
+:func:`load_module` is the one loader of crackess' own modules (``EdgeSAM``,
+``HRMaskHead``, ``KernelHead``). Each module declares the ``config`` keys its
+files may record as a schema of :class:`ConfigField` (``EdgeSAM.CONFIG_SCHEMA``);
+the loader checks the file's ``arch``, refuses a config key the schema does not
+name, checks every value, builds the module and loads the weights strictly.
+
+Precedence, the same for every module and every key: **an argument the caller
+passes explicitly beats the value the file recorded, and the file's value beats
+the module's default.** A loader argument left at ``None`` means "not given".
+Files without a crackess config (official ``edge_sam.pth``, plain state dicts)
+record nothing, so the defaults apply unless the caller passes a value.
 """
 
 from __future__ import annotations
@@ -21,13 +33,13 @@ import pickle
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping, Sequence, TypeVar
 
 import torch
 from torch import nn
 
 from ._files import atomic_write_bytes, check_input_file, ensure_writable_dir
-from .errors import CheckpointError, CheckpointMismatchError, UnsafeCheckpointError
+from .errors import CheckpointError, CheckpointMismatchError, InputError, UnsafeCheckpointError
 
 CRACKESS_FORMAT = "crackess"
 FORMAT_VERSION = 1
@@ -230,6 +242,156 @@ def load_state_dict_checked(
     return LoadReport(loaded=len(state_dict), ignored_missing=ignored)
 
 
+# ------------------------------------------------------------------ config schemas and the one module loader
+@dataclass(frozen=True)
+class ConfigField:
+    """One key a module's crackess file may record in its ``config``.
+
+    ``check`` says whether a value is acceptable; ``description`` says what an acceptable value is
+    (it completes "must be ..." in the error). The default lives in the module's constructor.
+    """
+
+    name: str
+    check: Callable[[Any], bool]
+    description: str
+
+
+#: A module's config schema: the fields its files may record, declared next to its class.
+ConfigSchema = Sequence[ConfigField]
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def int_in(lo: int, hi: int, *, multiple_of: int = 1) -> Callable[[Any], bool]:
+    """A check: an ``int`` (not a ``bool``) in ``[lo, hi]``, divisible by ``multiple_of``."""
+    return lambda v: _is_int(v) and lo <= v <= hi and v % multiple_of == 0
+
+
+def one_of(*choices: Any) -> Callable[[Any], bool]:
+    """A check: equal to one of ``choices`` and of the same type (``1`` is not ``True``)."""
+    return lambda v: any(type(v) is type(c) and v == c for c in choices)
+
+
+def is_bool(v: Any) -> bool:
+    """A check: ``True`` or ``False``."""
+    return isinstance(v, bool)
+
+
+def int_seq(lo: int, hi: int, *, min_len: int, max_len: int, odd: bool = False) -> Callable[[Any], bool]:
+    """A check: a list or tuple of ``min_len`` to ``max_len`` ints in ``[lo, hi]`` (odd ones if ``odd``)."""
+    def check(v: Any) -> bool:
+        return (isinstance(v, (list, tuple)) and min_len <= len(v) <= max_len
+                and all(_is_int(x) and lo <= x <= hi and (not odd or x % 2) for x in v))
+    return check
+
+
+def _short_repr(v: Any, limit: int = 80) -> str:
+    r = repr(v)
+    return r if len(r) <= limit else r[: limit - 3] + "..."
+
+
+def file_config(obj: Any, *, arch: str, source: str) -> dict[str, Any]:
+    """The ``config`` a loaded checkpoint records, after checking its ``arch``.
+
+    A crackess file of another architecture is a :class:`CheckpointError` naming the file, the
+    arch found and the arch expected. Files that are not crackess files (official weights, plain
+    or nested state dicts) record no config: ``{}``.
+    """
+    if not is_crackess_checkpoint(obj):
+        return {}
+    found = obj.get("arch")
+    if found != arch:
+        raise CheckpointError(f"{source} is a crackess {_short_repr(found)} checkpoint, not {arch!r}")
+    cfg = obj.get("config")
+    if cfg is None:
+        return {}
+    if not isinstance(cfg, Mapping):
+        raise CheckpointError(f"{source}: config must be a mapping, got {type(cfg).__name__}")
+    return dict(cfg)
+
+
+def resolve_config(recorded: Mapping[str, Any], schema: ConfigSchema, *, overrides: Mapping[str, Any] | None = None,
+                   model_name: str, source: str) -> dict[str, Any]:
+    """Check a file's config against ``schema`` and apply the caller's overrides.
+
+    Returns the keys to build with: the file's values, replaced by every override that is not
+    ``None`` (caller explicit > file > default; a key in neither is left out, so the module's
+    default applies). An unknown key or a bad value in the file is a :class:`CheckpointError`; a
+    bad override is an :class:`~crackess.InputError`; both name the key and the value.
+    """
+    fields = {f.name: f for f in schema}
+    unknown = sorted(str(k) for k in recorded if k not in fields)
+    if unknown:
+        raise CheckpointError(f"{source}: unknown config key(s) {', '.join(map(repr, unknown))[:300]} for "
+                              f"{model_name} (it knows {', '.join(map(repr, fields)) or 'none'})")
+    for key, value in recorded.items():
+        f = fields[key]
+        if not f.check(value):
+            raise CheckpointError(f"{source}: config {key} must be {f.description}, got {_short_repr(value)}")
+    out = dict(recorded)
+    for key, value in (overrides or {}).items():
+        if key not in fields:
+            raise InputError(f"{model_name} has no config key {key!r} to override (it knows {', '.join(fields)})")
+        if value is None:
+            continue
+        if not fields[key].check(value):
+            raise InputError(f"{model_name}: {key} must be {fields[key].description}, got {_short_repr(value)}")
+        out[key] = value
+    return out
+
+
+M = TypeVar("M", bound=nn.Module)
+
+
+def load_module(
+    obj_or_path: Any,
+    *,
+    arch: str,
+    schema: ConfigSchema,
+    build: Callable[[dict[str, Any]], M],
+    overrides: Mapping[str, Any] | None = None,
+    model_name: str,
+    hint: str = "",
+    source: str | None = None,
+) -> M:
+    """Load one of crackess' modules from a checkpoint file or an already-read checkpoint object.
+
+    Args:
+        obj_or_path: a path (read with :func:`read_checkpoint`: ``weights_only``, CPU) or what
+            such a read returned (a crackess file's dict, a flat or nested state dict).
+        arch: the ``arch`` a crackess file of this module records.
+        schema: the config keys such a file may record (:class:`ConfigField`).
+        build: makes the module from the resolved config (keyword values by key name; a key
+            absent from it takes the module's default).
+        overrides: values the caller passed, by config key; ``None`` means not given.
+        model_name, hint: for :func:`load_state_dict_checked`'s error.
+        source: names the file in errors (default: the path, or ``"state dict"``).
+
+    Precedence: caller explicit (``overrides``) > the file's ``config`` > the module's default.
+    Returns the module in eval mode with the file's weights, loaded strictly.
+    """
+    if isinstance(obj_or_path, (str, os.PathLike)):
+        src = source or os.fspath(obj_or_path)
+        obj = read_checkpoint(obj_or_path)
+    else:
+        src = source or "state dict"
+        obj = obj_or_path
+    cfg = resolve_config(file_config(obj, arch=arch, source=src), schema, overrides=overrides,
+                         model_name=model_name, source=src)
+    sd = extract_state_dict(obj, source=src)
+    try:
+        module = build(cfg)
+    except CheckpointError:
+        raise
+    except (ValueError, TypeError, RuntimeError) as exc:
+        raise CheckpointError(f"{src}: cannot build {model_name} from config {_short_repr(cfg, 200)}: "
+                              f"{_first_line(str(exc))}") from None
+    load_state_dict_checked(module, sd, model_name=model_name, hint=hint)
+    return module.eval()
+
+
 def make_checkpoint(arch: str, state_dict: Mapping[str, torch.Tensor], config: Mapping[str, Any] | None = None,
                     meta: Mapping[str, Any] | None = None, half: bool = False) -> dict[str, Any]:
     """Build a crackess checkpoint dict (plain data, loads with weights_only)."""
@@ -264,7 +426,16 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
 
 
 __all__ = [
+    "ConfigField",
+    "ConfigSchema",
     "LoadReport",
+    "file_config",
+    "int_in",
+    "int_seq",
+    "is_bool",
+    "load_module",
+    "one_of",
+    "resolve_config",
     "read_checkpoint",
     "extract_state_dict",
     "normalise_state_dict",

@@ -11,22 +11,17 @@ over the kernel bank; two ways to train it are in
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import CheckpointError, InputError
-from ..checkpoints import (
-    atomic_save,
-    extract_state_dict,
-    is_crackess_checkpoint,
-    load_state_dict_checked,
-    make_checkpoint,
-    read_checkpoint,
-)
+from ..errors import InputError
+from ..checkpoints import ConfigField, atomic_save, int_in, int_seq, load_module, make_checkpoint
 from .reference import KERNEL_SIZES
+
+ARCH = "kernel-head"
 
 
 class ConvBN(nn.Sequential):
@@ -122,30 +117,40 @@ class KernelHead(nn.Module):
         idx = torch.arange(logits.shape[-1], device=logits.device, dtype=logits.dtype)
         return (logits.softmax(-1) * idx).sum(-1)
 
-    def predict_index(self, logits: torch.Tensor) -> torch.Tensor:
-        """Hard choice: the arg-max kernel index ``(B,)``."""
-        return logits.argmax(-1)
-
     def save(self, path: str | os.PathLike, meta: dict | None = None) -> None:
-        atomic_save(make_checkpoint("kernel-head", self.state_dict(), self.config, meta), path)
+        atomic_save(make_checkpoint(ARCH, self.state_dict(), self.config, meta), path)
+
+    #: The ``config`` keys a crackess kernel-head file may record (``self.config``). The ranges keep
+    #: a file from building a head far larger than any trained one before its weights are checked.
+    CONFIG_SCHEMA: ClassVar[tuple[ConfigField, ...]] = (
+        ConfigField("in_channels", int_in(1, 16), "an integer in [1, 16]"),
+        ConfigField("width", int_in(1, 128), "an integer in [1, 128]"),
+        ConfigField("depths", int_seq(0, 8, min_len=1, max_len=5), "a list of 1 to 5 integers in [0, 8]"),
+        ConfigField("input_size", int_in(8, 1024), "an integer in [8, 1024]"),
+        ConfigField("hidden", int_seq(1, 4096, min_len=2, max_len=2), "a list of 2 integers in [1, 4096]"),
+        ConfigField("sizes", int_seq(1, 255, min_len=1, max_len=64, odd=True),
+                    "a list of 1 to 64 odd integers in [1, 255]"),
+    )
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike) -> "KernelHead":
-        obj = read_checkpoint(path)
-        if is_crackess_checkpoint(obj) and obj.get("arch") != "kernel-head":
-            raise CheckpointError(f"{os.fspath(path)} is a crackess {obj.get('arch')!r} checkpoint, not a kernel head")
-        cfg = obj.get("config", {}) if is_crackess_checkpoint(obj) else {}
-        known = {"in_channels", "width", "depths", "input_size", "hidden", "sizes"}
-        if not isinstance(cfg, dict) or set(cfg) - known:
-            extra = sorted(set(cfg) - known) if isinstance(cfg, dict) else type(cfg).__name__
-            raise CheckpointError(f"{os.fspath(path)}: not a kernel-head config (unexpected {extra})")
-        try:
-            kw: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}
-            head = cls(**kw)
-        except (TypeError, ValueError, RuntimeError) as e:
-            raise CheckpointError(f"{os.fspath(path)}: bad kernel-head config {cfg!r}: {e}") from None
-        load_state_dict_checked(head, extract_state_dict(obj, source=os.fspath(path)), model_name="KernelHead")
-        return head.eval()
+        """Load a file written by :meth:`save` (``weights_only`` reading, CPU, strict keys).
+
+        Read by :func:`crackess.checkpoints.load_module`: a crackess file of another arch, or a
+        config key outside :attr:`CONFIG_SCHEMA` or out of range, is a
+        :class:`~crackess.CheckpointError`. Precedence as everywhere in crackess (caller explicit >
+        file > default); this loader takes no config arguments, so the file's values are used and
+        a key it does not record takes the constructor's default.
+        """
+        return load_module(path, arch=ARCH, schema=cls.CONFIG_SCHEMA, build=cls._from_config,
+                           model_name="KernelHead",
+                           hint="Expected a crackess kernel_head.pt (crackess train kernel-head).")
+
+    @classmethod
+    def _from_config(cls, cfg: dict[str, Any]) -> "KernelHead":
+        # files store the tuples as lists
+        kw: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}
+        return cls(**kw)
 
 
 __all__ = ["KernelHead", "StarBlock"]

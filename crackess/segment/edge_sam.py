@@ -4,22 +4,15 @@ from __future__ import annotations
 
 import copy
 import os
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import nn
 
 from ..errors import CheckpointError, InputError
 from ..layers.common import to_channels_last
-from ..layers.lora import inject_conv_lora, lora_config, lora_layers, merge_conv_lora
-from ..checkpoints import (
-    atomic_save,
-    extract_state_dict,
-    is_crackess_checkpoint,
-    load_state_dict_checked,
-    make_checkpoint,
-    read_checkpoint,
-)
+from ..layers.lora import LORA_TARGETS, inject_conv_lora, lora_config, lora_layers, merge_conv_lora
+from ..checkpoints import ConfigField, atomic_save, int_in, load_module, make_checkpoint, one_of
 from .image_encoder import RepViTImageEncoder
 from .mask_decoder import MaskDecoder
 from .prompt_encoder import PromptEncoder
@@ -28,6 +21,20 @@ ARCH = "edgesam"
 # Constants on the 0..255 scale, RGB. Not in the checkpoint (non-persistent buffers).
 PIXEL_MEAN = (123.675, 116.28, 103.53)
 PIXEL_STD = (58.395, 57.12, 57.375)
+UPSAMPLE_MODES = ("bicubic", "bilinear")
+
+
+def _lora_settings_ok(v: Any) -> bool:
+    """``None`` (no adapters) or the ``inject_conv_lora`` settings ``lora_config`` records."""
+    if v is None:
+        return True
+    checks = {
+        "rank": int_in(1, 1024),
+        "alpha": lambda a: a is None or (isinstance(a, (int, float)) and not isinstance(a, bool) and abs(a) < 1e6),
+        "targets": lambda t: isinstance(t, (list, tuple)) and all(isinstance(x, str) and x in LORA_TARGETS for x in t),
+        "train_bn": lambda b: isinstance(b, bool),
+    }
+    return isinstance(v, dict) and all(k in checks and checks[k](x) for k, x in v.items())
 
 
 class EdgeSAM(nn.Module):
@@ -86,10 +93,6 @@ class EdgeSAM(nn.Module):
         h, w = x.shape[-2:]
         return torch.nn.functional.pad(x, (0, self.img_size - w, 0, self.img_size - h))
 
-    def embed(self, x: torch.Tensor) -> torch.Tensor:
-        """Image embeddings of an already preprocessed ``(B, 3, 1024, 1024)`` batch."""
-        return self.image_encoder(x)
-
     def decode(self, image_embeddings: torch.Tensor, points: tuple[torch.Tensor, torch.Tensor] | None = None,
                boxes: torch.Tensor | None = None, mask_input: torch.Tensor | None = None,
                multimask_output: bool | int = False, dense_extra: torch.Tensor | None = None
@@ -113,58 +116,64 @@ class EdgeSAM(nn.Module):
         )
 
     # ------------------------------------------------------------------ weights
+    #: The ``config`` keys a crackess EdgeSAM file may record (:meth:`save`, the segmenter trainer).
+    CONFIG_SCHEMA: ClassVar[tuple[ConfigField, ...]] = (
+        ConfigField("upsample_mode", one_of(*UPSAMPLE_MODES), "'bicubic' or 'bilinear'"),
+        ConfigField("img_size", int_in(32, 4096, multiple_of=32), "a multiple of 32 in [32, 4096]"),
+        ConfigField("lora", _lora_settings_ok,
+                    "null or ConvLoRA settings {rank: int in [1, 1024], alpha: null or a number, "
+                    f"targets: a list from {list(LORA_TARGETS)}, train_bn: bool}}"),
+    )
+
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, *, upsample_mode: str = "bicubic", fuse: bool = False,
+    def from_checkpoint(cls, path: str | os.PathLike, *, upsample_mode: str | None = None, fuse: bool = False,
                         img_size: int | None = None, map_location: str | torch.device = "cpu") -> "EdgeSAM":
         """Load official EdgeSAM weights (``edge_sam.pth``, ``edge_sam_3x.pth``) or our own saves.
 
         Accepts a flat state dict, one nested under ``model`` / ``state_dict``
         (training checkpoints), fp16 or fp32, and files written by
         :meth:`save`. Reading uses ``weights_only=True`` and maps to the CPU
-        first. Raises :class:`~crackess.CheckpointMismatchError` listing the
-        missing and unexpected keys when the file is not an EdgeSAM checkpoint.
+        first (:func:`crackess.checkpoints.load_module`). Raises
+        :class:`~crackess.CheckpointMismatchError` listing the missing and
+        unexpected keys when the file is not an EdgeSAM checkpoint, and
+        :class:`~crackess.CheckpointError` for a crackess file of another
+        arch or a config key outside :attr:`CONFIG_SCHEMA` or out of range.
+
+        ``upsample_mode`` and ``img_size`` follow crackess' one precedence rule:
+        a value passed here beats the one a crackess file recorded, which beats
+        the default; ``None`` means "not given". Official files record nothing,
+        so they load bicubic at 1024 unless told otherwise.
 
         Args:
             upsample_mode: fusion upsampling, ``"bicubic"`` (official predictor)
-                or ``"bilinear"`` (official ONNX export).
+                or ``"bilinear"`` (official ONNX export); ``None``: the file's, else bicubic.
             fuse: fold conv+BN pairs after loading (faster, same outputs to ~1e-5).
-            img_size: model input side; default 1024, or what a crackess file recorded.
+            img_size: model input side; ``None``: the file's, else 1024.
+            map_location: the device the loaded model is moved to.
         """
-        obj = read_checkpoint(path)
-        return cls.from_state_dict(obj, upsample_mode=upsample_mode, fuse=fuse, img_size=img_size,
+        return cls.from_state_dict(path, upsample_mode=upsample_mode, fuse=fuse, img_size=img_size,
                                    source=os.fspath(path)).to(map_location)
 
     @classmethod
-    def from_state_dict(cls, obj: Any, *, upsample_mode: str = "bicubic", fuse: bool = False,
-                        img_size: int | None = None, source: str = "state dict") -> "EdgeSAM":
-        if is_crackess_checkpoint(obj) and obj.get("arch") != ARCH:
-            raise CheckpointError(f"{source} is a crackess {obj.get('arch')!r} checkpoint, not {ARCH!r}")
-        lora = None
-        size = 1024
-        if is_crackess_checkpoint(obj):
-            cfg = obj.get("config", {})
-            lora = cfg.get("lora")
-            upsample_mode = cfg.get("upsample_mode", upsample_mode)
-            size = cfg.get("img_size", size)
-            if not isinstance(size, int) or isinstance(size, bool) or not 32 <= size <= 4096 or size % 32:
-                raise CheckpointError(f"{source}: config img_size must be a multiple of 32 in [32, 4096], "
-                                      f"got {size!r}")
-            if upsample_mode not in ("bicubic", "bilinear"):
-                raise CheckpointError(f"{source}: config upsample_mode must be 'bicubic' or 'bilinear', "
-                                      f"got {upsample_mode!r}")
-        img_size = int(img_size or size)
-        sd = extract_state_dict(obj, source=source)
-        model = cls(upsample_mode=upsample_mode, img_size=img_size)
-        if lora:
-            inject_conv_lora(model.image_encoder, **lora)
-        load_state_dict_checked(
-            model, sd, model_name="EdgeSAM",
+    def from_state_dict(cls, obj: Any, *, upsample_mode: str | None = None, fuse: bool = False,
+                        img_size: int | None = None, source: str | None = None) -> "EdgeSAM":
+        """:meth:`from_checkpoint` for what ``read_checkpoint`` returned (or a path); same precedence."""
+        model = load_module(
+            obj, arch=ARCH, schema=cls.CONFIG_SCHEMA, build=cls._from_config, model_name="EdgeSAM", source=source,
+            overrides={"upsample_mode": upsample_mode, "img_size": img_size},
             hint="Expected the official EdgeSAM layout (image_encoder./prompt_encoder./mask_decoder. keys, "
                  "unfused RepViT-M1). Detector files load with crackess.detect.YOLOv8.from_checkpoint.",
         )
-        model.eval()
         if fuse:
             model.image_encoder.fuse()
+        return model
+
+    @classmethod
+    def _from_config(cls, cfg: dict[str, Any]) -> "EdgeSAM":
+        # a key the file does not record and the caller did not pass takes the constructor's default
+        model = cls(**{k: cfg[k] for k in ("upsample_mode", "img_size") if k in cfg})
+        if cfg.get("lora"):
+            inject_conv_lora(model.image_encoder, **cfg["lora"])
         return model
 
     @torch.no_grad()

@@ -32,20 +32,13 @@ from __future__ import annotations
 
 import copy
 import os
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..checkpoints import (
-    atomic_save,
-    extract_state_dict,
-    is_crackess_checkpoint,
-    load_state_dict_checked,
-    make_checkpoint,
-    read_checkpoint,
-)
+from ..checkpoints import ConfigField, atomic_save, int_in, is_bool, load_module, make_checkpoint
 from ..errors import CheckpointError, InputError
 from ..layers.common import LayerNorm2d, conv_with, fold_bn
 
@@ -237,36 +230,32 @@ class HRMaskHead(nn.Module):
                                   "save the head it was made from")
         atomic_save(make_checkpoint(ARCH, self.state_dict(), self.config(), meta, half=half), path)
 
-    @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike) -> "HRMaskHead":
-        """Load a file written by :meth:`save` (``weights_only`` reading, CPU, strict keys)."""
-        obj = read_checkpoint(path)
-        return cls.from_state_dict(obj, source=os.fspath(path))
+    #: The ``config`` keys a crackess hr_head.pt may record (:meth:`config`). Each one sets weight
+    #: shapes or keys, so the loaders take no overrides: file > default.
+    CONFIG_SCHEMA: ClassVar[tuple[ConfigField, ...]] = (
+        ConfigField("early_channels", int_in(1, 1024), "an integer in [1, 1024]"),
+        ConfigField("width", int_in(1, 1024), "an integer in [1, 1024]"),
+        ConfigField("point_prompt", is_bool, "true or false"),
+    )
 
     @classmethod
-    def from_state_dict(cls, obj: Any, source: str = "state dict") -> "HRMaskHead":
-        cfg: dict = {}
-        if is_crackess_checkpoint(obj):
-            if obj.get("arch") != ARCH:
-                raise CheckpointError(f"{source} is a crackess {obj.get('arch')!r} checkpoint, not {ARCH!r}")
-            cfg = obj.get("config") or {}
-            if not isinstance(cfg, dict):
-                raise CheckpointError(f"{source}: config must be a mapping, got {type(cfg).__name__}")
-        kw: dict[str, Any] = {}
-        for key in ("early_channels", "width"):
-            if key in cfg:
-                v = cfg[key]
-                if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 1024:
-                    raise CheckpointError(f"{source}: config {key} must be an integer in [1, 1024], got {v!r}")
-                kw[key] = v
-        if "point_prompt" in cfg:
-            if not isinstance(cfg["point_prompt"], bool):
-                raise CheckpointError(f"{source}: config point_prompt must be true or false, got {cfg['point_prompt']!r}")
-            kw["point_prompt"] = cfg["point_prompt"]
-        head = cls(**kw)
-        load_state_dict_checked(head, extract_state_dict(obj, source=source), model_name="HRMaskHead",
-                                hint="Expected a crackess hr_head.pt (crackess train segmenter --hr-head).")
-        return head.eval()
+    def from_checkpoint(cls, path: str | os.PathLike) -> "HRMaskHead":
+        """Load a file written by :meth:`save` (``weights_only`` reading, CPU, strict keys).
+
+        Read by :func:`crackess.checkpoints.load_module`: a crackess file of another arch, or a
+        config key outside :attr:`CONFIG_SCHEMA` or out of range, is a
+        :class:`~crackess.CheckpointError`. Precedence as everywhere in crackess (caller explicit >
+        file > default); this loader takes no config arguments, so the file's values are used and
+        a key it does not record takes the constructor's default.
+        """
+        return cls.from_state_dict(path, source=os.fspath(path))
+
+    @classmethod
+    def from_state_dict(cls, obj: Any, source: str | None = None) -> "HRMaskHead":
+        """:meth:`from_checkpoint` for what ``read_checkpoint`` returned (or a path)."""
+        return load_module(obj, arch=ARCH, schema=cls.CONFIG_SCHEMA, build=lambda cfg: cls(**cfg),
+                           model_name="HRMaskHead", source=source,
+                           hint="Expected a crackess hr_head.pt (crackess train segmenter --hr-head).")
 
 
 __all__ = ["HRMaskHead", "PointMapPrompt", "render_point_maps", "hr_head_forward", "hr_head_forward_many", "ARCH"]

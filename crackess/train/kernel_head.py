@@ -101,13 +101,6 @@ def build_crops(model: EdgeSAM, dataset, max_images: int | None = None, max_boxe
     return CropSet(*(torch.cat(parts[k]) for k in ("emb", "boxes", "m", "m2", "gt", "valid")))
 
 
-def _dice(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
-    p, g = (pred > 0).float().flatten(1), gt.flatten(1)
-    inter = (p * g).sum(1)
-    denom = p.sum(1) + g.sum(1)
-    return torch.where(denom > 0, 2 * inter / denom.clamp(min=1), torch.ones_like(denom))
-
-
 def _iou(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     p, g = (pred > 0).float().flatten(1), gt.flatten(1)
     inter = (p * g).sum(1)
