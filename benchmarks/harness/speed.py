@@ -32,7 +32,7 @@ from crackess.data.datasets import open_dataset
 from crackess.errors import DataError
 from crackess.export.ort import OrtPipeline
 from crackess.export.pipeline_graph import export_pipeline
-from crackess.pipeline.core import tile_prompts
+from crackess.pipeline.tiles import tile_prompts
 from crackess.segment import EdgeSAM
 
 from .cmrm import run as cmrm_run

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from .._checks import check_rgb_image
 from ..errors import ImageError, InputError
@@ -109,6 +110,21 @@ def letterbox(image: np.ndarray, size: int | tuple[int, int] = 640, mode: str = 
     return np.ascontiguousarray(out), lb
 
 
+def letterbox_tensor(image: torch.Tensor, lb: Letterbox) -> torch.Tensor:
+    """``(1, 3, H, W)`` RGB 0..255 -> the detector input ``(1, 3, Hi, Wi)`` in 0..1.
+
+    The geometry is upstream's (:func:`~crackess.detect.letterbox_params`);
+    the resize is bilinear with half-pixel centres, which is what OpenCV's
+    ``INTER_LINEAR`` computes up to its 8-bit rounding.
+    """
+    x = image
+    if tuple(lb.new_hw) != tuple(lb.orig_hw):
+        x = F.interpolate(x, size=tuple(lb.new_hw), mode="bilinear", align_corners=False)
+    if lb.pad_top or lb.pad_bottom or lb.pad_left or lb.pad_right:
+        x = F.pad(x, (lb.pad_left, lb.pad_right, lb.pad_top, lb.pad_bottom), value=float(PAD_VALUE))
+    return x / 255.0
+
+
 def to_tensor(image: np.ndarray) -> torch.Tensor:
     """``(H, W, 3)`` uint8 → ``(1, 3, H, W)`` float32 in ``[0, 1]`` (no mean/std)."""
     check_image(image)
@@ -148,5 +164,5 @@ def boxes_to_input(boxes: torch.Tensor, lb: Letterbox) -> torch.Tensor:
     return out
 
 
-__all__ = ["Letterbox", "letterbox", "letterbox_params", "to_tensor", "boxes_to_original", "boxes_to_input",
-           "check_image", "PAD_VALUE"]
+__all__ = ["Letterbox", "letterbox", "letterbox_params", "letterbox_tensor", "to_tensor", "boxes_to_original",
+           "boxes_to_input", "check_image", "PAD_VALUE"]

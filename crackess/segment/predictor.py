@@ -8,7 +8,7 @@ import torch
 from .._checks import check_boxes, check_points, check_rgb_image
 from ..errors import ImageError, InputError, PromptError
 from .edge_sam import EdgeSAM
-from .transforms import apply_boxes, apply_coords, get_preprocess_shape, postprocess_masks, resize_longest_side
+from .transforms import apply_boxes, apply_coords, model_input_hw, postprocess_masks, resize_longest_side
 
 
 class SamPredictor:
@@ -184,7 +184,8 @@ class SamPredictor:
 
     @staticmethod
     def preprocess_shape(h: int, w: int, long_side: int = 1024) -> tuple[int, int]:
-        return get_preprocess_shape(h, w, long_side)
+        """The image's size after :meth:`set_image`'s resize (each side at least one pixel)."""
+        return model_input_hw(h, w, long_side)
 
 
 __all__ = ["SamPredictor"]

@@ -39,7 +39,7 @@ from ..refine.kernel_head import KernelHead
 from ..refine.reference import KERNEL_SIZES
 from ..refine.refiner import DEFAULT_KERNEL, CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
-from ..segment.transforms import get_preprocess_shape, resize_longest_side
+from ..segment.transforms import model_input_hw, resize_longest_side
 from .common import prepare_run_dir, seed_everything
 from .losses import DiceFocalLoss
 
@@ -76,7 +76,7 @@ def build_crops(model: EdgeSAM, dataset, max_images: int | None = None, max_boxe
         if len(boxes_np) == 0:
             continue
         h, w = sample.mask.shape
-        nh, nw = get_preprocess_shape(h, w, s)
+        nh, nw = model_input_hw(h, w, s)
         full = torch.from_numpy(np.array(resize_longest_side(sample.image, s))).permute(2, 0, 1)[None].float()
         emb_full = model.image_encoder(model.preprocess(full))
         boxes = torch.from_numpy(boxes_np).float()

@@ -39,7 +39,7 @@ from ..refine.reference import KERNEL_SIZES
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from ..segment.hr_head import HRMaskHead
-from ..segment.transforms import get_preprocess_shape, resize_longest_side
+from ..segment.transforms import model_input_hw, resize_longest_side
 from .common import (
     DistInfo,
     MetricsLog,
@@ -167,7 +167,7 @@ def make_batch(items, model: EdgeSAM, seed: int, epoch: int, jitter: bool, devic
     imgs, boxes, targets, points, labels, weights = [], [], [], [], [], []
     for index, sample in items:
         h, w = sample.mask.shape
-        nh, nw = get_preprocess_shape(h, w, s)
+        nh, nw = model_input_hw(h, w, s)
         img = resize_longest_side(sample.image, s)
         # Area-resized soft targets keep one-pixel cracks that nearest-neighbour would drop.
         m = np.clip(cv2_resize_area(sample.mask.astype(np.float32), nw, nh), 0.0, 1.0)

@@ -11,7 +11,7 @@ from crackess.data.boxes import gt_box_prompts
 from crackess.data.io import read_image, read_mask
 from crackess.detect import YOLOv8
 from crackess.pipeline import Pipeline
-from crackess.pipeline.core import frame_tiles, inside_any_box, tile_prompts, tile_starts
+from crackess.pipeline.tiles import frame_tiles, inside_any_box, tile_prompts, tile_starts
 from crackess.refine.crops import crop_scale
 from crackess.segment import EdgeSAM
 
@@ -156,7 +156,7 @@ def test_hr_head_must_be_an_hr_head(models):
 def test_windowed_tile_paste_equals_the_general_paste(hw, tile, res):
     """The eager paste touches only each tile's window; the exported graph uses the general
     gather-based paste and the box mask. Both must give the same frame."""
-    from crackess.pipeline.core import FILL_LOGIT, paste_tiles_windowed
+    from crackess.pipeline.tiles import FILL_LOGIT, paste_tiles_windowed
     from crackess.refine.crops import paste_crops_max
 
     g = torch.Generator().manual_seed(0)
@@ -173,7 +173,7 @@ def test_windowed_tile_paste_equals_the_general_paste(hw, tile, res):
 def test_static_grid_paste_equals_the_general_paste(hw):
     """The graph pastes a native-scale grid from static slices; it must equal the gather-based
     paste exactly, with tiles left out and logits below the fill value."""
-    from crackess.pipeline.core import FILL_LOGIT, paste_tile_grid
+    from crackess.pipeline.tiles import FILL_LOGIT, paste_tile_grid
     from crackess.refine.crops import paste_crops_max
 
     g = torch.Generator().manual_seed(1)
@@ -187,7 +187,7 @@ def test_static_grid_paste_equals_the_general_paste(hw):
 
 
 def test_static_grid_paste_declines_grids_not_at_native_scale():
-    from crackess.pipeline.core import paste_tile_grid
+    from crackess.pipeline.tiles import paste_tile_grid
 
     grid = frame_tiles((300, 700), 128, 16)
     assert paste_tile_grid(torch.zeros(len(grid), 1, 32, 32), grid, (300, 700)) is None   # 4 px per map px
@@ -199,7 +199,7 @@ def test_static_grid_paste_declines_grids_not_at_native_scale():
 def test_grid_crops_are_the_sampled_crops(hw):
     """Native-scale tiles are cut with slices; crop_images samples the same pixel centres
     (bilinear, so equal up to its rounding on the 0..255 scale), zeros beyond the frame."""
-    from crackess.pipeline.core import crop_tile_grid
+    from crackess.pipeline.tiles import crop_tile_grid
     from crackess.refine.crops import crop_images
 
     g = torch.Generator().manual_seed(3)

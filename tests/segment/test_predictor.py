@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from crackess.segment import SamPredictor
+from crackess.segment import EdgeSAM, SamPredictor
+from crackess.segment.transforms import get_preprocess_shape, model_input_hw
 
 
 @pytest.fixture(scope="module")
@@ -90,3 +91,23 @@ def test_float_image_on_255_scale_matches_uint8(edgesam, parity):
     b = SamPredictor(edgesam)
     b.set_image(img.astype(np.float32))
     assert torch.equal(a.features, b.features)
+
+
+@pytest.mark.parametrize("hw", [(1, 3000), (3000, 1)])
+def test_a_one_pixel_strip_is_embedded_and_prompted(hw):
+    # upstream's rounding gives the short side 0 px at 1024 (3000 -> 1024 scales 1 px to 0.34)
+    p = SamPredictor(EdgeSAM(img_size=1024))     # random weights: no shared fixtures needed
+    p.set_image(np.full((*hw, 3), 128, np.uint8))
+    want = (1, 1024) if hw[0] == 1 else (1024, 1)
+    assert p.input_size == want == p.preprocess_shape(*hw) and p.original_size == hw
+    masks, _, _ = p.predict(box=np.array([0, 0, hw[1], hw[0]], np.float64), multimask_output=False)
+    assert masks.shape == (1, *hw)
+
+
+def test_the_model_size_is_upstreams_wherever_no_side_rounds_to_zero():
+    for h in (1, 2, 3, 7, 480, 1024, 2001, 3000):
+        for w in (1, 5, 640, 1023, 1024, 3500):
+            raw = get_preprocess_shape(h, w, 1024)
+            assert model_input_hw(h, w, 1024) == (max(raw[0], 1), max(raw[1], 1))
+            if min(raw) > 0:
+                assert model_input_hw(h, w, 1024) == raw
