@@ -1,4 +1,5 @@
-"""Concepts that exist once: the crack record, the box IoU, the CMRM variant check, the file checks."""
+"""Concepts that exist once: the crack record, the box IoU, the CMRM variant check, the file checks,
+CMRM's input checks and each step of its algorithm."""
 
 from __future__ import annotations
 
@@ -46,3 +47,39 @@ def test_one_point_variant_check(bad):
     with pytest.raises(InputError, match="0, 2, 4 or 6"):
         check_point_variant(bad)
     assert [check_point_variant(p) for p in POINT_VARIANTS] == [0, 2, 4, 6]
+
+
+def _sources():
+    from pathlib import Path
+
+    import crackess
+
+    root = Path(crackess.__file__).parent
+    return {p.relative_to(root).as_posix(): p.read_text() for p in root.rglob("*.py")}
+
+
+@pytest.mark.parametrize("text", ["must both be (B, 1, H, W)", "points must be 2, 4 or 6"])
+def test_cmrm_input_checks_are_written_once(text):
+    holders = [name for name, src in _sources().items() if text in src]
+    assert holders == ["refine/prompts.py"], holders
+
+
+def test_both_engines_refuse_bad_inputs_with_the_same_words():
+    from crackess.refine.engines import extract_prompts, extract_prompts_opencv
+
+    m = torch.zeros(2, 1, 32, 32, dtype=torch.bool)
+    k = torch.zeros(2, dtype=torch.long)
+    for engine in (extract_prompts, extract_prompts_opencv):
+        with pytest.raises(InputError, match=r"must both be \(B, 1, H, W\), got \(2, 1, 32, 32\) and \(2, 32, 32\)"):
+            engine(m, m[:, 0], k, 4)
+        with pytest.raises(InputError, match="points must be 2, 4 or 6, got 3"):
+            engine(m, m, k, 3)
+
+
+def test_each_cmrm_step_has_one_home():
+    """Algorithm 2's slice rule, the contour search and the labelling round each live in one file."""
+    srcs = _sources()
+    for text, home in [("i * slice_step(", "refine/candidates.py"), ("cv2.findContours(", "refine/components.py"),
+                       ("def one_round", "refine/rounds.py"), ("cv2.MORPH_ELLIPSE", "refine/erosion.py")]:
+        holders = sorted(name for name, src in srcs.items() if text in src and name.startswith("refine/"))
+        assert holders == [home], (text, holders)

@@ -11,7 +11,7 @@ What is measured
   almost nothing, which would flatter it.
 * **Agreement.** For the 2-, 4- and 6-point variants, the fraction of crops
   whose sorted ``(x, y, label)`` point set (labels >= 0) from
-  :func:`~crackess.refine.cmrm.extract_prompts` in deterministic mode equals
+  :func:`~crackess.refine.engines.extract_prompts` in deterministic mode equals
   :func:`~crackess.refine.reference.reference_cmrm_points`; also whether the
   eroded maps are identical.
 * **Engines.** The pipeline extracts points with the engine that
@@ -47,17 +47,13 @@ import cv2
 import numpy as np
 import torch
 
-from crackess.refine.cmrm import (
-    POINTS_PER_SET,
-    component_table,
-    connected_components,
-    erode_ellipse,
-    extract_prompts,
-    select_candidates,
-    slice_candidates,
-)
-from crackess.refine.engines import extract_prompts_opencv, resolve_engine
-from crackess.refine.reference import KERNEL_SIZES, reference_cmrm_points
+from crackess.refine.candidates import slice_candidates
+from crackess.refine.components import component_table, connected_components
+from crackess.refine.engines import extract_prompts, extract_prompts_opencv, resolve_engine
+from crackess.refine.erosion import KERNEL_SIZES, erode_ellipse
+from crackess.refine.prompts import POINTS_PER_SET
+from crackess.refine.reference import reference_cmrm_points
+from crackess.refine.selection import select_candidates
 
 from .common import (
     check_json_path,

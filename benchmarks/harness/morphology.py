@@ -15,7 +15,7 @@ dilated 5x5 as CMRM's ``M``) by OpenCV's elliptical kernel, for:
   foreground pixels under the kernel; a pixel survives when the count
   equals the kernel's sum. The border is padded with foreground so that it
   never erodes.
-* ``crackess``: :func:`crackess.refine.cmrm.erode_ellipse` (row-wise run
+* ``crackess``: :func:`crackess.refine.erosion.erode_ellipse` (row-wise run
   lengths; one comparison per kernel row).
 
 For every engine, batch and kernel size:
@@ -62,8 +62,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from crackess.errors import InputError
-from crackess.refine.cmrm import erode_ellipse
-from crackess.refine.reference import KERNEL_SIZES, ellipse_kernel
+from crackess.refine.erosion import KERNEL_SIZES, ellipse_kernel, erode_ellipse
 
 from .common import (
     check_json_path,

@@ -5,7 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..refine.cmrm import extract_prompts, unrolled_cc_rounds
+from ..refine.engines import extract_prompts
+from ..refine.rounds import unrolled_cc_rounds
 
 CMRM_IO = (["m", "m2", "kernel_index"], ["points", "point_labels", "refine"])
 # Rounds of connected-component propagation in exported graphs. Real crack masks at 256 x 256

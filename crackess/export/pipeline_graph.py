@@ -49,7 +49,7 @@ from .._checks import check_point_variant
 from .._files import ensure_writable_dir
 from ..errors import ExportError, InputError
 from ..pipeline.chain import Pipeline
-from ..refine.cmrm import unrolled_cc_rounds
+from ..refine.rounds import unrolled_cc_rounds
 from .cmrm_graph import EXPORT_CC_MAX_ROUNDS, EXPORT_CC_ROUNDS
 from .graphs import export_onnx, graph_op_types
 from .ort import PIPELINE_INPUT, PIPELINE_OUTPUTS
@@ -207,8 +207,8 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
     for name, v in (("height", height), ("width", width)):
         if not isinstance(v, int) or isinstance(v, bool) or not 32 <= v <= MAX_SIDE:
             raise InputError(f"{name} must be an int in [32, {MAX_SIDE}], got {v!r}")
-    points = pipeline.points if points is None else points
-    max_boxes = pipeline.max_boxes if max_boxes is None else max_boxes
+    points = pipeline.config.points if points is None else points
+    max_boxes = pipeline.config.max_boxes if max_boxes is None else max_boxes
     points = check_point_variant(points)
     if upsample not in ("bilinear", "bicubic"):
         raise InputError(f"upsample must be 'bilinear' or 'bicubic', got {upsample!r}")

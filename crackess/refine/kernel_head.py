@@ -19,7 +19,7 @@ from torch import nn
 
 from ..errors import InputError
 from ..checkpoints import ConfigField, atomic_save, int_in, int_seq, load_module, make_checkpoint
-from .reference import KERNEL_SIZES
+from .erosion import KERNEL_SIZES
 
 ARCH = "kernel-head"
 

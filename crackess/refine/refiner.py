@@ -17,10 +17,10 @@ from torch import nn
 from .._checks import check_point_variant
 from ..errors import InputError
 from ..segment.edge_sam import EdgeSAM
-from .cmrm import CMRMPrompts, extract_prompts
-from .engines import check_engine, extract_prompts_opencv, resolve_engine
+from .engines import check_engine, extract_prompts, extract_prompts_opencv, resolve_engine
+from .erosion import KERNEL_SIZES
 from .kernel_head import KernelHead
-from .reference import KERNEL_SIZES
+from .prompts import CMRMPrompts
 
 DEFAULT_KERNEL = 5  # fixed kernel size when no head is given
 

@@ -35,8 +35,9 @@ from ..data.datasets import open_dataset
 from ..errors import DataError, InputError
 from ..metrics.segmentation import SegMetrics
 from ..refine.crops import boxes_to_crop_frame, crop_images, crop_valid_mask, enlarge_boxes, sample_into_crops
+from ..refine.erosion import KERNEL_SIZES
 from ..refine.kernel_head import KernelHead
-from ..refine.reference import KERNEL_SIZES
+from ..refine.prompts import check_cmrm_points
 from ..refine.refiner import DEFAULT_KERNEL, CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from ..segment.transforms import model_input_hw, resize_longest_side
@@ -211,8 +212,7 @@ def train_kernel_head(cfg: KernelHeadConfig) -> dict[str, Any]:
     """Build crops, train the requested head(s), write heads and ``comparison.json``."""
     if cfg.mode not in ("huber", "soft", "both"):
         raise InputError(f"mode must be huber, soft or both, got {cfg.mode!r}")
-    if cfg.points not in (2, 4, 6):
-        raise InputError(f"points must be 2, 4 or 6, got {cfg.points!r}")
+    check_cmrm_points(cfg.points)
     log = print
     out = prepare_run_dir(cfg.out)
     seed_everything(cfg.seed)

@@ -35,7 +35,7 @@ from ..data.boxes import gt_box_prompts, jitter_boxes, negative_box
 from ..data.datasets import open_dataset
 from ..errors import CheckpointError, InputError, PromptError
 from ..layers.lora import inject_conv_lora, lora_config, lora_parameter_count, trainable_parameter_count
-from ..refine.reference import KERNEL_SIZES
+from ..refine.erosion import KERNEL_SIZES
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from ..segment.hr_head import HRMaskHead

@@ -7,8 +7,9 @@ import pytest
 import torch
 
 import crackess
-from crackess.refine.cmrm import CMRMPointExtractor, extract_prompts
-from crackess.refine.reference import KERNEL_SIZES, reference_cmrm_points
+from crackess.refine.engines import CMRMPointExtractor, extract_prompts
+from crackess.refine.erosion import KERNEL_SIZES
+from crackess.refine.reference import reference_cmrm_points
 
 
 def _point_set(points, labels):
@@ -112,7 +113,7 @@ def test_bad_arguments():
         extract_prompts(thin, thin, torch.zeros(2, dtype=torch.long), 4)
     small = torch.ones(1, 1, 2, 2, dtype=torch.bool)
     assert extract_prompts(small, small, torch.zeros(1, dtype=torch.long), 4).points.shape == (1, 4, 2)
-    from crackess.refine.cmrm import erode_ellipse
+    from crackess.refine.erosion import erode_ellipse
 
     with pytest.raises(crackess.InputError, match="odd"):
         erode_ellipse(m, 4)

@@ -77,7 +77,7 @@ def test_the_loop_stops_at_its_cap_like_the_eager_rounds(tmp_path, size):
     At 336 x 336 the offset keys would not be exact in float32, and both use the gated scan."""
     import cv2
 
-    from crackess.refine.cmrm import _offset_groups, connected_components
+    from crackess.refine.components import _offset_groups, connected_components
 
     assert (_offset_groups(size, size) is None) == (size > 320)
     img = np.zeros((size, size), np.uint8)

@@ -7,39 +7,41 @@ import numpy as np
 import pytest
 import torch
 
-from crackess.refine import cmrm as T
+from crackess.refine import candidates as A2
+from crackess.refine import components as CC
+from crackess.refine import erosion as E
 from crackess.refine import reference as R
 
 
 def test_ellipse_rows_rebuild_the_opencv_kernel():
-    for k in R.KERNEL_SIZES:
-        widths = T.ellipse_half_widths(k)
+    for k in E.KERNEL_SIZES:
+        widths = E.ellipse_half_widths(k)
         c = k // 2
         rebuilt = np.zeros((k, k), np.uint8)
         for r, w in enumerate(widths):
             rebuilt[c + r, c - w:c + w + 1] = rebuilt[c - r, c - w:c + w + 1] = 1
-        assert np.array_equal(rebuilt, R.ellipse_kernel(k)), k
+        assert np.array_equal(rebuilt, E.ellipse_kernel(k)), k
 
 
 def test_erosion_equals_cv2_for_every_kernel(mask_pairs):
     maps = np.stack([m for m, _, _ in mask_pairs[:6]] + [np.ones((128, 128), bool)])
-    bank = T.erode_bank(torch.from_numpy(maps)[:, None])
+    bank = E.erode_bank(torch.from_numpy(maps)[:, None])
     for i, m in enumerate(maps):
-        for j, k in enumerate(R.KERNEL_SIZES):
-            assert np.array_equal(bank[i, j].numpy(), R.erode_ellipse(m.astype(np.uint8), k) > 0), (i, k)
+        for j, k in enumerate(E.KERNEL_SIZES):
+            assert np.array_equal(bank[i, j].numpy(), E.erode_ellipse_cv(m.astype(np.uint8), k) > 0), (i, k)
 
 
 def test_per_crop_kernel_sizes(mask_pairs):
     maps = np.stack([m for m, _, _ in mask_pairs[:5]])
     sizes = torch.tensor([3, 7, 15, 23, 31])
-    out = T.erode_ellipse(torch.from_numpy(maps)[:, None], sizes)
+    out = E.erode_ellipse(torch.from_numpy(maps)[:, None], sizes)
     for i in range(5):
-        assert np.array_equal(out[i, 0].numpy(), R.erode_ellipse(maps[i].astype(np.uint8), int(sizes[i])) > 0)
+        assert np.array_equal(out[i, 0].numpy(), E.erode_ellipse_cv(maps[i].astype(np.uint8), int(sizes[i])) > 0)
 
 
 def test_connected_components_do_not_split_real_cracks(mask_pairs):
     maps = np.stack([m for m, _, _ in mask_pairs] + [np.eye(128, dtype=bool) | np.eye(128, dtype=bool)[::-1]])
-    lab = T.connected_components(torch.from_numpy(maps)).numpy()
+    lab = CC.connected_components(torch.from_numpy(maps)).numpy()
     for i, m in enumerate(maps):
         n, ref = cv2.connectedComponents(m.astype(np.uint8), connectivity=8)
         pairs = set(zip(lab[i][m].tolist(), ref[m].tolist()))
@@ -56,13 +58,13 @@ def test_a_long_thin_spiral_stays_one_component():
     for a, b in zip(pts, pts[1:]):
         cv2.line(img, a, b, 1, 1)
     n, _ = cv2.connectedComponents(img, connectivity=8)
-    lab = T.connected_components(torch.from_numpy(img > 0)[None])[0]
+    lab = CC.connected_components(torch.from_numpy(img > 0)[None])[0]
     assert len(torch.unique(lab[torch.from_numpy(img > 0)])) == n - 1 == 1
 
 
 def test_component_table_matches_contours(mask_pairs):
-    maps = [R.erode_ellipse(m.astype(np.uint8), 3) > 0 for m, _, _ in mask_pairs[:12]]
-    comps = T.component_table(torch.from_numpy(np.stack(maps)), capacity=64, min_area=50)
+    maps = [E.erode_ellipse_cv(m.astype(np.uint8), 3) > 0 for m, _, _ in mask_pairs[:12]]
+    comps = CC.component_table(torch.from_numpy(np.stack(maps)), capacity=64, min_area=50)
     for i, m in enumerate(maps):
         contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         ref = sorted(cv2.boundingRect(c) for c in contours if cv2.contourArea(c) > 50)
@@ -81,28 +83,38 @@ def test_bit_quad_area_is_contour_area_for_simple_shapes():
         im = np.zeros((128, 128), np.uint8)
         draw(im)
         shapes.append(im)
-    comps = T.component_table(torch.from_numpy(np.stack(shapes) > 0), capacity=4, min_area=-1)
+    comps = CC.component_table(torch.from_numpy(np.stack(shapes) > 0), capacity=4, min_area=-1)
     for i, im in enumerate(shapes):
         (c,), _ = cv2.findContours(im, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         assert comps.area[i][comps.valid[i]].tolist() == [pytest.approx(cv2.contourArea(c))]
 
 
-def test_find_centers_and_middle_centre():
+def _run_centres(values: np.ndarray) -> list[int]:
+    """The paper's find-centers, written plainly: ``run[len(run) // 2]`` of each run of non-zeros."""
+    idx = np.flatnonzero(values)
+    if idx.size == 0:
+        return []
+    return [int(run[len(run) // 2]) for run in np.split(idx, np.flatnonzero(np.diff(idx) != 1) + 1)]
+
+
+def test_both_forms_of_the_middle_centre_match_find_centers():
     rng = np.random.default_rng(3)
     rows = (rng.random((200, 40)) < 0.45).astype(np.float32)
-    pos, found, _ = T.middle_run_centre(torch.from_numpy(rows))
+    rows[:3] = 0
+    pos, found, _ = A2.middle_run_centre(torch.from_numpy(rows))
+    cv_form = A2.middle_centres(rows.astype(np.uint8))
     for i, r in enumerate(rows):
-        c = R.find_centers(r)
-        assert bool(found[i]) == bool(c)
+        c = _run_centres(r)
+        assert bool(found[i]) == bool(c) == (cv_form[i] is not None)
         if c:
-            assert int(pos[i]) == c[len(c) // 2]
+            assert int(pos[i]) == c[len(c) // 2] == cv_form[i]
 
 
 def test_slice_candidates_match_extract_points(mask_pairs):
-    maps = [R.erode_ellipse(m.astype(np.uint8), 5) for m, _, _ in mask_pairs[:12]]
+    maps = [E.erode_ellipse_cv(m.astype(np.uint8), 5) for m, _, _ in mask_pairs[:12]]
     er = torch.from_numpy(np.stack(maps) > 0)
-    comps = T.component_table(er, capacity=64, min_area=50)
-    cands = T.slice_candidates(er.float(), comps)
+    comps = CC.component_table(er, capacity=64, min_area=50)
+    cands = A2.slice_candidates(er.float(), comps)
     for i, m in enumerate(maps):
         ref = sorted(R.candidate_points(m, 50))
         mine = sorted(tuple(int(v) for v in p) for p, ok in zip(cands.xy[i], cands.valid[i]) if ok)
@@ -115,11 +127,11 @@ def test_factored_and_sparse_component_statistics_agree(mask_pairs, capacity):
     scatter-reduce, on real eroded maps; 5 slots is not a multiple of the 8-plane factor."""
     import torch.nn.functional as F
 
-    maps = torch.from_numpy(np.stack([R.erode_ellipse(m.astype(np.uint8), 3) > 0 for m, _, _ in mask_pairs[:10]]))
+    maps = torch.from_numpy(np.stack([E.erode_ellipse_cv(m.astype(np.uint8), 3) > 0 for m, _, _ in mask_pairs[:10]]))
     # and scattered specks: more components than slots
     maps = torch.cat([maps, torch.rand(2, *maps.shape[1:], generator=torch.Generator().manual_seed(1)) < 0.05])
     b, h, w = maps.shape
-    lab = T.connected_components(maps)
+    lab = CC.connected_components(maps)
     idx = torch.arange(h * w, dtype=torch.float32).reshape(1, h, w)
     root = maps & (lab == idx)
     top, _ = torch.topk(torch.where(root, float(h * w) - idx, 0.0).reshape(b, -1), capacity, dim=1)
@@ -128,8 +140,8 @@ def test_factored_and_sparse_component_statistics_agree(mask_pairs, capacity):
     quad = (F.avg_pool2d(maps.float()[:, None], 2, stride=1) * 4.0)[:, 0]
     qval = (quad > 3.5).float() + 0.5 * ((quad > 2.5) & (quad < 3.5)).float()
     qlab = -F.max_pool2d(-lab[:, None], 2, stride=1)[:, 0]
-    factored = T._component_stats_factored(lab, root, capacity)
-    sparse = T._component_stats_sparse(lab, qlab, qval, root_id, valid)
+    factored = CC._component_stats_factored(lab, root, capacity)
+    sparse = CC._component_stats_sparse(lab, qlab, qval, root_id, valid)
     for d, s in zip(factored, sparse):
         assert torch.equal(torch.where(valid, d, 0.0), torch.where(valid, s, 0.0))
 
@@ -138,25 +150,26 @@ def test_offset_and_gated_run_minimum_give_the_same_rounds(mask_pairs, monkeypat
     """The offset scan (two ops a doubling step) and the gated one it replaces on small maps
     (kept for maps too large for exact offset keys) give the same labels after every round,
     not only at convergence: the Loop's round cap relies on it."""
-    assert T._offset_groups(256, 256) is not None and T._offset_groups(400, 400) is None
+    assert CC._offset_groups(256, 256) is not None and CC._offset_groups(400, 400) is None
     gen = torch.Generator().manual_seed(3)
     maps = [torch.from_numpy(np.stack([m for m, _, _ in mask_pairs[:6]]))]
     maps += [torch.rand(4, 45, 61, generator=gen) < p for p in (0.4, 0.6, 0.8)]
-    with_offsets = [[T.connected_components(fg, k) for k in (1, 2, None)] for fg in maps]
-    monkeypatch.setattr(T, "_offset_groups", lambda h, w: None)
+    with_offsets = [[CC.connected_components(fg, k) for k in (1, 2, None)] for fg in maps]
+    monkeypatch.setattr(CC, "_offset_groups", lambda h, w: None)
     for fg, got in zip(maps, with_offsets):
         for k, labels in zip((1, 2, None), got):
-            assert torch.equal(labels, T.connected_components(fg, k)), k
+            assert torch.equal(labels, CC.connected_components(fg, k)), k
 
 
 def test_empty_maps_and_full_maps_label_correctly():
     fg = torch.zeros(3, 20, 30, dtype=torch.bool)
     fg[1] = True
     fg[2, 5, 7] = True
-    lab = T.connected_components(fg)
+    lab = CC.connected_components(fg)
     assert torch.equal(lab[0], torch.full((20, 30), 600.0))
     assert torch.equal(lab[1], torch.zeros(20, 30))
     assert lab[2, 5, 7] == 5 * 30 + 7 and int((lab[2] < 600).sum()) == 1
+
 
 def test_erosion_of_narrow_and_tiny_maps_equals_cv2():
     """Rows without background are as far from it as a row can be, on both sides and for rows
@@ -164,13 +177,13 @@ def test_erosion_of_narrow_and_tiny_maps_equals_cv2():
     gen = np.random.default_rng(0)
     for h, w in [(1, 1), (1, 4), (3, 2), (40, 4), (4, 40), (5, 5), (2, 33)]:
         maps = [np.ones((h, w), bool), gen.random((h, w)) < 0.8, gen.random((h, w)) < 0.5]
-        bank = T.erode_bank(torch.from_numpy(np.stack(maps))[:, None])
+        bank = E.erode_bank(torch.from_numpy(np.stack(maps))[:, None])
         for i, m in enumerate(maps):
-            for j, k in enumerate(R.KERNEL_SIZES):
-                assert np.array_equal(bank[i, j].numpy(), R.erode_ellipse(m.astype(np.uint8), k) > 0), (h, w, i, k)
+            for j, k in enumerate(E.KERNEL_SIZES):
+                assert np.array_equal(bank[i, j].numpy(), E.erode_ellipse_cv(m.astype(np.uint8), k) > 0), (h, w, i, k)
 
 
 def test_prefix_count_is_the_row_major_cumulative_sum():
     flags = torch.rand(3, 7, 11, generator=torch.Generator().manual_seed(2)) < 0.3
     want = torch.cumsum(flags.reshape(3, -1).float(), 1).reshape(3, 7, 11)
-    assert torch.equal(T._prefix_count(flags), want)
+    assert torch.equal(CC._prefix_count(flags), want)

@@ -8,9 +8,9 @@ import torch
 
 import crackess
 from crackess.refine import CrackMaskRefiner, KernelHead
-from crackess.refine.cmrm import extract_prompts
-from crackess.refine.engines import check_engine, extract_prompts_opencv, resolve_engine
-from crackess.refine.reference import KERNEL_SIZES, reference_cmrm_points
+from crackess.refine.engines import check_engine, extract_prompts, extract_prompts_opencv, resolve_engine
+from crackess.refine.erosion import KERNEL_SIZES
+from crackess.refine.reference import reference_cmrm_points
 from crackess.segment import EdgeSAM
 
 

@@ -168,7 +168,7 @@ def test_recrop_fallback_keeps_m_prime_where_no_point_was_found(seg):
 
 
 def test_negative_points_next_to_m_prime_are_dropped():
-    from crackess.refine.cmrm import CMRMPrompts
+    from crackess.refine.prompts import CMRMPrompts
     from crackess.refine.refiner import clear_negatives
 
     m2 = torch.zeros(2, 1, 32, 32, dtype=torch.bool)

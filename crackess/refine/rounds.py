@@ -1,0 +1,150 @@
+"""The round of CMRM's connected-component labelling, written once, and the ONNX ``Loop`` that repeats it.
+
+:func:`label_rounds` returns two functions compiled from one generated source for a ``(B, h, w)``
+map size:
+
+* ``one_round`` (plain Python): one round of
+  :func:`~crackess.refine.components.connected_components`. Eager code calls it round by round
+  (running only the maps that still change).
+* ``rounds`` (TorchScript, with the same ``one_round``): ``one_round`` repeated until it changes nothing or ``max_rounds`` have run. Traced
+  export cannot express a loop whose length depends on the data; a scripted function called
+  from the trace becomes one ONNX ``Loop`` with that stopping condition, so a graph pays for the
+  rounds its maps need (up to about 11 on real cracks, most 0-4) instead of a fixed worst case.
+  Exported graphs only: eager code never needs it.
+
+The source is generated because every prefix-doubling step is unrolled for the map size (each
+step a ``Pad`` of a fixed amount). Eager labels and graph labels therefore come from the same
+arithmetic; ``tests/refine/test_cmrm_onnx.py`` compares the two.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+from functools import lru_cache
+from typing import Any
+
+import torch
+
+from ._scan import EXACT_FLOAT, pow2_above
+
+_UNROLLED_ROUNDS: contextvars.ContextVar[bool] = contextvars.ContextVar("crackess_unrolled_cc_rounds", default=False)
+
+
+@contextlib.contextmanager
+def unrolled_cc_rounds(enabled: bool = True):
+    """While active, exported graphs run every one of their connected-component rounds as
+    plain ops (``iterations`` copies of the round) instead of one ONNX ``Loop`` that stops
+    as soon as a round changes nothing. For runtimes without ``Loop``."""
+    token = _UNROLLED_ROUNDS.set(bool(enabled))
+    try:
+        yield
+    finally:
+        _UNROLLED_ROUNDS.reset(token)
+
+
+def rounds_unrolled() -> bool:
+    """True inside :func:`unrolled_cc_rounds`."""
+    return _UNROLLED_ROUNDS.get()
+
+
+def _round_source(h: int, w: int, offsets: bool) -> list[str]:
+    """``one_round(lab, bg, b0, e0, b1, e1)`` for ``(B, h, w)`` maps.
+
+    Per axis (rows, then columns) the minimum label spreads along whole foreground runs by a
+    forward prefix minimum, and one gather at each pixel's run end (``e0``/``e1``, linear
+    indices) gives every pixel of the run the run's minimum. The run term (``b0``/``b1``) is
+    either an offset per run that keeps runs apart, so a plain prefix minimum of
+    ``label + offset`` along the whole line is the prefix minimum of each run (``offsets``, two
+    ops a doubling step), or, for maps too large for those keys to stay exact in float32,
+    ``-scale * run length``, which gates a masked minimum (``scale`` a power of two above every
+    label: ``barrier + scale * (step + 1)`` is ``<= 0`` exactly when the run is longer than
+    ``step`` and ``>= scale`` otherwise). Then the 3x3 minimum (the diagonal links of
+    8-connectivity) and one pointer jump ``L = L[L]``. Background (``bg = H * W``) is restored
+    with a maximum: masks enter as arithmetic rather than ``Where``, exact on these integer
+    labels and several times cheaper in ONNX Runtime.
+    """
+    n = h * w
+    big = float(n)
+    scale = pow2_above(n)
+    lines = [
+        "def one_round(lab: Tensor, bg: Tensor, b0: Tensor, e0: Tensor, b1: Tensor, e1: Tensor) -> Tensor:",
+        "    m = lab",
+    ]
+    for r, dim in enumerate((1, 2)):
+        length = h if dim == 1 else w
+        if offsets:
+            lines.append(f"    m = m + b{r}")
+        step = 1
+        while step < length:
+            pad = [0, 0, step, -step] if dim == 1 else [step, -step]
+            if offsets:
+                lines.append(f"    m = torch.minimum(m, torch.nn.functional.pad(m, {pad}, value={EXACT_FLOAT!r}))")
+            else:
+                lines.append(f"    m = torch.minimum(m, torch.maximum(torch.nn.functional.pad(m, {pad}, "
+                             f"value={big!r}), b{r} + {scale * (step + 1)!r}))")
+            step *= 2
+        lines.append(f"    m = torch.gather(m.reshape(-1, {n}), 1, e{r}).reshape(-1, {h}, {w})")
+        if offsets:
+            lines.append(f"    m = m - b{r}")
+    lines += [
+        # (reshape, not squeeze: a scripted squeeze of unknown shape exports as an If)
+        f"    m = -torch.nn.functional.max_pool2d(-m.unsqueeze(1), 3, stride=1, padding=1).reshape(-1, {h}, {w})",
+        "    m = torch.maximum(m, bg)",
+        # background points anywhere valid; its result is reset to H * W by the maximum below
+        f"    ptr = torch.clamp(m, max={big - 1!r}).reshape(-1, {n}).long()",
+        f"    jumped = torch.gather(m.reshape(-1, {n}), 1, ptr).reshape(-1, {h}, {w})",
+        "    return torch.maximum(torch.minimum(m, jumped), bg)",
+    ]
+    return lines
+
+
+_LOOP_SOURCE = [
+    "def rounds(lab: Tensor, bg: Tensor, b0: Tensor, e0: Tensor, b1: Tensor, e1: Tensor,",
+    "           max_rounds: int) -> Tensor:",
+    # the round count is a tensor, and the condition one tensor expression: a Python `and`
+    # in the loop condition would export as an ONNX If
+    "    rounds_run = torch.zeros([1])",
+    "    limit = float(max_rounds)",
+    # a map without foreground is already labelled
+    "    active = (bg.amin(2).amin(1) < 0.5).float()",
+    "    changing = bool((active.amax() > 0.5) & torch.all(rounds_run < limit))",
+    "    while changing:",
+    # only the maps the last round changed: a map a round leaves unchanged is at a fixed point
+    "        idx = torch.nonzero(active > 0.5).reshape(-1)",
+    "        old = lab.index_select(0, idx)",
+    "        new = one_round(old, bg.index_select(0, idx), b0.index_select(0, idx), e0.index_select(0, idx),",
+    "                        b1.index_select(0, idx), e1.index_select(0, idx))",
+    # labels never grow, so "this map changed" is a float maximum (no int64 cast and sum)
+    "        moved = ((old - new).amax(2).amax(1) > 0.0).float()",
+    # back into the whole batch without a scatter: each map's row among the active ones
+    "        slot = (torch.cumsum(active, 0) - 1.0).clamp(min=0.0).long()",
+    "        keep = active.reshape(-1, 1, 1)",
+    # exact: integer-valued floats times 0 or 1
+    "        lab = lab + (new.index_select(0, slot) - lab) * keep",
+    "        active = active * moved.index_select(0, slot)",
+    "        rounds_run = rounds_run + 1.0",
+    "        changing = bool((active.amax() > 0.5) & torch.all(rounds_run < limit))",
+    "    return lab",
+]
+
+
+@lru_cache(maxsize=None)
+def label_rounds(h: int, w: int, offsets: bool) -> tuple[Any, Any]:
+    """``(one_round, rounds)`` for ``(B, h, w)`` maps, compiled once per size (see the module docstring).
+
+    ``one_round(lab, bg, b0, e0, b1, e1) -> lab`` and
+    ``rounds(lab, bg, b0, e0, b1, e1, max_rounds) -> lab``: ``lab`` and ``bg`` are ``(B, h, w)``
+    float labels and background terms, ``b0``/``b1`` the run terms per axis and ``e0``/``e1``
+    the ``(B, h * w)`` int64 run ends.
+    """
+    round_src = "\n".join(_round_source(h, w, offsets)) + "\n"
+    # The same text twice: run by Python for eager code (TorchScript's interpreter costs about 10 %
+    # there), compiled by TorchScript with the loop for export.
+    namespace: dict[str, Any] = {"torch": torch, "Tensor": torch.Tensor}
+    exec(compile(round_src, f"<crackess label round {h}x{w}>", "exec"), namespace)
+    unit = torch.jit.CompilationUnit(round_src + "\n".join(_LOOP_SOURCE) + "\n")
+    return namespace["one_round"], unit.rounds
+
+
+__all__ = ["unrolled_cc_rounds", "rounds_unrolled", "label_rounds"]
