@@ -38,8 +38,8 @@ def build_models(random_weights: bool = False, img_size: int | None = None, seed
 
     pipe = Pipeline.from_pretrained(points=4, img_size=img_size, weights_dir=weights_dir)
     return (pipe.segmenter, pipe.detector, pipe.kernel_head, pipe.core.det_imgsz,
-            "shipped" if weights_dir is None else str(weights_dir), pipe.conf,
-            pipe.hr_head, pipe.det_tile, pipe.mask_threshold)
+            "shipped" if weights_dir is None else str(weights_dir), pipe.config.conf,
+            pipe.hr_head, pipe.config.det_tile, pipe.config.mask_threshold)
 
 
 def make_pipeline(models, points: int, **kw):

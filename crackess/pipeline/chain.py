@@ -21,7 +21,7 @@ import time
 import warnings
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -57,50 +57,15 @@ class Pipeline:
         detector: a :class:`crackess.detect.YOLOv8`; optional when every call passes ``boxes``.
         kernel_head: CMRM's kernel head; without it CMRM uses ``fixed_kernel``.
         points: 0 (no refinement), 2, 4 or 6.
-        max_boxes: detector boxes kept per image (top scores), and the most boxes a call may
-            pass: more caller boxes raise :class:`~crackess.InputError` (never cut silently).
-        fuse_boxes: join detector boxes whose intersection covers more than this share of the
-            smaller one into their union (one box per crack; 0: off). Caller boxes are kept as given.
-        neg_clearance: drop CMRM's negative points within this many work-size pixels of ``M'``
-            (default 8; 0: the paper's points; :class:`~crackess.refine.CrackMaskRefiner`).
-        conf, iou: detector thresholds.
-        paste_chunk: initial (full-image) masks pasted back per step, for
-            ``result.initial_mask`` (bounds memory on large images: one step
-            holds ``paste_chunk x H x W`` floats). Refined crop masks are
-            pasted one at a time.
-        min_crack_area: instances smaller than this many pixels are not measured.
-        fallback: a crop where CMRM finds no point keeps ``"initial"`` (``M``, the
-            paper) or ``"recrop"`` (``M'``); see :class:`CrackMaskRefiner`. ``None`` (default):
-            ``"recrop"`` with native-scale tiles, where ``M`` is the whole frame shrunk to the
-            model size and far coarser than the tile's own ``M'``; ``"initial"`` in the paper's
-            layout.
-        max_downscale: segment at (near) native scale: the frame is cut into tiles of
-            ``img_size * max_downscale`` original pixels, so no crack is shrunk by more than
-            this factor (default 1: native pixels). ``None`` is the paper's layout: the whole
-            image and each enlarged box are resized to ``img_size``, however large.
-        det_tile: sliced detection: the detector runs on overlapping tiles of this many
-            original pixels (resized to its input) and their boxes are merged by NMS.
-            ``None`` takes the detector file's ``tile`` (or its input size); 0 runs it once on
-            the whole letterboxed frame.
-        mask_threshold: a pixel is crack where its logit is above this (0: probability 0.5,
-            SAM's rule). The shipped weights carry their own (``from_pretrained``).
         hr_head: a :class:`~crackess.segment.HRMaskHead` that predicts each tile's mask at full
             tile resolution; without one, masks are the decoder's ``img_size / 4`` grid
             upsampled. Used with ``max_downscale`` only.
-        cmrm_engine: the code that extracts CMRM's points: ``"auto"`` (default: OpenCV on a
-            CPU, the batched tensor code on CUDA; an exported graph always holds the tensor
-            code), ``"tensor"`` or ``"opencv"``. Both give the same points
-            (:mod:`crackess.refine.engines`); :attr:`active_cmrm_engine` says which one runs.
-        initial_mask: fill ``result.initial_mask`` with the mask before CMRM (default). With
-            CMRM and the high-resolution head that costs one more head pass per tile; ``False``
-            skips it, and ``initial_mask`` is then the final mask (as from the exported graph).
-        precision: ``"fp32"`` (default) or ``"bf16"``: the segmenter under bf16 autocast, about
-            twice as fast on CPUs with AVX512-BF16/AMX and on recent GPUs; refused where the
-            hardware lacks native bf16 (:mod:`crackess.pipeline.precision`). The detector and
-            CMRM's point extraction stay fp32.
+        config, **settings: the settings, each a field of :class:`~crackess.PipelineConfig`,
+            where every one is documented.
 
-    Every keyword is a field of :class:`~crackess.PipelineConfig`; ``config=`` passes a whole
-    one (keywords given beside it override its fields), and ``pipe.config`` is what runs.
+    ``config=`` passes a whole :class:`~crackess.PipelineConfig` (keywords given beside it
+    override its fields). ``pipe.config`` is what runs, read-only; ``pipe.with_config(**changes)``
+    returns a pipeline with changed settings.
 
     Example:
         >>> import crackess
@@ -112,6 +77,29 @@ class Pipeline:
         >>> all(c.length_px > 0 for c in result.cracks)
         True
     """
+
+    if TYPE_CHECKING:
+        # The read-only views of the config, made at the end of this module from PipelineConfig's
+        # fields; declared here for type checkers only (a test keeps the two lists equal).
+        points: int
+        max_boxes: int
+        conf: float
+        iou: float
+        det_imgsz: int | None
+        fixed_kernel: int
+        paste_chunk: int
+        min_crack_area: int
+        merge_gap: int
+        fallback: str | None
+        max_downscale: float | None
+        det_tile: int | None
+        mask_threshold: float
+        cmrm_engine: str
+        precision: str
+        initial_mask: bool
+        max_pixels: int
+        fuse_boxes: float
+        neg_clearance: int
 
     def __init__(self, segmenter: EdgeSAM, detector: YOLOv8 | None = None, kernel_head: KernelHead | None = None,
                  points: int | None = None, *, config: PipelineConfig | None = None, hr_head: HRMaskHead | None = None,
@@ -126,6 +114,7 @@ class Pipeline:
         if unknown:
             raise InputError(f"unknown Pipeline setting(s) {unknown}; see crackess.PipelineConfig for the settings")
         cfg = replace(config or PipelineConfig(), **settings)
+        self._requested = cfg           # before the open choices are made: with_config starts from it
         if hr_head is not None and not isinstance(hr_head, HRMaskHead):
             raise InputError(f"hr_head must be an HRMaskHead, got {type(hr_head).__name__}")
         self.device = check_device(cfg.device)
@@ -145,15 +134,15 @@ class Pipeline:
                           "finds is segmented as a crack", UserWarning, stacklevel=2)
         self.kernel_head = kernel_head.to(self.device).eval() if kernel_head is not None else None
         # the choices left open ("from the layout", "from the detector") are made once, here
-        if cfg.fallback is None:
-            cfg = replace(cfg, fallback="initial" if cfg.max_downscale is None else "recrop")
+        fallback = cfg.fallback if cfg.fallback is not None else ("initial" if cfg.max_downscale is None else "recrop")
+        cfg = replace(cfg, fallback=fallback)
         imgsz = cfg.det_imgsz or (getattr(self.detector, "imgsz", None) or 640)
         if cfg.det_tile is None:
             tile = int(getattr(self.detector, "tile", 0) or imgsz) if self.detector is not None else 0
             cfg = replace(cfg, det_tile=tile)
-        self.config: PipelineConfig = cfg
+        self._config = cfg
         self.refiner = CrackMaskRefiner(infer, points=cfg.points, kernel_head=self.kernel_head,
-                                        fixed_kernel=cfg.fixed_kernel, fallback=cfg.fallback or "recrop",
+                                        fixed_kernel=cfg.fixed_kernel, fallback=fallback,
                                         neg_clearance=cfg.neg_clearance,
                                         engine=cfg.cmrm_engine)
         if hr_infer is not None and hr_infer.point_prompt is not None:
@@ -165,67 +154,45 @@ class Pipeline:
                                  seg_tile=seg_tile, hr_head=hr_infer, precision=cfg.precision,
                                  keep_initial=cfg.initial_mask, fuse_boxes=cfg.fuse_boxes)
 
-    # The settings, read from the one config (``pipe.config``); change them by building a new
-    # pipeline from ``dataclasses.replace(pipe.config, ...)``.
+    # ------------------------------------------------------------------ settings
     @property
-    def points(self) -> int:
-        return self.config.points
+    def config(self) -> PipelineConfig:
+        """The settings this pipeline runs, with the open choices made (``fallback``, ``det_tile``).
 
-    @property
-    def max_boxes(self) -> int:
-        return self.config.max_boxes
+        Read-only: every part of the pipeline was built from it. :meth:`with_config` returns a
+        pipeline with changed settings. Each field can also be read as ``pipe.<field>``
+        (``pipe.points``, ``pipe.conf``, ...), except ``device``, which is the resolved
+        ``torch.device``.
+        """
+        return self._config
 
-    @property
-    def conf(self) -> float:
-        return self.config.conf
+    @config.setter
+    def config(self, value: Any) -> None:
+        raise AttributeError("Pipeline.config is read-only: the detector, segmenter and refiner were built from it. "
+                             "Use pipe.with_config(field=value, ...), which returns a pipeline where every change "
+                             "takes effect")
 
-    @property
-    def iou(self) -> float:
-        return self.config.iou
+    def with_config(self, **changes: Any) -> "Pipeline":
+        """A new pipeline with the same models and these settings changed; every change takes effect.
 
-    @property
-    def det_imgsz(self) -> int | None:
-        return self.config.det_imgsz
+        ``changes`` are :class:`~crackess.PipelineConfig` fields, checked as the constructor
+        checks them (:class:`~crackess.InputError` names an unknown or bad one). The choices left
+        open (``fallback=None``, ``det_tile=None``) are made again unless ``changes`` set them, so
+        ``with_config(max_downscale=None)`` also takes the paper layout's fallback. The caller's
+        modules are shared, not copied; the new pipeline builds its own inference copies.
 
-    @property
-    def fixed_kernel(self) -> int:
-        return self.config.fixed_kernel
-
-    @property
-    def paste_chunk(self) -> int:
-        return self.config.paste_chunk
-
-    @property
-    def min_crack_area(self) -> int:
-        return self.config.min_crack_area
-
-    @property
-    def merge_gap(self) -> int:
-        return self.config.merge_gap
-
-    @property
-    def fallback(self) -> str:
-        return str(self.config.fallback)        # chosen at construction: never None here
-
-    @property
-    def max_downscale(self) -> float | None:
-        return self.config.max_downscale
-
-    @property
-    def det_tile(self) -> int:
-        return int(self.config.det_tile or 0)   # chosen at construction: never None here
-
-    @property
-    def mask_threshold(self) -> float:
-        return self.config.mask_threshold
-
-    @property
-    def precision(self) -> str:
-        return self.config.precision
-
-    @property
-    def initial_mask(self) -> bool:
-        return self.config.initial_mask
+        Example:
+            >>> from crackess import Pipeline
+            >>> from crackess.segment import EdgeSAM
+            >>> pipe = Pipeline(EdgeSAM(img_size=64), points=4)
+            >>> pipe.with_config(points=0, conf=0.3).config.points
+            0
+        """
+        unknown = sorted(set(changes) - set(PipelineConfig.field_names()))
+        if unknown:
+            raise InputError(f"unknown Pipeline setting(s) {unknown}; see crackess.PipelineConfig for the settings")
+        return type(self)(self.segmenter, self.detector, self.kernel_head, config=replace(self._requested, **changes),
+                          hr_head=self.hr_head)
 
     @property
     def active_cmrm_engine(self) -> str:
@@ -369,14 +336,14 @@ class Pipeline:
             # degenerate boxes (zero width or height) cannot be segmented
             keep = ((b[:, 2] - b[:, 0]) >= 1) & ((b[:, 3] - b[:, 1]) >= 1)
             b, scores = b[keep], scores[keep]
-            if len(b) > self.max_boxes:
+            if len(b) > self.config.max_boxes:
                 # never cut silently: the caller chose every one of these boxes
                 raise InputError(f"{len(b)} boxes given, but this pipeline segments at most max_boxes="
-                                 f"{self.max_boxes} per image; build it with a larger max_boxes "
+                                 f"{self.config.max_boxes} per image; build it with a larger max_boxes "
                                  f"(Pipeline(..., max_boxes={len(b)})) or pass fewer boxes")
         timings["detect"] = time.perf_counter() - t
         k = len(b)
-        p = max(self.points, 0)
+        p = max(self.config.points, 0)
         if k == 0:
             empty = np.zeros((h, w), bool)
             return CrackResult(empty, empty.copy(), np.zeros((0, 4), np.float32), np.zeros(0, np.float32),
@@ -386,12 +353,12 @@ class Pipeline:
         segd = self.core.segment(image, b)
         timings["segment"] = time.perf_counter() - t
         t = time.perf_counter()
-        thr = self.mask_threshold
-        refined = (self.core.paste(segd, (h, w)) > thr).cpu().numpy() if self.points else None
+        thr = self.config.mask_threshold
+        refined = (self.core.paste(segd, (h, w)) > thr).cpu().numpy() if self.config.points else None
         if refined is not None and not self.core.keep_initial:
             initial = refined.copy()      # the mask before CMRM was not computed
         else:
-            initial = (self.core.paste(segd, (h, w), refined=False, chunk=self.paste_chunk) > thr).cpu().numpy()
+            initial = (self.core.paste(segd, (h, w), refined=False, chunk=self.config.paste_chunk) > thr).cpu().numpy()
         mask = initial.copy() if refined is None else refined
         timings["paste"] = time.perf_counter() - t
         pts = segd.points.cpu().numpy().astype(np.float32)
@@ -404,7 +371,25 @@ class Pipeline:
                            pts, labs, cracks, timings, mm_per_px)
 
     def _measure(self, mask: np.ndarray, mm_per_px) -> list[Crack]:
-        return measure_mask(mask, mm_per_px, min_area=self.min_crack_area, merge_gap=self.merge_gap)
+        return measure_mask(mask, mm_per_px, min_area=self.config.min_crack_area, merge_gap=self.config.merge_gap)
 
+
+
+def _setting(name: str) -> property:
+    def get(self: Pipeline) -> Any:
+        return getattr(self.config, name)
+
+    def refuse(self: Pipeline, value: Any) -> None:
+        raise AttributeError(f"Pipeline.{name} is read-only: use pipe.with_config({name}=...), which returns a "
+                             "pipeline where the change takes effect")
+
+    return property(get, refuse, doc=f"``config.{name}`` (read-only; see :class:`~crackess.PipelineConfig`).")
+
+
+# Every setting reads the one config: generated, so a new PipelineConfig field cannot be forgotten.
+for _name in PipelineConfig.field_names():
+    if _name != "device":                  # pipe.device is the resolved torch.device
+        setattr(Pipeline, _name, _setting(_name))
+del _name
 
 __all__ = ["Pipeline", "SHIPPED", "WEIGHTS_DIR"]

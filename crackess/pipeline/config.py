@@ -1,9 +1,9 @@
 """Every setting of a :class:`~crackess.Pipeline` except its models, in one frozen record.
 
-A pipeline builds its config once and never changes it; a variant is a new config made with
-:func:`dataclasses.replace` (``replace(pipe.config, points=0)``), which runs the same checks.
-The export path builds its graph from ``pipe.config`` the same way, so no setting is copied by
-hand and none can be forgotten.
+A pipeline builds its config once and never changes it (``pipe.config`` is read-only); a variant
+is a new pipeline, ``pipe.with_config(points=0)``, built from a replaced record that runs the same
+checks. The export path builds its graph from ``pipe.config`` the same way, so no setting is copied
+by hand and none can be forgotten.
 """
 
 from __future__ import annotations
@@ -35,17 +35,69 @@ def _unit(name: str, v: Any) -> None:
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """The settings of a :class:`~crackess.Pipeline` (its arguments, documented there).
+    """The settings of a :class:`~crackess.Pipeline`, every field checked when the record is made.
 
-    ``fallback=None`` and ``det_tile=None`` mean "choose from the layout and the detector";
-    ``Pipeline.config`` holds the values it chose. Every field is checked when the record is
-    made, with a :class:`~crackess.InputError` that names the field.
+    A bad value raises :class:`~crackess.InputError` naming the field. ``fallback=None`` and
+    ``det_tile=None`` mean "choose from the layout and the detector"; ``Pipeline.config`` holds
+    the values it chose. A pipeline never changes its config: ``pipe.with_config(**changes)``
+    returns one built from the changed record. Sizes are in original image pixels unless noted.
+
+    Attributes:
+        points: CMRM's point prompts per crop: 0 (no refinement), 2, 4 or 6 (half negatives,
+            half positives).
+        max_boxes: detector boxes kept per image (top scores), and the most boxes a call may
+            pass: more caller boxes raise :class:`~crackess.InputError` (never cut silently).
+        conf: detector confidence threshold (0..1).
+        iou: IoU threshold of the detector's non-maximum suppression (0..1).
+        det_imgsz: the detector's letterbox input side; ``None``: the detector's own
+            (``YOLOv8.imgsz``, 640 without one).
+        fixed_kernel: CMRM's erosion kernel size when there is no kernel head (odd, 3..31).
+        device: where the models run (``"cpu"``, ``"cuda"``, ``"cuda:1"`` or a ``torch.device``);
+            ``pipe.device`` is the resolved ``torch.device``.
+        paste_chunk: initial (full-image) masks pasted back per step, for
+            ``result.initial_mask``; bounds memory on large images (one step holds
+            ``paste_chunk x H x W`` floats). Refined crop masks are pasted one at a time.
+        min_crack_area: cracks smaller than this many pixels are not measured.
+        merge_gap: largest gap, in background pixels, bridged between mask fragments when they
+            are counted and measured as one crack (0: every 8-connected piece is its own crack).
+            The mask itself is not changed.
+        fallback: a crop where CMRM finds no point keeps ``"initial"`` (``M``, the paper) or
+            ``"recrop"`` (``M'``); see :class:`~crackess.refine.CrackMaskRefiner`. ``None``:
+            ``"recrop"`` with native-scale tiles, where ``M`` is the whole frame shrunk to the
+            model size and far coarser than the tile's own ``M'``; ``"initial"`` in the paper's
+            layout.
+        max_downscale: segment at (near) native scale: the frame is cut into tiles of
+            ``img_size * max_downscale`` original pixels, so no crack is shrunk by more than this
+            factor (default 1: native pixels). ``None`` is the paper's layout: the whole image and
+            each enlarged box are resized to ``img_size``, however large.
+        det_tile: sliced detection: the detector runs on overlapping tiles of this many original
+            pixels (resized to its input) and their boxes are merged by NMS. ``None`` takes the
+            detector file's ``tile`` (or its input size); 0 runs it once on the whole letterboxed
+            frame.
+        mask_threshold: a pixel is crack where its logit is above this (0: probability 0.5,
+            SAM's rule). The shipped weights carry their own (``Pipeline.from_pretrained``).
+        cmrm_engine: the code that extracts CMRM's points: ``"auto"`` (OpenCV on a CPU, the
+            batched tensor code on CUDA; an exported graph always holds the tensor code),
+            ``"tensor"`` or ``"opencv"``. Both give the same points (:mod:`crackess.refine.engines`).
+        precision: ``"fp32"`` or ``"bf16"``: the segmenter under bf16, about twice as fast on
+            CPUs with AVX512-BF16/AMX and on recent GPUs; refused where the hardware lacks native
+            bf16 (:mod:`crackess.pipeline.precision`). The detector and CMRM's point extraction
+            stay fp32.
+        initial_mask: fill ``result.initial_mask`` with the mask before CMRM. With CMRM and the
+            high-resolution head that costs one more head pass per tile; ``False`` skips it, and
+            ``initial_mask`` is then the final mask (as from the exported graph).
+        max_pixels: the largest image, in pixels, a call accepts (larger ones raise
+            :class:`~crackess.ImageError` before any work); default
+            :data:`crackess.data.io.MAX_PIXELS`.
+        fuse_boxes: join detector boxes whose intersection covers more than this share of the
+            smaller one into their union (one box per crack; 0: off). Caller boxes are kept as given.
+        neg_clearance: drop CMRM's negative points within this many work-size pixels of ``M'``
+            (0: every point the paper's algorithm gives).
 
     Example:
-        >>> from dataclasses import replace
         >>> cfg = PipelineConfig(points=4, conf=0.3)
-        >>> replace(cfg, points=0).points
-        0
+        >>> cfg.points, cfg.conf
+        (4, 0.3)
     """
 
     points: int = 4

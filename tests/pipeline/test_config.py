@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
-from crackess import InputError, Pipeline, PipelineConfig
+from crackess import ImageError, InputError, Pipeline, PipelineConfig
+from crackess.detect import YOLOv8
 from crackess.segment import EdgeSAM
 
 
@@ -37,8 +39,10 @@ def test_the_pipeline_keeps_one_frozen_config(seg):
     assert pipe.config.fallback == pipe.fallback == "initial"            # chosen once, for the paper layout
     with pytest.raises(dataclasses.FrozenInstanceError):
         pipe.config.points = 4                                           # type: ignore[misc]
-    with pytest.raises(AttributeError):
+    with pytest.raises(AttributeError, match="with_config"):
         pipe.points = 4                                                  # type: ignore[misc]
+    with pytest.raises(AttributeError, match="read-only"):
+        pipe.config = dataclasses.replace(pipe.config, conf=0.9)         # type: ignore[misc]
 
 
 def test_a_variant_is_a_replaced_config(seg):
@@ -53,3 +57,102 @@ def test_unknown_settings_and_wrong_config_types_are_refused(seg):
         Pipeline(seg, None, None, 4, confidence=0.3)
     with pytest.raises(InputError, match="PipelineConfig"):
         Pipeline(seg, config={"points": 4})                              # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="module")
+def det_pipe(seg):
+    torch.manual_seed(0)
+    det = YOLOv8("n", nc=1, names={0: "crack"}).eval()
+    return Pipeline(seg, det, None, 4, det_imgsz=64, max_downscale=None)
+
+
+def _run(pipe, size=64, boxes=None):
+    img = (np.random.default_rng(0).random((size, size, 3)) * 255).astype(np.uint8)
+    return pipe(img, boxes=boxes)
+
+
+# field -> (another valid value, what shows that a pipeline runs with it)
+EFFECTS = {
+    "points": (2, lambda p: p.refiner.points),
+    "max_boxes": (1, lambda p: (p.core.postprocess.max_det, _refused(p, lambda: _run(p, boxes=[[0, 0, 9, 9]] * 2)))),
+    "conf": (0.6, lambda p: p.core.postprocess.conf),
+    "iou": (0.4, lambda p: p.core.postprocess.iou),
+    "det_imgsz": (96, lambda p: p.core.det_imgsz),
+    "fixed_kernel": (9, lambda p: p.refiner.fixed_index),
+    "device": ("cuda", lambda p: next(p.core.segmenter.parameters()).device.type),
+    "paste_chunk": (2, lambda p: p.config.paste_chunk),
+    "min_crack_area": (10 ** 9, lambda p: len(_run(p, boxes=[[0, 0, 63, 63]]).cracks)),
+    "merge_gap": (3, lambda p: p.config.merge_gap),
+    "fallback": ("recrop", lambda p: p.refiner.fallback),
+    "max_downscale": (1.0, lambda p: p.core.seg_tile),
+    "det_tile": (32, lambda p: p.core.det_tile),
+    "mask_threshold": (-19.0, lambda p: int(_run(p, boxes=[[0, 0, 63, 63]]).mask.sum())),
+    "cmrm_engine": ("tensor", lambda p: p.active_cmrm_engine),
+    "precision": ("bf16", lambda p: p.core.precision),
+    "initial_mask": (False, lambda p: p.core.keep_initial),
+    "max_pixels": (100, lambda p: _refused(p, lambda: _run(p))),
+    "fuse_boxes": (0.0, lambda p: p.core.fuse_boxes),
+    "neg_clearance": (0, lambda p: p.refiner.neg_clearance),
+}
+
+
+def _refused(pipe, call) -> str:
+    try:
+        call()
+    except (InputError, ImageError) as e:
+        return type(e).__name__
+    return "ran"
+
+
+def test_every_setting_has_an_effect_probe():
+    assert set(EFFECTS) == set(PipelineConfig.field_names())
+
+
+@pytest.mark.parametrize("field", sorted(EFFECTS))
+def test_with_config_makes_every_change_take_effect(det_pipe, field):
+    from crackess.pipeline.precision import check_precision
+
+    value, effect = EFFECTS[field]
+    if field == "precision":
+        try:
+            check_precision("bf16", torch.device("cpu"))
+        except InputError:
+            pytest.skip("this CPU has no native bf16: the pipeline refuses precision='bf16' here (tested elsewhere)")
+    if field == "device" and not torch.cuda.is_available():
+        pytest.skip("one device only: a pipeline moved to CUDA needs a GPU")
+    new = det_pipe.with_config(**{field: value})
+    assert new is not det_pipe and getattr(new.config, field) == value
+    if field != "device":
+        assert getattr(new, field) == value                      # the generated read-only view
+    assert effect(new) != effect(det_pipe), field                # the change reached the part that uses it
+    assert getattr(det_pipe.config, field) != value              # the original is untouched
+
+
+def test_with_config_makes_the_open_choices_again_and_refuses_unknown_fields(det_pipe):
+    assert det_pipe.fallback == "initial"                        # the paper layout's choice
+    tiled = det_pipe.with_config(max_downscale=1.0)
+    assert tiled.fallback == "recrop" and tiled.with_config(max_downscale=None).fallback == "initial"
+    assert det_pipe.with_config(max_downscale=1.0, fallback="initial").fallback == "initial"
+    with pytest.raises(InputError, match="unknown Pipeline setting"):
+        det_pipe.with_config(confidence=0.3)
+    with pytest.raises(InputError, match="points"):
+        det_pipe.with_config(points=3)
+
+
+def test_every_setting_is_documented_on_the_config():
+    doc = PipelineConfig.__doc__ or ""
+    missing = [f for f in PipelineConfig.field_names() if f"        {f}:" not in doc]
+    assert not missing, f"PipelineConfig fields without an entry in its docstring: {missing}"
+
+
+def test_the_type_checker_sees_every_read_only_view():
+    import ast
+    import inspect
+
+    from crackess.pipeline import chain
+
+    tree = ast.parse(inspect.getsource(chain))
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Pipeline")
+    block = next(n for n in cls.body if isinstance(n, ast.If) and "TYPE_CHECKING" in ast.unparse(n.test))
+    declared = {n.target.id for n in block.body if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)}
+    assert declared == set(PipelineConfig.field_names()) - {"device"}
