@@ -18,6 +18,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from .threads import single_thread
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("CRACKESS_SHARED", REPO.parent / "shared"))
 FIXTURES = SHARED / "fixtures"
@@ -65,7 +67,5 @@ def pytest_collection_modifyitems(config, items):
 def one_thread():
     """Parity tests run single-threaded: a multi-threaded LayerNorm on 2-core
     machines was seen to be off by ~6e-4 now and then in fresh processes."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    with single_thread():
+        yield

@@ -8,6 +8,7 @@ some function runs is found as well.
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -196,9 +197,32 @@ def test_lazy_public_names_are_visible_to_type_checkers(name):
     assert name in seen
 
 
+NUMPY_SECTIONS = ("Parameters", "Returns", "Yields", "Raises", "Attributes", "Examples", "Notes", "Other Parameters")
+
+
+def _docstring_style_errors(text: str) -> list[int]:
+    """Line numbers of ``Arguments:`` / ``Parameters`` headings and of NumPy-style section underlines
+    (a line of dashes, any length, under a section name)."""
+    lines = text.splitlines()
+    bad = []
+    for i, line in enumerate(lines):
+        s = line.strip()
+        if s in ("Arguments:", "Parameters:"):
+            bad.append(i + 1)
+        elif re.fullmatch(r"-{3,}", s) and i and lines[i - 1].strip() in NUMPY_SECTIONS:
+            bad.append(i)
+    return bad
+
+
+def test_the_docstring_style_check_catches_every_underline():
+    for dashes in (3, 7, 10, 16):
+        assert _docstring_style_errors(f'''    """x\n\n    Returns\n    {"-" * dashes}\n    y\n    """''') == [3]
+    assert _docstring_style_errors("    Arguments:\n        x: y") == [1]
+    assert _docstring_style_errors("# " + "-" * 40 + " section\n    Returns:\n        x") == []
+
+
 def test_one_docstring_style():
     """``Args:`` / ``Returns:`` everywhere (not ``Arguments:`` or NumPy-style ``Parameters``)."""
-    bad = [f"{f.relative_to(ROOT.parent)}:{i + 1}" for f, _ in MODULES.values()
-           for i, line in enumerate(f.read_text(encoding="utf-8").splitlines())
-           if line.strip() in ("Arguments:", "Parameters", "Parameters:", "----------")]
+    bad = [f"{f.relative_to(ROOT.parent)}:{n}" for f, _ in MODULES.values()
+           for n in _docstring_style_errors(f.read_text(encoding="utf-8"))]
     assert not bad, bad

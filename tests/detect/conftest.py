@@ -7,14 +7,14 @@ import torch
 
 from crackess.detect import YOLOv8
 
+from ..threads import single_thread
+
 
 @pytest.fixture(autouse=True, scope="module")
 def _single_thread():
     """The machines these run on have two shared cores; one thread avoids oversubscription."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    with single_thread():
+        yield
 
 
 @pytest.fixture(scope="session")

@@ -26,6 +26,8 @@ from crackess.export.trt_ops import TRT_ALLOWED_OPS, check_trt_compatible
 from crackess.layers.lora import inject_conv_lora, lora_layers
 from crackess.pipeline import Pipeline
 
+from ..threads import single_thread
+
 H, W = 192, 256
 
 
@@ -50,21 +52,21 @@ def exported(tmp_path_factory, images):
     """The shipped weights with unmerged ConvLoRA adapters (non-zero B) on top: eager results first, then
     the export (which merges the adapters). Real weights give a detector whose scores have no ties, so
     the graph must keep exactly the eager boxes."""
-    torch.manual_seed(0)
-    torch.set_num_threads(1)
-    base = Pipeline.from_pretrained(points=4)
-    seg = base.segmenter
-    inject_conv_lora(seg.image_encoder, rank=4)
-    with torch.no_grad():
-        for _, m in lora_layers(seg.image_encoder):
-            m.lora_B.normal_(0, 0.002)
-    # the paper's layout here; tests/export/test_tiled_graph.py covers native-scale tiles
-    pipe = Pipeline(seg, base.detector, base.kernel_head, points=4, max_boxes=6, conf=base.conf,
-                    det_imgsz=base.core.det_imgsz, max_downscale=None, det_tile=0)
-    eager = [pipe(img) for img in images]
-    path = tmp_path_factory.mktemp("graph") / "pipe.onnx"
-    report = export_pipeline(pipe, path, H, W)
-    return path, report, eager, pipe
+    with single_thread():
+        torch.manual_seed(0)
+        base = Pipeline.from_pretrained(points=4)
+        seg = base.segmenter
+        inject_conv_lora(seg.image_encoder, rank=4)
+        with torch.no_grad():
+            for _, m in lora_layers(seg.image_encoder):
+                m.lora_B.normal_(0, 0.002)
+        # the paper's layout here; tests/export/test_tiled_graph.py covers native-scale tiles
+        pipe = Pipeline(seg, base.detector, base.kernel_head, points=4, max_boxes=6, conf=base.conf,
+                        det_imgsz=base.core.det_imgsz, max_downscale=None, det_tile=0)
+        eager = [pipe(img) for img in images]
+        path = tmp_path_factory.mktemp("graph") / "pipe.onnx"
+        report = export_pipeline(pipe, path, H, W)
+        yield path, report, eager, pipe
 
 
 def test_report_and_io_names(exported):

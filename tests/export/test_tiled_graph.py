@@ -14,30 +14,32 @@ from crackess.export.ort import OrtPipeline
 from crackess.pipeline import Pipeline
 from crackess.segment import HRMaskHead
 
+from ..threads import single_thread
+
 H, W = 160, 224
 
 
 @pytest.fixture(scope="module")
 def tiled(tmp_path_factory, data_dir):
-    torch.manual_seed(0)
-    torch.set_num_threads(1)
-    # real detector weights: random ones tie their scores, and tied boxes may come out in any order
-    base = Pipeline.from_pretrained(points=4)
-    head = HRMaskHead().eval()
-    with torch.no_grad():      # a head that does something: its zero start would hide a wrong export
-        for p in list(head.out.parameters()) + list(head.point_prompt.net[-1].parameters()):
-            p.normal_(0, 0.05)
-    # 128 px tiles (max_downscale 0.5) on a 160 x 224 frame: a 2 x 2 tile grid; 96 px detector tiles
-    pipe = Pipeline(base.segmenter, base.detector, base.kernel_head, points=4, max_boxes=6, conf=base.conf,
-                    det_imgsz=base.core.det_imgsz, det_tile=96, max_downscale=0.5, hr_head=head,
-                    mask_threshold=0.7)
-    stem = (data_dir / "uav_crack_kaggle" / "splits" / "val.txt").read_text().split()[0]
-    img = cv2.resize(read_image(data_dir / "uav_crack_kaggle" / "images" / f"{stem}.jpg"), (W, H),
-                     interpolation=cv2.INTER_AREA)
-    folder = tmp_path_factory.mktemp("tiled")
-    report = export_pipeline(pipe, folder / "tiled.onnx", H, W)
-    static = export_pipeline(pipe, folder / "static.onnx", H, W, dynamic_tiles=False)
-    return pipe, img, report.path, report, static
+    with single_thread():
+        torch.manual_seed(0)
+        # real detector weights: random ones tie their scores, and tied boxes may come out in any order
+        base = Pipeline.from_pretrained(points=4)
+        head = HRMaskHead().eval()
+        with torch.no_grad():      # a head that does something: its zero start would hide a wrong export
+            for p in list(head.out.parameters()) + list(head.point_prompt.net[-1].parameters()):
+                p.normal_(0, 0.05)
+        # 128 px tiles (max_downscale 0.5) on a 160 x 224 frame: a 2 x 2 tile grid; 96 px detector tiles
+        pipe = Pipeline(base.segmenter, base.detector, base.kernel_head, points=4, max_boxes=6, conf=base.conf,
+                        det_imgsz=base.core.det_imgsz, det_tile=96, max_downscale=0.5, hr_head=head,
+                        mask_threshold=0.7)
+        stem = (data_dir / "uav_crack_kaggle" / "splits" / "val.txt").read_text().split()[0]
+        img = cv2.resize(read_image(data_dir / "uav_crack_kaggle" / "images" / f"{stem}.jpg"), (W, H),
+                         interpolation=cv2.INTER_AREA)
+        folder = tmp_path_factory.mktemp("tiled")
+        report = export_pipeline(pipe, folder / "tiled.onnx", H, W)
+        static = export_pipeline(pipe, folder / "static.onnx", H, W, dynamic_tiles=False)
+        yield pipe, img, report.path, report, static
 
 
 def _eager_probability(pipe, img):

@@ -3,19 +3,15 @@
 from __future__ import annotations
 
 import pytest
-import torch
 
+from ..threads import single_thread
 from . import harness as H
 
 
 @pytest.fixture(scope="session")
 def weights(tmp_path_factory):
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with single_thread():
         return H.make_weights(tmp_path_factory.mktemp("weights"))
-    finally:
-        torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="session")
@@ -40,7 +36,5 @@ def reference(frames, weights, tmp_path_factory):
 def tiny_pipe(weights):
     from crackess.pipeline import Pipeline
 
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield Pipeline.from_checkpoints(weights["segmenter"], weights["detector"], points=2, max_boxes=2)
-    torch.set_num_threads(n)
+    with single_thread():
+        yield Pipeline.from_checkpoints(weights["segmenter"], weights["detector"], points=2, max_boxes=2)

@@ -8,14 +8,14 @@ import torch
 from crackess.data.io import read_image
 from crackess.pipeline import Pipeline
 
+from ..threads import single_thread
+
 
 def test_bitwise_equal_across_runs_and_batch_sizes(frames, weights):
     folder, keys = frames
     imgs = [read_image(folder / k) for k in keys["good"]] * 2  # 12 images, batches of 8 and 1 compared below
     imgs = imgs[:8]
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with single_thread():
         for points in (2,):
             a = Pipeline.from_checkpoints(weights["segmenter"], weights["detector"], points=points, max_boxes=2)
             b = Pipeline.from_checkpoints(weights["segmenter"], weights["detector"], points=points, max_boxes=2)
@@ -27,5 +27,3 @@ def test_bitwise_equal_across_runs_and_batch_sizes(frames, weights):
             boxed = [a(im, boxes=[[2, 3, 60, 40]]).mask for im in imgs]
             boxed8 = [r.mask for r in a(imgs, boxes=[[[2, 3, 60, 40]]] * 8)]
             assert all(np.array_equal(x, y) for x, y in zip(boxed, boxed8))
-    finally:
-        torch.set_num_threads(n)

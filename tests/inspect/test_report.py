@@ -120,7 +120,7 @@ def browser() -> str:
 
 def _not_blank(png: Path) -> None:
     """A real rendering: a file of some size whose pixels are not one colour."""
-    assert png.is_file() and png.stat().st_size > 10_000
+    assert png.stat().st_size > 10_000                        # (raises when the file is missing)
     img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
     assert img is not None and img.shape[0] > 500 and float(img.std()) > 5.0
 

@@ -13,6 +13,7 @@ import torch
 from crackess.segment import SamPredictor
 from crackess.segment.transforms import resize_longest_side
 
+from ..threads import single_thread
 from .conftest import max_err
 
 PROMPT_SETS = ["box1", "box2", "pts_box", "pts", "pts_mask"]
@@ -20,14 +21,9 @@ PROMPT_SETS = ["box1", "box2", "pts_box", "pts", "pts_mask"]
 
 @pytest.fixture(scope="module")
 def stages(edgesam, input_1024):
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with torch.no_grad():
-            st = edgesam.image_encoder.forward_stages(input_1024)
-            emb = edgesam.image_encoder(input_1024)
-    finally:
-        torch.set_num_threads(n)
+    with single_thread(), torch.no_grad():
+        st = edgesam.image_encoder.forward_stages(input_1024)
+        emb = edgesam.image_encoder(input_1024)
     return st, emb
 
 
@@ -131,13 +127,9 @@ def test_decoder_debug_taps(edgesam, parity, one_thread):
 # ----------------------------------------------------------------- predictor
 @pytest.fixture(scope="module")
 def raw_predictor(edgesam, parity):
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with single_thread():
         pred = SamPredictor(edgesam)
         pred.set_image(parity["raw.image"].numpy())
-    finally:
-        torch.set_num_threads(n)
     return pred
 
 
