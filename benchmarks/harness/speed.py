@@ -11,7 +11,11 @@
   (point extraction only);
 * ``segmenter_over_sam_vit_b``: EdgeSAM (encoder + decoder, 1024 input) over
   SAM ViT-B with the same box prompts, random weights;
-* ``boxes``: pipeline time with 1, 4 and 16 boxes on one frame.
+* ``boxes``: pipeline time with 1, 4 and 16 boxes on one frame;
+* ``survey``: self-prompted survey frames (``nha12d_dev``, 1920 x 1080) with the shipped
+  defaults at 0 and 4 points, in fp32 and (where the CPU has it) bf16, against the network of the
+  best published model there, UNet-VGG16 (:mod:`.peers`, channels-last, same precision), timed in
+  alternating rounds (the minimum of the rounds); with the issue's targets beside the ratios.
 
 Each timing is the median of ``repeats`` calls after ``warmup`` calls.
 """
@@ -35,17 +39,22 @@ from crackess.export.pipeline_graph import export_pipeline
 from crackess.pipeline.tiles import tile_prompts
 from crackess.segment import EdgeSAM
 
+from crackess.pipeline.precision import cpu_has_bf16
+
 from .cmrm import run as cmrm_run
 from .common import check_json_path, describe_machine, fmt_ms, set_threads, time_call
+from .peers import unet_vgg16_runner
 from .system import bar_chart_png, build_models, finish, make_pipeline, stitched_frame
 from .vit_b import SamViTB, sam_package_encoder
 
 FULL: dict[str, Any] = {"images": 8, "repeats": 3, "warmup": 1, "graph_hw": (2000, 3500), "box_counts": (1, 4, 16),
         "sam_repeats": 2, "sam_size": 1024, "ort_points": (0, 4), "ort_repeats": 3, "ort_warmup": 2,
-        "ort_real": True}
+        "ort_real": True, "survey_frames": 3, "survey_rounds": 3, "survey_hw": None}
 QUICK: dict[str, Any] = {"images": 2, "repeats": 1, "warmup": 1, "graph_hw": (192, 256), "box_counts": (1, 4),
                          "sam_repeats": 1, "sam_size": 256, "ort_points": (0,), "ort_repeats": 1, "ort_warmup": 1,
-                         "ort_real": False}
+                         "ort_real": False, "survey_frames": 1, "survey_rounds": 1, "survey_hw": (135, 240)}
+# What the frame-rate work aims at (speed over UNet-VGG16 on a 1920 x 1080 frame, 2 threads).
+SURVEY_TARGETS = {"fp32": {0: 14.0, 4: 10.0}, "bf16": {0: 20.0, 4: 14.0}, "bf16_over_fp32": 1.8}
 
 
 def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
@@ -160,6 +169,50 @@ def _box_counts(models, frame, gt, counts, repeats, warmup, dev) -> dict:
             "per_tile_s": dt / max(tiles[last] - tiles[first], 1)}
 
 
+def _survey_frames(cfg, data_root) -> list[np.ndarray]:
+    ds = open_dataset("nha12d_dev:val", data_root=data_root)
+    frames = [ds[i].image for i in range(min(cfg["survey_frames"], len(ds)))]
+    if cfg["survey_hw"] is not None:
+        h, w = cfg["survey_hw"]
+        frames = [cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames]
+    return frames
+
+
+def _survey_ratio(models, frames: list[np.ndarray], rounds: int) -> dict:
+    """Seconds per frame, self-prompted, for crackess (0 and 4 points) and UNet-VGG16, per precision.
+
+    Every runner is warmed up once, then all of them run once per round, in turn, so a slow
+    spell of a shared machine hits each about equally; the minimum over rounds is kept.
+    """
+    precisions = ["fp32"] + (["bf16"] if cpu_has_bf16() else [])
+    runners: dict[str, Any] = {}
+    for prec in precisions:
+        for p in (0, 4):
+            pipe = make_pipeline(models, p, precision=prec)
+            runners[f"crackess_{prec}_{p}pt"] = (lambda pipe=pipe: [pipe(f) for f in frames], len(frames))
+        # one frame: the peer's cost depends only on the frame size, and it is by far the slowest runner
+        runners[f"unet_vgg16_{prec}"] = (unet_vgg16_runner(frames[0].shape[:2], prec), 1)
+    for fn, _ in runners.values():
+        fn()
+    best = {k: float("inf") for k in runners}
+    for _ in range(rounds):
+        for k, (fn, n) in runners.items():
+            t = time.perf_counter()
+            fn()
+            best[k] = min(best[k], (time.perf_counter() - t) / n)
+    out: dict[str, Any] = {"frame_hw": list(frames[0].shape[:2]), "frames": len(frames), "rounds": rounds,
+                           "s_per_frame": best, "targets": {k: (v if not isinstance(v, dict) else
+                                                                {str(p): t for p, t in v.items()})
+                                                            for k, v in SURVEY_TARGETS.items()}}
+    for prec in precisions:
+        for p in (0, 4):
+            out[f"speed_over_unet_vgg16_{prec}_{p}pt"] = best[f"unet_vgg16_{prec}"] / best[f"crackess_{prec}_{p}pt"]
+    if "bf16" in precisions:
+        for p in (0, 4):
+            out[f"bf16_over_fp32_{p}pt"] = best[f"crackess_fp32_{p}pt"] / best[f"crackess_bf16_{p}pt"]
+    return out
+
+
 def _active_tiles(pipe, boxes, hw) -> int:
     """How many native-scale tiles the eager pipeline encodes for ``boxes`` (all of them: ``None``)."""
     if pipe.core.seg_tile <= 0:
@@ -209,6 +262,8 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
                                              "batch": c["batch"], "agreement_rate": c["agreement_rate"]}
     if "sam" not in skip:
         rep["segmenter_over_sam_vit_b"] = _sam_ratio(cfg["sam_repeats"], 1, dev, sam_package, cfg["sam_size"])
+    if "survey" not in skip:
+        rep["survey"] = _survey_ratio(models, _survey_frames(cfg, data_root), cfg["survey_rounds"])
     if "boxes" not in skip:
         rep["boxes"] = _box_counts(models, frame, gt, cfg["box_counts"], cfg["repeats"], cfg["warmup"], dev)
     rep["machine"] = describe_machine(dev)
@@ -249,6 +304,22 @@ def table(rep: dict) -> str:
         parts = ", ".join(f"{k} box(es) {v['median_s']:.2f} s ({tiles.get(k, '?')} tiles)" for k, v in b["times"].items())
         lines.append(f"  pipeline time by boxes ({b['frame_hw'][0]}x{b['frame_hw'][1]}): {parts}; "
                      f"{b['per_tile_s']:.3f} s per extra tile")
+    if "survey" in rep:
+        sv = rep["survey"]
+        sp, tg = sv["s_per_frame"], sv["targets"]
+        lines.append(f"  survey frame {sv['frame_hw'][0]}x{sv['frame_hw'][1]}, self-prompted (min of {sv['rounds']} "
+                     f"rounds, {sv['frames']} frames):")
+        for prec in ("fp32", "bf16"):
+            if f"unet_vgg16_{prec}" not in sp:
+                continue
+            parts = [f"UNet-VGG16 {sp[f'unet_vgg16_{prec}']:.2f} s"]
+            for p in (0, 4):
+                r = sv[f"speed_over_unet_vgg16_{prec}_{p}pt"]
+                parts.append(f"{p} points {sp[f'crackess_{prec}_{p}pt']:.3f} s = {r:.1f}x (target {tg[prec][str(p)]:g}x)")
+            lines.append(f"    {prec}: " + "; ".join(parts))
+        if "bf16_over_fp32_0pt" in sv:
+            lines.append(f"    bf16 / fp32 end to end: {sv['bf16_over_fp32_0pt']:.2f}x at 0 points, "
+                         f"{sv['bf16_over_fp32_4pt']:.2f}x at 4 (target {tg['bf16_over_fp32']:g}x)")
     return "\n".join(lines)
 
 

@@ -11,6 +11,7 @@ Coordinate frame of every output: pixels of the network input tensor
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from dataclasses import dataclass, field
@@ -23,6 +24,7 @@ from torch import nn
 
 from ..errors import CheckpointError, CheckpointMismatchError, InputError
 from ..checkpoints import load_state_dict_checked
+from ..layers.common import conv_with, fold_bn, to_channels_last
 from .checkpoint import read_detector_file
 
 REG_MAX = 16
@@ -76,7 +78,8 @@ class Conv(nn.Module):
     def __init__(self, c_in: int, c_out: int, k: int = 1, s: int = 1):
         super().__init__()
         self.conv = nn.Conv2d(c_in, c_out, k, s, k // 2, bias=False)
-        self.bn = nn.BatchNorm2d(c_out, eps=BN_EPS, momentum=BN_MOMENTUM)
+        # an Identity once folded into the convolution (YOLOv8.inference_copy)
+        self.bn: nn.Module = nn.BatchNorm2d(c_out, eps=BN_EPS, momentum=BN_MOMENTUM)
         self.act = nn.SiLU()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -373,6 +376,23 @@ class YOLOv8(nn.Module):
         if self.training:
             return out
         return self.detect.decode(out)
+
+    @torch.no_grad()
+    def inference_copy(self) -> "YOLOv8":
+        """An eval-mode copy for inference: each convolution's BatchNorm folded into its weights and
+        bias, and the weights channels-last (oneDNN's fast layout).
+
+        Same outputs up to float rounding (about 1e-3 input pixels on boxes, 1e-5 on scores) in
+        about half the time on a CPU (``crackess bench speed``). The copy cannot be trained (its
+        BatchNorms are gone) and its state dict has other keys; this module is left as it is.
+        """
+        model = copy.deepcopy(self).eval()
+        for m in model.modules():
+            if isinstance(m, Conv) and isinstance(m.bn, nn.BatchNorm2d):
+                w, b = fold_bn(m.conv.weight, m.conv.bias, m.bn)
+                m.conv = conv_with(m.conv, w, b)
+                m.bn = nn.Identity()
+        return to_channels_last(model)
 
     @staticmethod
     def _check_input(x: torch.Tensor) -> None:

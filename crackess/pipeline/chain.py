@@ -120,7 +120,8 @@ class Pipeline:
         self.device = check_device(cfg.device)
         check_precision(cfg.precision, self.device)
         # The caller's modules stay as they are (training mode, adapters, device, layout); the
-        # pipeline runs inference copies: LoRA merged and conv+BN folded (`EdgeSAM.inference_copy`),
+        # pipeline runs inference copies: LoRA merged and conv+BN folded (`EdgeSAM.inference_copy`,
+        # `YOLOv8.inference_copy`),
         # the head's BatchNorm folded (`HRMaskHead.fused`; at full crop resolution it was a
         # seventh of the time of a 16-box frame).
         self.segmenter, self.hr_head = segmenter, hr_head
@@ -150,7 +151,16 @@ class Pipeline:
         post = YOLOv8Postprocess(cfg.conf, cfg.iou, cfg.max_boxes) if self.detector is not None else None
         md = cfg.max_downscale
         seg_tile = 0 if md is None else max(32, int(round(segmenter.img_size * md)))
-        self.core = PipelineCore(infer, self.refiner, self.detector, post, imgsz, det_tile=int(cfg.det_tile or 0),
+        # BatchNorm folded and channels-last weights: the sliced detector runs about twice as fast
+        det_infer = self.detector.inference_copy() if self.detector is not None else None
+        if cfg.precision == "bf16":
+            # weights stored in bf16, not cast on every call under autocast alone: where the CPU
+            # computes bf16 natively, the convolutions and matmuls then run at its bf16 rate
+            infer.to(torch.bfloat16)
+            for m in (hr_infer, det_infer):
+                if m is not None:
+                    m.to(torch.bfloat16)
+        self.core = PipelineCore(infer, self.refiner, det_infer, post, imgsz, det_tile=int(cfg.det_tile or 0),
                                  seg_tile=seg_tile, hr_head=hr_infer, precision=cfg.precision,
                                  keep_initial=cfg.initial_mask, fuse_boxes=cfg.fuse_boxes)
 

@@ -79,10 +79,10 @@ class PipelineConfig:
         cmrm_engine: the code that extracts CMRM's points: ``"auto"`` (OpenCV on a CPU, the
             batched tensor code on CUDA; an exported graph always holds the tensor code),
             ``"tensor"`` or ``"opencv"``. Both give the same points (:mod:`crackess.refine.engines`).
-        precision: ``"fp32"`` or ``"bf16"``: the segmenter under bf16, about twice as fast on
-            CPUs with AVX512-BF16/AMX and on recent GPUs; refused where the hardware lacks native
-            bf16 (:mod:`crackess.pipeline.precision`). The detector and CMRM's point extraction
-            stay fp32.
+        precision: ``"fp32"`` or ``"bf16"``: the detector and the segmenter with bf16 weights
+            under bf16 autocast, about 1.25-1.5x as fast end to end on CPUs with AVX512-BF16/AMX;
+            refused where the hardware lacks native bf16 (:mod:`crackess.pipeline.precision`).
+            CMRM's point extraction and the thresholds stay fp32.
         initial_mask: fill ``result.initial_mask`` with the mask before CMRM. With CMRM and the
             high-resolution head that costs one more head pass per tile; ``False`` skips it, and
             ``initial_mask`` is then the final mask (as from the exported graph).

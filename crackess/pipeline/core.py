@@ -108,7 +108,8 @@ class PipelineCore(nn.Module):
         detector: a YOLOv8, or ``None`` when boxes always come from the caller.
         postprocess: the detector's fixed-``K`` NMS.
         det_imgsz: the detector's letterbox size.
-        precision: ``"fp32"`` or ``"bf16"``: the segmenter's autocast in eager calls
+        precision: ``"fp32"`` or ``"bf16"``: the autocast of the detector and the segmenter in eager
+            calls, whose weights the pipeline stores in bf16
             (:mod:`crackess.pipeline.precision`; checked by :class:`~crackess.Pipeline`).
         dynamic_tiles: traced graphs segment only the tiles that hold a box (a data-dependent
             batch, NonZero); ``False`` runs every tile of the grid (static shapes throughout).
@@ -163,7 +164,8 @@ class PipelineCore(nn.Module):
             return self.detect_sliced(image)
         detector, post = self._detector()
         lb = self.letterbox((int(image.shape[-2]), int(image.shape[-1])))
-        raw = detector(letterbox_tensor(image, lb))
+        with autocast(self.precision, image.device):
+            raw = detector(letterbox_tensor(image, lb).contiguous(memory_format=torch.channels_last))
         boxes, scores, _, num, _ = post.tensors(raw.float())
         k = scores.shape[1]
         valid = torch.arange(k, device=scores.device) < num[0]
@@ -184,11 +186,14 @@ class PipelineCore(nn.Module):
         ph, pw = max(0, t - h), max(0, t - w)
         x = F.pad(image, (0, pw, 0, ph), value=float(PAD_VALUE)) if (ph or pw) else image
         tiles = frame_tiles((h + ph, w + pw), t, round(0.2 * t))
+        # channels-last, the layout of the detector's weights: oneDNN then skips a reorder per conv
         crops = torch.cat([x[..., y0:y1, x0:x1] for x0, y0, x1, y1 in tiles], 0)     # (N, 3, t, t)
+        crops = crops.contiguous(memory_format=torch.channels_last)
         if t != d:
             crops = F.interpolate(crops, size=(d, d), mode="bilinear", align_corners=False)
         detector, post = self._detector()
-        raw = detector(crops / 255.0).float()                                         # (N, 4 + nc, A)
+        with autocast(self.precision, image.device):
+            raw = detector(crops / 255.0).float()                                     # (N, 4 + nc, A)
         g = t / d
         off = torch.tensor([[x0, y0] for x0, y0, _, _ in tiles], dtype=raw.dtype, device=raw.device)
         xy = raw[:, 0:2] * g + off[:, :, None]

@@ -1,11 +1,16 @@
-"""Numeric precision of the segmenter in eager calls: fp32, or bf16 where the hardware has it.
+"""Numeric precision of the models in eager calls: fp32, or bf16 where the hardware has it.
 
-``precision="bf16"`` runs the segmenter (image encoder, prompt encoder and
-mask decoder, high-resolution head) under ``torch.autocast`` with bfloat16:
-convolutions and matrix products in bf16, reductions and norms in fp32. The
-detector, CMRM's point extraction, the paste-back and the thresholds stay in
-fp32, and every mask leaves the segmenter as fp32. Exported graphs are
-always fp32 (ONNX Runtime and TensorRT choose their own precision).
+``precision="bf16"`` stores the inference copies' weights in bfloat16 (the
+detector, with its BatchNorms folded, the image encoder, prompt encoder and
+mask decoder, and the high-resolution head; the caller's own modules stay
+fp32) and runs the detector and the segmenter under ``torch.autocast`` with
+bfloat16: convolutions and matrix products in bf16, reductions and norms in
+fp32. Stored weights matter: under autocast alone every call casts every
+weight again, and the encoder gains a fraction of what it gains from bf16
+weights (measured on the encoder: 1.0-1.2x under autocast alone, 3.1x with bf16 weights). CMRM's point
+extraction (integer work), the paste-back and the thresholds stay fp32, and
+every mask leaves the segmenter as fp32. Exported graphs are always fp32
+(ONNX Runtime and TensorRT choose their own precision).
 
 bf16 pays only on hardware that computes it natively: x86 CPUs with
 AVX512-BF16 or AMX-BF16 (Intel Cooper Lake, Sapphire Rapids and later; AMD

@@ -86,6 +86,23 @@ def test_speed_quick(tmp_path, data_dir, restore_threads):
     assert set(b["times"]) == set(b["active_tiles"]) == {"1", "4"}
     assert 1 <= b["active_tiles"]["1"] <= b["active_tiles"]["4"] <= b["grid_tiles"]
     assert b["ratio"] == b["times"]["4"]["median_s"] / b["times"]["1"]["median_s"]
+    sv = rep["survey"]
+    assert sv["frame_hw"] == [135, 240] and sv["targets"]["fp32"] == {"0": 14.0, "4": 10.0}
+    sp = sv["s_per_frame"]
+    for p in (0, 4):
+        assert sv[f"speed_over_unet_vgg16_fp32_{p}pt"] == sp["unet_vgg16_fp32"] / sp[f"crackess_fp32_{p}pt"] > 0
+    assert ("bf16_over_fp32_0pt" in sv) == ("unet_vgg16_bf16" in sp)
+
+
+def test_the_peer_network_keeps_the_frame_size():
+    import torch
+
+    from benchmarks.harness.peers import UNetVGG16
+
+    with torch.no_grad():
+        y = UNetVGG16(f=4).eval()(torch.zeros(1, 3, 64, 96))
+    assert tuple(y.shape) == (1, 1, 64, 96)
+    assert sum(m.out_channels == 512 for m in UNetVGG16().encoder.modules() if isinstance(m, torch.nn.Conv2d)) == 6
 
 
 def test_efficiency_quick(tmp_path, restore_threads):

@@ -118,3 +118,17 @@ def test_bad_input_types(ref_model):
         YOLOv8("q")
     with pytest.raises(InputError, match="nc"):
         YOLOv8("n", 0)
+
+
+def test_the_inference_copy_folds_batchnorm_and_keeps_the_outputs(ref_model, parity, one_thread):
+    fast = ref_model.inference_copy()
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in ref_model.modules()) == 57      # the original kept
+    assert fast.model[0].conv.weight.is_contiguous(memory_format=torch.channels_last)
+    x = torch.rand(2, 3, 160, 224, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        a, b = ref_model.eval()(x), fast(x)
+        c = fast(x.contiguous(memory_format=torch.channels_last))
+    assert a.shape == b.shape and torch.allclose(b, c, atol=1e-4)
+    assert float((a[:, :4] - b[:, :4]).abs().max()) < 1e-2          # box coordinates, input pixels
+    assert float((a[:, 4:] - b[:, 4:]).abs().max()) < 1e-4          # class scores

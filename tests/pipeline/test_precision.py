@@ -84,3 +84,20 @@ def test_export_refuses_bf16(tmp_path, capsys):
                "--segmenter", str(seg_path), "--precision", "bf16", "--points", "0"])
     assert rc != 0 and not (tmp_path / "g.onnx").exists()
     assert "exported graph is fp32" in capsys.readouterr().err
+
+
+def test_bf16_stores_the_inference_weights_in_bf16_and_leaves_the_callers_modules(seg):
+    if not prec.cpu_has_bf16():
+        pytest.skip("this CPU has no native bf16 (the refusal is tested above)")
+    from crackess.detect import YOLOv8
+
+    torch.manual_seed(0)
+    det = YOLOv8("n", nc=1).eval()
+    pipe = crackess.Pipeline(seg, det, points=2, precision="bf16", det_imgsz=128, max_downscale=None)
+    assert {p.dtype for p in pipe.core.segmenter.parameters()} == {torch.bfloat16}
+    assert {p.dtype for p in pipe.core.detector.parameters()} == {torch.bfloat16}
+    assert {p.dtype for p in seg.parameters()} == {p.dtype for p in det.parameters()} == {torch.float32}
+    img = (np.random.default_rng(0).random((96, 128, 3)) * 255).astype(np.uint8)
+    res = pipe(img)                                   # detector and segmenter both run on bf16 weights
+    assert res.mask.dtype == bool and res.mask.shape == (96, 128)
+    assert pipe.with_config(precision="fp32").core.detector.model[0].conv.weight.dtype == torch.float32
