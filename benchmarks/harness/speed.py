@@ -312,11 +312,11 @@ def table(rep: dict) -> str:
         for prec in ("fp32", "bf16"):
             if f"unet_vgg16_{prec}" not in sp:
                 continue
-            parts = [f"UNet-VGG16 {sp[f'unet_vgg16_{prec}']:.2f} s"]
+            row = [f"UNet-VGG16 {sp[f'unet_vgg16_{prec}']:.2f} s"]
             for p in (0, 4):
                 r = sv[f"speed_over_unet_vgg16_{prec}_{p}pt"]
-                parts.append(f"{p} points {sp[f'crackess_{prec}_{p}pt']:.3f} s = {r:.1f}x (target {tg[prec][str(p)]:g}x)")
-            lines.append(f"    {prec}: " + "; ".join(parts))
+                row.append(f"{p} points {sp[f'crackess_{prec}_{p}pt']:.3f} s = {r:.1f}x (target {tg[prec][str(p)]:g}x)")
+            lines.append(f"    {prec}: " + "; ".join(row))
         if "bf16_over_fp32_0pt" in sv:
             lines.append(f"    bf16 / fp32 end to end: {sv['bf16_over_fp32_0pt']:.2f}x at 0 points, "
                          f"{sv['bf16_over_fp32_4pt']:.2f}x at 4 (target {tg['bf16_over_fp32']:g}x)")

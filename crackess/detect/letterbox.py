@@ -49,10 +49,6 @@ class Letterbox:
         """Per-axis gain input/original (the 8.4 scale-back rule uses these, not ``scale``)."""
         return self.new_hw[1] / self.orig_hw[1], self.new_hw[0] / self.orig_hw[0]
 
-    @property
-    def pad_xy(self) -> tuple[int, int]:
-        return self.pad_left, self.pad_top
-
 
 def _target_hw(size: int | tuple[int, int]) -> tuple[int, int]:
     if isinstance(size, int) and not isinstance(size, bool):
