@@ -103,6 +103,9 @@ def add_variants_arguments(p: argparse.ArgumentParser) -> None:
                    help="CMRM negative-point clearances from M' to compare side by side (0: every point)")
     p.add_argument("--fuse-boxes", type=float, nargs="+", metavar="F",
                    help="box fusion thresholds to compare side by side (0: off; default: the pipeline's)")
+    p.add_argument("--det-tile", type=int, nargs="+", metavar="PX",
+                   help="sliced-detector tile sizes (original pixels) to compare side by side, for box recall "
+                        "against slice size (default: the weights' own; 0: the whole frame)")
 
 
 def add_oracle_arguments(p: argparse.ArgumentParser) -> None:

@@ -35,10 +35,11 @@ QUICK: dict[str, Any] = {"max_images": 3, "points": (0, 4)}
 def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detector"), max_images: int | None = None,
         quick: bool = False, random_weights: bool = False, threads: int = 2, data_root=None,
         progress: bool = True, fallback: str | None = None, layouts=("native",), thresholds=None,
-        weights_dir=None, precisions=("fp32",), confs=None, fuses=None, clearances=None) -> dict:
+        weights_dir=None, precisions=("fp32",), confs=None, fuses=None, clearances=None, det_tiles=None) -> dict:
     """``thresholds``: mask thresholds (logits) to run side by side (default: the weights' own);
     ``weights_dir``: a packed weights folder instead of the shipped one; ``precisions``: segmenter
-    precisions (``"fp32"``, ``"bf16"``) to run side by side."""
+    precisions (``"fp32"``, ``"bf16"``) to run side by side; ``det_tiles``: sliced-detector tile sizes
+    (original pixels; default the weights' own) to run side by side, for box recall against slice size."""
     cfg = dict(QUICK if quick else FULL)
     points = tuple(points or cfg["points"])
     max_images = max_images if max_images is not None else cfg["max_images"]
@@ -58,10 +59,11 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
     confs = tuple(confs) if confs else (models[5],)
     fuses = tuple(fuses) if fuses else (PipelineConfig().fuse_boxes,)
     clearances = tuple(clearances) if clearances else (PipelineConfig().neg_clearance,)
-    runs = [(pr, lay, src, p, thr, cf, fu, nc) for pr in precisions for lay in layouts for thr in thresholds
-            for cf in confs for fu in fuses for nc in clearances for src in prompts for p in points]
-    for pr, lay, src, p, thr, cf, fu, nc in runs:
-        kw: dict[str, Any] = {"max_downscale": None, "det_tile": 0} if lay == "paper" else {}
+    tiles = tuple(det_tiles) if det_tiles else (models[7],)
+    runs = [(pr, lay, src, p, thr, cf, fu, nc, dt) for pr in precisions for lay in layouts for thr in thresholds
+            for cf in confs for fu in fuses for nc in clearances for dt in tiles for src in prompts for p in points]
+    for pr, lay, src, p, thr, cf, fu, nc, dt in runs:
+        kw: dict[str, Any] = {"max_downscale": None, "det_tile": 0} if lay == "paper" else {"det_tile": dt}
         kw.update(conf=cf, fuse_boxes=fu, neg_clearance=nc)
         pipe = make_pipeline(models, p, fallback=fallback, mask_threshold=thr, precision=pr, **kw)
         met = SegMetrics()
@@ -102,8 +104,11 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
             key = f"f{fu:g}/{key}"
         if len(clearances) > 1:
             key = f"n{nc}/{key}"
+        if len(tiles) > 1:
+            key = f"d{dt}/{key}"
         results[key] = {"layout": lay, "prompts": src, "points": p, "mask_threshold": float(thr), "images": n,
                         "conf": float(cf), "fuse_boxes": float(fu), "neg_clearance": int(nc),
+                        "det_tile": int(pipe.config.det_tile or 0),
                         "boxes": boxes_used,
                         "fps": n / elapsed if elapsed > 0 else float("inf"),
                         "stage_s": {k: v / max(n, 1) for k, v in stages.items()},
@@ -160,6 +165,7 @@ def table(report: dict) -> str:
         rows.append([v.get("layout", "paper"), v.get("dtype", "fp32"),
                      f"{v.get('mask_threshold', report.get('mask_threshold', 0.0)):g}",
                      f"{v.get('conf', float('nan')):g}", f"{v.get('fuse_boxes', 0.0):g}", v.get("neg_clearance", 0),
+                     v.get("det_tile", "?"),
                      v["prompts"], v["points"], v["images"], v["boxes"], f"{v.get('precision_per_image', float('nan')):.4f}",
                      f"{v.get('recall_per_image', float('nan')):.4f}", f"{v.get('iou_per_image', float('nan')):.4f}",
                      f"{v.get('dice_per_image', float('nan')):.4f}", f"{v.get('dice_pooled', float('nan')):.4f}",
@@ -172,7 +178,7 @@ def table(report: dict) -> str:
                      f"{v['fps']:.3f}", " ".join(f"{k} {t:.2f}" for k, t in v.get("stage_s", {}).items())])
     head = (f"variants on {report['data']} ({report['weights']} weights, segmenter {report['img_size']} px, "
             f"{report['threads']} threads)")
-    return head + "\n" + format_table(["layout", "dtype", "thr", "conf", "fuse", "clear", "prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
+    return head + "\n" + format_table(["layout", "dtype", "thr", "conf", "fuse", "clear", "det tile", "prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
                                        "comp. recall", "width ratio", "Dice (crack frames)", "box recall",
                                        "boxes/crack", "false boxes", "free frames w/ cracks", "+pts on crack",
                                        "-pts near crack", "FPS",
@@ -194,7 +200,7 @@ def run_from_args(args) -> int:
     rep = run(args.data, args.points, args.prompts, args.max_images, args.quick, args.random_weights, args.threads,
               args.data_root, progress=not args.no_progress, fallback=args.fallback, layouts=tuple(args.layout),
               thresholds=args.mask_threshold, weights_dir=args.weights, precisions=tuple(args.precision),
-              confs=args.conf, fuses=args.fuse_boxes, clearances=args.neg_clearance)
+              confs=args.conf, fuses=args.fuse_boxes, clearances=args.neg_clearance, det_tiles=args.det_tile)
     return finish(args, rep, table, plot)
 
 

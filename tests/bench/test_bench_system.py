@@ -32,6 +32,17 @@ def test_variants_quick(tmp_path, data_dir, restore_threads):
         assert v["images"] == 2 and 0 <= v["dice_per_image"] <= 1 and v["fps"] > 0
 
 
+def test_variants_detector_tiles_side_by_side(tmp_path, data_dir, restore_threads):
+    out = tmp_path / "tiles.json"
+    assert main(["bench", "variants", "--quick", "--random-weights", "--threads", "1", "--max-images", "1",
+                 "--prompts", "detector", "--points", "0", "--det-tile", "0", "64", "--data-root", str(data_dir),
+                 "--json", str(out), "--no-progress"]) == 0
+    rep = _report(out)
+    assert set(rep["variants"]) == {"d0/detector/0", "d64/detector/0"}
+    assert [rep["variants"][k]["det_tile"] for k in ("d0/detector/0", "d64/detector/0")] == [0, 64]
+    assert all(0 <= v["box_recall"] <= 1 or v["box_recall"] != v["box_recall"] for v in rep["variants"].values())
+
+
 def test_variants_layouts_and_thin_crack_columns(tmp_path, data_dir, restore_threads):
     """Both layouts side by side on a full 1920 x 1080 frame, with the width ratio, component recall and
     per-stage times in every row."""
