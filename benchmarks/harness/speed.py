@@ -54,7 +54,8 @@ QUICK: dict[str, Any] = {"images": 2, "repeats": 1, "warmup": 1, "graph_hw": (19
                          "sam_repeats": 1, "sam_size": 256, "ort_points": (0,), "ort_repeats": 1, "ort_warmup": 1,
                          "ort_real": False, "survey_frames": 1, "survey_rounds": 1, "survey_hw": (135, 240)}
 # What the frame-rate work aims at (speed over UNet-VGG16 on a 1920 x 1080 frame, 2 threads).
-SURVEY_TARGETS = {"fp32": {0: 14.0, 4: 10.0}, "bf16": {0: 20.0, 4: 14.0}, "bf16_over_fp32": 1.8}
+SURVEY_TARGETS: dict[str, Any] = {"fp32": {"0": 14.0, "4": 10.0}, "bf16": {"0": 20.0, "4": 14.0},
+                                  "bf16_over_fp32": 1.8}
 
 
 def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
@@ -201,9 +202,7 @@ def _survey_ratio(models, frames: list[np.ndarray], rounds: int) -> dict:
             fn()
             best[k] = min(best[k], (time.perf_counter() - t) / n)
     out: dict[str, Any] = {"frame_hw": list(frames[0].shape[:2]), "frames": len(frames), "rounds": rounds,
-                           "s_per_frame": best, "targets": {k: (v if not isinstance(v, dict) else
-                                                                {str(p): t for p, t in v.items()})
-                                                            for k, v in SURVEY_TARGETS.items()}}
+                           "s_per_frame": best, "targets": SURVEY_TARGETS}
     for prec in precisions:
         for p in (0, 4):
             out[f"speed_over_unet_vgg16_{prec}_{p}pt"] = best[f"unet_vgg16_{prec}"] / best[f"crackess_{prec}_{p}pt"]

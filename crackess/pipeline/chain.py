@@ -110,9 +110,7 @@ class Pipeline:
             raise InputError(f"config must be a PipelineConfig, got {type(config).__name__}")
         if points is not None:
             settings["points"] = points
-        unknown = sorted(set(settings) - set(PipelineConfig.field_names()))
-        if unknown:
-            raise InputError(f"unknown Pipeline setting(s) {unknown}; see crackess.PipelineConfig for the settings")
+        _check_setting_names(settings)
         cfg = replace(config or PipelineConfig(), **settings)
         self._requested = cfg           # before the open choices are made: with_config starts from it
         if hr_head is not None and not isinstance(hr_head, HRMaskHead):
@@ -198,9 +196,7 @@ class Pipeline:
             >>> pipe.with_config(points=0, conf=0.3).config.points
             0
         """
-        unknown = sorted(set(changes) - set(PipelineConfig.field_names()))
-        if unknown:
-            raise InputError(f"unknown Pipeline setting(s) {unknown}; see crackess.PipelineConfig for the settings")
+        _check_setting_names(changes)
         return type(self)(self.segmenter, self.detector, self.kernel_head, config=replace(self._requested, **changes),
                           hr_head=self.hr_head)
 
@@ -383,6 +379,12 @@ class Pipeline:
     def _measure(self, mask: np.ndarray, mm_per_px) -> list[Crack]:
         return measure_mask(mask, mm_per_px, min_area=self.config.min_crack_area, merge_gap=self.config.merge_gap)
 
+
+
+def _check_setting_names(names) -> None:
+    unknown = sorted(set(names) - set(PipelineConfig.field_names()))
+    if unknown:
+        raise InputError(f"unknown Pipeline setting(s) {unknown}; see crackess.PipelineConfig for the settings")
 
 
 def _setting(name: str) -> property:

@@ -15,6 +15,11 @@ FAR = float(2 ** 20)
 EXACT_FLOAT = float(2 ** 24)
 
 
+def as_bool(m: torch.Tensor) -> torch.Tensor:
+    """A mask as bool: bool kept, floats crack where > 0.5."""
+    return m if m.dtype == torch.bool else m > 0.5
+
+
 def shift_fill(x: torch.Tensor, step: int, dim: int, fill: float) -> torch.Tensor:
     """``x`` moved by ``step`` along ``dim`` (positive: y[p] = x[p - step]); ``fill`` enters.
 
@@ -80,5 +85,5 @@ def pow2_above(n: int) -> float:
     return float(2 ** int(n).bit_length())
 
 
-__all__ = ["FAR", "EXACT_FLOAT", "shift_fill", "positions", "nearest_background", "run_lengths_dir",
+__all__ = ["as_bool", "FAR", "EXACT_FLOAT", "shift_fill", "positions", "nearest_background", "run_lengths_dir",
            "run_lengths", "pow2_above"]

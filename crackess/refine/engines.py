@@ -34,7 +34,8 @@ from ..errors import InputError
 from .candidates import DEFAULT_SLICES, slice_candidates, slice_points_cv
 from .components import DEFAULT_MIN_AREA, component_rects_cv, component_table
 from .erosion import KERNEL_SIZES, erode_ellipse_cv, erode_for_kernel
-from .prompts import CMRMPrompts, as_bool, check_cmrm_points, check_prompt_inputs
+from ._scan import as_bool
+from .prompts import CMRMPrompts, check_cmrm_points, check_prompt_inputs
 from .selection import select_candidates, select_points
 
 ENGINES = ("auto", "tensor", "opencv")

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ._scan import FAR, nearest_background, positions, shift_fill
+from ._scan import FAR, as_bool, nearest_background, positions, shift_fill
 
 KERNEL_SIZES = tuple(range(3, 32, 2))  # the 15 odd sizes 3..31 (Eq. 6 with n = 15)
 
@@ -67,7 +67,7 @@ def horizontal_radius(fg: torch.Tensor) -> torch.Tensor:
     background pixel on either side, minus one, and a side without one is at least
     ``FAR`` away (so rows without background get at least ``FAR - 1``, whatever the width).
     """
-    fg = fg > 0.5 if fg.dtype != torch.bool else fg
+    fg = as_bool(fg)
     width = fg.shape[-1]
     pos = positions(fg, -1)
     left = pos - nearest_background(fg, -1, 1, -FAR)

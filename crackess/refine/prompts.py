@@ -49,9 +49,4 @@ def check_prompt_inputs(m: torch.Tensor, m2: torch.Tensor, points: int) -> int:
     return POINTS_PER_SET[points]
 
 
-def as_bool(m: torch.Tensor) -> torch.Tensor:
-    """A mask as bool: bool kept, floats crack where > 0.5."""
-    return m if m.dtype == torch.bool else m > 0.5
-
-
-__all__ = ["POINTS_PER_SET", "CMRMPrompts", "check_cmrm_points", "check_prompt_inputs", "as_bool"]
+__all__ = ["POINTS_PER_SET", "CMRMPrompts", "check_cmrm_points", "check_prompt_inputs"]

@@ -12,7 +12,7 @@ from torch import nn
 from ..errors import CheckpointError, InputError
 from ..layers.common import to_channels_last
 from ..layers.lora import LORA_TARGETS, inject_conv_lora, lora_config, lora_layers, merge_conv_lora
-from ..checkpoints import ConfigField, atomic_save, int_in, load_module, make_checkpoint, one_of
+from ..checkpoints import ConfigField, atomic_save, int_in, is_bool, load_module, make_checkpoint, one_of
 from .image_encoder import RepViTImageEncoder
 from .mask_decoder import MaskDecoder
 from .prompt_encoder import PromptEncoder
@@ -32,7 +32,7 @@ def _lora_settings_ok(v: Any) -> bool:
         "rank": int_in(1, 1024),
         "alpha": lambda a: a is None or (isinstance(a, (int, float)) and not isinstance(a, bool) and abs(a) < 1e6),
         "targets": lambda t: isinstance(t, (list, tuple)) and all(isinstance(x, str) and x in LORA_TARGETS for x in t),
-        "train_bn": lambda b: isinstance(b, bool),
+        "train_bn": is_bool,
     }
     return isinstance(v, dict) and all(k in checks and checks[k](x) for k, x in v.items())
 
