@@ -216,10 +216,18 @@ def clear_negatives(prompts: CMRMPrompts, m2: torch.Tensor, clearance: int) -> C
     ``m2`` (``(B, 1, H, W)`` bool, the prompts' pixel frame) relabelled -1; a crop left with no
     point no longer refines. One step after any engine, so every engine keeps the same points."""
     b, _, h, w = m2.shape
-    near = F.max_pool2d(m2.float(), 2 * clearance + 1, stride=1, padding=clearance).reshape(b, h * w)
+    c = int(clearance)
+    # Only the (2c + 1)^2 windows around the points are read: a max-pool of the whole map (what the
+    # test compares against) costs B x H x W x (2c + 1)^2 and took 13 % of a 4-point frame on a CPU.
+    side = w + 2 * c
+    padded = F.pad(m2.float(), (c, c, c, c)).reshape(b, -1)                          # outside: no crack
     xy = prompts.points.long()
-    idx = xy[..., 1].clamp(0, h - 1) * w + xy[..., 0].clamp(0, w - 1)               # (B, P)
-    hit = torch.gather(near, 1, idx) > 0.5
+    x = xy[..., 0].clamp(0, w - 1)
+    y = xy[..., 1].clamp(0, h - 1)
+    off = torch.arange(2 * c + 1, device=m2.device)
+    win = (off[:, None] * side + off[None, :]).reshape(1, 1, -1)                     # window offsets
+    idx = (y * side + x)[..., None] + win                                            # (B, P, (2c+1)^2)
+    hit = torch.gather(padded, 1, idx.reshape(b, -1)).reshape(idx.shape).amax(-1) > 0.5
     labels = torch.where((prompts.labels == 0) & hit, torch.full_like(prompts.labels, -1), prompts.labels)
     return replace(prompts, labels=labels, refine=prompts.refine & (labels >= 0).any(1))
 

@@ -184,6 +184,30 @@ def test_negative_points_next_to_m_prime_are_dropped():
     assert clear_negatives(p, m2, 1).labels.tolist() == [[0, 0, 1, -1], [0, -1, -1, -1]]   # 2-3 px away: kept
 
 
+@pytest.mark.parametrize("clearance", [1, 3, 8])
+def test_clearance_windows_match_a_max_pool_of_the_whole_map(clearance):
+    import torch.nn.functional as F
+
+    from crackess.refine.prompts import CMRMPrompts
+    from crackess.refine.refiner import clear_negatives
+
+    g = torch.Generator().manual_seed(clearance)
+    b, h, w, n = 6, 40, 56, 8
+    m2 = torch.rand(b, 1, h, w, generator=g) > 0.97                      # sparse specks
+    pts = torch.stack([torch.randint(-3, w + 3, (b, n), generator=g),       # some outside the map: clamped
+                       torch.randint(-3, h + 3, (b, n), generator=g)], -1).float()
+    labels = torch.randint(-1, 2, (b, n), generator=g)
+    p = CMRMPrompts(points=pts, labels=labels, refine=torch.ones(b, dtype=torch.bool),
+                    diff=torch.zeros(b, h, w, dtype=torch.bool), inter=torch.zeros(b, h, w, dtype=torch.bool))
+    near = F.max_pool2d(m2.float(), 2 * clearance + 1, stride=1, padding=clearance).reshape(b, -1) > 0.5
+    xy = pts.long()
+    hit = torch.gather(near, 1, xy[..., 1].clamp(0, h - 1) * w + xy[..., 0].clamp(0, w - 1))
+    want = torch.where((labels == 0) & hit, -1, labels)
+    out = clear_negatives(p, m2, clearance)
+    assert torch.equal(out.labels, want) and bool(((labels == 0) & hit).any())
+    assert torch.equal(out.refine, (want >= 0).any(1))
+
+
 def test_neg_clearance_is_checked(seg):
     with pytest.raises(crackess.InputError, match="neg_clearance"):
         CrackMaskRefiner(seg, points=4, neg_clearance=-1)
