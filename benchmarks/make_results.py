@@ -126,7 +126,26 @@ def main(argv=None) -> int:
                      f"{b['per_tile_s']:.3f} s per extra tile" if "per_tile_s" in b else "")
             lines.append(f"| pipeline time by box count | {parts} | {b['frame_hw'][0]}x{b['frame_hw'][1]} frame, "
                          f"4 points, about {b['per_box_s']:.2f} s per extra box{extra} |")
+            if "jittered" in b:
+                j = b["jittered"]
+                lines.append(f"| {j['boxes']} boxes jittered around one crack over its box alone | **{j['ratio']:.2f}** | "
+                             f"{j['jittered']['median_s']:.2f} s vs {j['one_box']['median_s']:.2f} s, "
+                             f"{j['active_tiles']['jittered']} vs {j['active_tiles']['1']} tiles encoded |")
+        if "memory" in sp:
+            m = sp["memory"]
+            lines.append(f"| peak RSS, {m['frame_hw'][0]}x{m['frame_hw'][1]}, {m['points']} points | "
+                         f"**{m['peak_mib']:.0f} MiB** | fresh process; {m['after_load_mib']:.0f} MiB with the models "
+                         "loaded |")
         lines.append("")
+        if sp.get("targets"):
+            steal = sp.get("machine", {}).get("cpu_steal_fraction")
+            lines += ["Frame-rate targets, from the same run"
+                      + (f" (the hypervisor took {100 * steal:.0f} % of the CPU time meanwhile)" if steal is not None
+                         else "") + ":", "", "| target | measured | met |", "|---|---|---|"]
+            for t in sp["targets"]:
+                lines.append(f"| {t['name']} {'<=' if t['at_most'] else '>='} {t['target']:g} | {t['measured']:.3f} | "
+                             f"{'yes' if t['met'] else '**no**'} |")
+            lines.append("")
     cm = _load(folder, "cmrm")
     if cm:
         lines += ["## CMRM point extraction", "", f"Machine: {_machine(cm)}. Batch {cm['batch']} real crack crops of "

@@ -88,6 +88,59 @@ def time_call(fn: Callable[[], object], device: torch.device, repeats: int, warm
     return Timing(samples, warmup)
 
 
+def time_alternating(fns: dict[str, Callable[[], object]], device: torch.device, rounds: int,
+                     warmup: int = 1) -> dict[str, Timing]:
+    """Time several callables in turn: every one ``warmup`` times, then one call of each per round.
+
+    On a shared machine a slow spell then hits every callable about equally, where timing one
+    after the other would charge it to whichever ran during it. Compare the medians, or the
+    minima when the spells are long (each :class:`Timing` keeps every sample).
+    """
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    samples: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, fn in fns.items():
+            synchronize(device)
+            t0 = time.perf_counter()
+            fn()
+            synchronize(device)
+            samples[k].append(time.perf_counter() - t0)
+    return {k: Timing(v, warmup) for k, v in samples.items()}
+
+
+class StealMeter:
+    """The share of CPU time the hypervisor took from this machine since the meter was made, read
+    by :meth:`fraction` (the ``steal`` column of Linux's ``/proc/stat``; ``None`` where that file
+    is missing).
+
+    A virtual machine whose cores are shared with other guests runs every call slower, and
+    unevenly: ratios measured side by side stay meaningful, absolute times do not.
+    """
+
+    def __init__(self) -> None:
+        self._t0 = self._read()
+
+    @staticmethod
+    def _read() -> tuple[int, int] | None:
+        try:
+            with open("/proc/stat") as f:
+                fields = f.readline().split()
+        except OSError:
+            return None
+        if not fields or fields[0] != "cpu" or len(fields) < 9:
+            return None
+        ticks = [int(v) for v in fields[1:]]
+        return ticks[7], sum(ticks[:8])       # steal, and user..steal (guest time is inside user)
+
+    def fraction(self) -> float | None:
+        t1 = self._read()
+        if self._t0 is None or t1 is None or t1[1] <= self._t0[1]:
+            return None
+        return (t1[0] - self._t0[0]) / (t1[1] - self._t0[1])
+
+
 def fmt_ms(t: dict) -> str:
     """``median ± IQR/2`` in milliseconds, as the tables print it."""
     return f"{t['median_s'] * 1e3:9.2f} ± {t['iqr_s'] * 500:7.2f}"

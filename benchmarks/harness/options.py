@@ -106,6 +106,9 @@ def add_variants_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--det-tile", type=int, nargs="+", metavar="PX",
                    help="sliced-detector tile sizes (original pixels) to compare side by side, for box recall "
                         "against slice size (default: the weights' own; 0: the whole frame)")
+    p.add_argument("--det-overlap", type=float, nargs="+", metavar="SHARE",
+                   help="sliced-detector tile overlaps (shares of a tile, 0 to 0.75) to compare side by side, "
+                        "for box recall against overlap (default 0.2)")
 
 
 def add_oracle_arguments(p: argparse.ArgumentParser) -> None:
@@ -123,7 +126,7 @@ def add_speed_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-sam-package", action="store_true",
                    help="time crackess' own ViT-B even if the segment-anything package is installed")
     p.add_argument("--keep-graph", metavar="FILE", help="keep the exported graph here")
-    p.add_argument("--skip", nargs="+", choices=["cmrm", "ort", "reference", "sam", "boxes", "survey"])
+    p.add_argument("--skip", nargs="+", choices=["cmrm", "ort", "reference", "sam", "boxes", "survey", "memory"])
 
 
 def add_efficiency_arguments(p: argparse.ArgumentParser) -> None:

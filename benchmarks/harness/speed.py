@@ -4,20 +4,29 @@
   (the paper reports 0.43), ground-truth boxes, same images;
 * ``ort_over_eager_runs``: the exported single graph in onnxruntime over the
   eager PyTorch pipeline on the same frame (detector boxes), at 0 and 4
-  points, on a real 1920 x 1080 frame and the stitched 2000 x 3500 one;
+  points, on a real 1920 x 1080 frame and the stitched 2000 x 3500 one, in alternating
+  calls; both sides return the same :class:`~crackess.pipeline.result.CrackResult` (final
+  mask, boxes, points, measured cracks), so the eager pipeline runs with
+  ``initial_mask=False`` (the graph returns only the final mask);
   ``ort_over_eager`` is the stitched frame's 4-point row;
 * ``tensor_cmrm_over_reference`` and ``cmrm_engine_over_reference`` (the engine
   ``cmrm_engine="auto"`` runs on this device): from ``crackess bench cmrm``
   (point extraction only);
 * ``segmenter_over_sam_vit_b``: EdgeSAM (encoder + decoder, 1024 input) over
   SAM ViT-B with the same box prompts, random weights;
-* ``boxes``: pipeline time with 1, 4 and 16 boxes on one frame;
+* ``boxes``: pipeline time with 1, 4 and 16 boxes around separate cracks of one frame, and
+  with 16 boxes jittered around its first crack against that crack's box alone (alternating
+  calls);
+* ``memory``: peak resident memory of one stitched 2000 x 3500 frame end to end, 4 points,
+  in a fresh process (:mod:`.memory`);
 * ``survey``: self-prompted survey frames (``nha12d_dev``, 1920 x 1080) with the shipped
   defaults at 0 and 4 points, in fp32 and (where the CPU has it) bf16, against the network of the
   best published model there, UNet-VGG16 (:mod:`.peers`, channels-last, same precision), timed in
   alternating rounds (the minimum of the rounds); with the issue's targets beside the ratios.
 
-Each timing is the median of ``repeats`` calls after ``warmup`` calls.
+Each timing is the median of ``repeats`` calls after ``warmup`` calls. ``targets`` lists every
+target of the frame-rate work beside what this run measured (``met`` true or false), and
+``machine.cpu_steal_fraction`` how much CPU time the hypervisor took during the run.
 """
 
 from __future__ import annotations
@@ -31,7 +40,7 @@ import cv2
 import numpy as np
 import torch
 
-from crackess.data.boxes import gt_box_prompts
+from crackess.data.boxes import gt_box_prompts, jitter_boxes
 from crackess.data.datasets import open_dataset
 from crackess.errors import DataError
 from crackess.export.ort import OrtPipeline
@@ -42,7 +51,8 @@ from crackess.segment import EdgeSAM
 from crackess.pipeline.precision import cpu_has_bf16
 
 from .cmrm import run as cmrm_run
-from .common import check_json_path, describe_machine, fmt_ms, set_threads, time_call
+from . import memory
+from .common import StealMeter, check_json_path, describe_machine, fmt_ms, set_threads, time_alternating, time_call
 from .peers import unet_vgg16_runner
 from .system import bar_chart_png, build_models, finish, make_pipeline, stitched_frame
 from .vit_b import SamViTB, sam_package_encoder
@@ -56,6 +66,12 @@ QUICK: dict[str, Any] = {"images": 2, "repeats": 1, "warmup": 1, "graph_hw": (19
 # What the frame-rate work aims at (speed over UNet-VGG16 on a 1920 x 1080 frame, 2 threads).
 SURVEY_TARGETS: dict[str, Any] = {"fp32": {"0": 14.0, "4": 10.0}, "bf16": {"0": 20.0, "4": 14.0},
                                   "bf16_over_fp32": 1.8}
+# graph / eager at 0 and 4 points (at least), mask IoU (at least), 16 jittered boxes / 1 (at most),
+# peak RSS of a 2000 x 3500 frame in MB of 10**6 bytes (at most)
+GRAPH_TARGETS = {"0": 1.2, "4": 1.0, "mask_iou": 0.99}
+JITTER_TARGET = 1.3
+RSS_TARGET_MB = 1500.0
+JITTER_BOXES = 16
 
 
 def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
@@ -81,8 +97,9 @@ def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
 
 def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | None, points: int = 4,
                dynamic_tiles: bool = True) -> dict:
-    """ONNX Runtime on the exported single graph over the eager pipeline, same frame, detector boxes."""
-    pipe = make_pipeline(models, points)
+    """ONNX Runtime on the exported single graph over the eager pipeline, same frame, detector boxes,
+    the same outputs on both sides, in alternating calls."""
+    pipe = make_pipeline(models, points, initial_mask=False)
     h, w = frame.shape[:2]
     folder = tempfile.mkdtemp(prefix="crackess-bench-")
     path = keep_graph or os.path.join(folder, "pipeline.onnx")
@@ -90,8 +107,8 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
     rep = export_pipeline(pipe, path, h, w, dynamic_tiles=dynamic_tiles)
     export_s = time.perf_counter() - t0
     ort_pipe = OrtPipeline(path, threads=threads)
-    eager = time_call(lambda: pipe(frame), dev, repeats, warmup).to_dict()
-    ort = time_call(lambda: ort_pipe.run_raw(frame), dev, repeats, warmup).to_dict()
+    t = time_alternating({"eager": lambda: pipe(frame), "ort": lambda: ort_pipe(frame)}, dev, repeats, warmup)
+    eager, ort = t["eager"].to_dict(), t["ort"].to_dict()
     a, b = pipe(frame), ort_pipe(frame)
     u = (a.mask | b.mask).sum()
     iou = 1.0 if u == 0 else float((a.mask & b.mask).sum() / u)
@@ -102,7 +119,8 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
     return {"frame_hw": [h, w], "points": points, "tiles": "dynamic" if rep.dynamic_tiles else "static",
             "export_s": export_s, "graph_mb": rep.bytes / 1e6, "graph_nodes": rep.nodes,
             "max_boxes": rep.max_boxes, "boxes_found_eager": len(a.boxes), "boxes_found_ort": len(b.boxes),
-            "mask_iou_ort_vs_eager": iou, "eager": eager, "ort": ort, "ratio": eager["median_s"] / ort["median_s"]}
+            "mask_iou_ort_vs_eager": iou, "eager": eager, "ort": ort, "ratio": eager["median_s"] / ort["median_s"],
+            "ratio_of_minima": eager["min_s"] / ort["min_s"]}
 
 
 def _ort_frames(cfg, data_root, frame) -> list[tuple[str, np.ndarray]]:
@@ -143,7 +161,7 @@ def _sam_ratio(repeats, warmup, dev, use_package: bool, size: int = 1024) -> dic
 
 
 def _box_counts(models, frame, gt, counts, repeats, warmup, dev) -> dict:
-    pipe = make_pipeline(models, 4, max_boxes=max(counts))
+    pipe = make_pipeline(models, 4, max_boxes=max(*counts, JITTER_BOXES))
     boxes = gt_box_prompts(gt)
     rng = np.random.default_rng(0)
     h, w = frame.shape[:2]
@@ -161,13 +179,22 @@ def _box_counts(models, frame, gt, counts, repeats, warmup, dev) -> dict:
         tiles[str(k)] = _active_tiles(pipe, boxes[:k], (h, w))
     first, last = str(counts[0]), str(counts[-1])
     dt = out[last]["median_s"] - out[first]["median_s"]
+    # one crack, many overlapping prompts (a detector's duplicates): the cost should follow the
+    # area the boxes cover, which barely grows
+    one = np.reshape(boxes, (-1, 4))[:1]
+    jittered = np.concatenate([one, jitter_boxes(np.repeat(one, JITTER_BOXES - 1, 0), rng, image_size=(h, w))])
+    jt = time_alternating({"1": lambda: pipe(frame, boxes=one), "jittered": lambda: pipe(frame, boxes=jittered)},
+                          dev, repeats, warmup)
+    jit = {"boxes": JITTER_BOXES, "one_box": jt["1"].to_dict(), "jittered": jt["jittered"].to_dict(),
+           "active_tiles": {"1": _active_tiles(pipe, one, (h, w)), "jittered": _active_tiles(pipe, jittered, (h, w))}}
+    jit["ratio"] = jit["jittered"]["median_s"] / jit["one_box"]["median_s"]
     # the eager pipeline encodes only the tiles that hold part of a box, so its cost follows the
     # boxes' area: the time per extra tile says more than the time per extra box
     return {"frame_hw": [h, w], "times": out, "active_tiles": tiles, "grid_tiles": _active_tiles(pipe, None, (h, w)),
             "ratio": out[last]["median_s"] / out[first]["median_s"],
             "tile_ratio": tiles[last] / max(tiles[first], 1),
             "per_box_s": dt / max(counts[-1] - counts[0], 1),
-            "per_tile_s": dt / max(tiles[last] - tiles[first], 1)}
+            "per_tile_s": dt / max(tiles[last] - tiles[first], 1), "jittered": jit}
 
 
 def _survey_frames(cfg, data_root) -> list[np.ndarray]:
@@ -229,6 +256,7 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
     set_threads(threads)
     dev = torch.device("cpu")
     t_start = time.perf_counter()
+    steal = StealMeter()
     models = build_models(random_weights)
     ds = open_dataset(data, data_root=data_root)
     samples = [ds[i] for i in range(min(cfg["images"], len(ds)))]
@@ -265,9 +293,48 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
         rep["survey"] = _survey_ratio(models, _survey_frames(cfg, data_root), cfg["survey_rounds"])
     if "boxes" not in skip:
         rep["boxes"] = _box_counts(models, frame, gt, cfg["box_counts"], cfg["repeats"], cfg["warmup"], dev)
+    if "memory" not in skip:
+        m = memory.run(quick, random_weights, threads, points=(4,))
+        rep["memory"] = m["variants"]["4"]
+    rep["targets"] = targets(rep)
     rep["machine"] = describe_machine(dev)
+    rep["machine"]["cpu_steal_fraction"] = steal.fraction()
     rep["wall_s"] = time.perf_counter() - t_start
     return rep
+
+
+def targets(rep: dict) -> list[dict]:
+    """Every frame-rate target this report measured: ``{"name", "measured", "target", "at_most", "met"}``."""
+    out: list[dict] = []
+
+    def add(name: str, measured: float, target: float, at_most: bool = False) -> None:
+        met = measured <= target if at_most else measured >= target
+        out.append({"name": name, "measured": float(measured), "target": float(target), "at_most": at_most,
+                    "met": bool(met)})
+
+    sv = rep.get("survey")
+    if sv:
+        hw = "x".join(str(v) for v in sv["frame_hw"])
+        for prec in ("fp32", "bf16"):
+            for p in ("0", "4"):
+                key = f"speed_over_unet_vgg16_{prec}_{p}pt"
+                if key in sv:
+                    add(f"{hw} {prec}, {p} points: speed over UNet-VGG16", sv[key], sv["targets"][prec][p])
+        for p in ("0", "4"):
+            if f"bf16_over_fp32_{p}pt" in sv:
+                add(f"{hw} bf16 / fp32, {p} points", sv[f"bf16_over_fp32_{p}pt"], sv["targets"]["bf16_over_fp32"])
+    for o in rep.get("ort_over_eager_runs", []):
+        hw = f"{o['frame_hw'][0]}x{o['frame_hw'][1]}"
+        add(f"{hw} graph / eager, {o['points']} points", o["ratio"], GRAPH_TARGETS[str(o["points"])])
+        add(f"{hw} graph mask IoU, {o['points']} points", o["mask_iou_ort_vs_eager"], GRAPH_TARGETS["mask_iou"])
+    if "boxes" in rep and "jittered" in rep["boxes"]:
+        j = rep["boxes"]["jittered"]
+        add(f"{j['boxes']} jittered boxes / 1 box", j["ratio"], JITTER_TARGET, at_most=True)
+    if "memory" in rep:
+        m = rep["memory"]
+        add(f"peak RSS (MB), {m['frame_hw'][0]}x{m['frame_hw'][1]}, {m['points']} points",
+            m["peak_mib"] * 2 ** 20 / 1e6, RSS_TARGET_MB, at_most=True)
+    return out
 
 
 def table(rep: dict) -> str:
@@ -284,7 +351,9 @@ def table(rep: dict) -> str:
         lines.append(f"  ORT single graph / eager, {o['frame_hw'][0]}x{o['frame_hw'][1]}, {o.get('points', 4)} points: "
                      f"{o['ratio']:.3f}x  (eager {fmt_ms(o['eager'])} ms, ORT {fmt_ms(o['ort'])} ms, "
                      f"{o['boxes_found_eager']} boxes, {o.get('tiles', 'static')} tiles, export {o['export_s']:.0f} s, "
-                     f"{o['graph_mb']:.1f} MB, mask IoU {o['mask_iou_ort_vs_eager']:.4f})")
+                     f"{o['graph_mb']:.1f} MB, mask IoU {o['mask_iou_ort_vs_eager']:.4f}"
+                     + (f", ratio of the fastest calls {o['ratio_of_minima']:.3f}x" if "ratio_of_minima" in o else "")
+                     + ")")
     if "tensor_cmrm_over_reference" in rep:
         t = rep["tensor_cmrm_over_reference"]
         lines.append(f"  tensor CMRM / reference speed: {t['ratio']:.4f}x (batch {t['batch']}, "
@@ -303,6 +372,11 @@ def table(rep: dict) -> str:
         parts = ", ".join(f"{k} box(es) {v['median_s']:.2f} s ({tiles.get(k, '?')} tiles)" for k, v in b["times"].items())
         lines.append(f"  pipeline time by boxes ({b['frame_hw'][0]}x{b['frame_hw'][1]}): {parts}; "
                      f"{b['per_tile_s']:.3f} s per extra tile")
+        if "jittered" in b:
+            j = b["jittered"]
+            lines.append(f"  {j['boxes']} boxes jittered around one crack / its box alone: {j['ratio']:.2f}x "
+                         f"({j['jittered']['median_s']:.2f} s vs {j['one_box']['median_s']:.2f} s, "
+                         f"{j['active_tiles']['jittered']} vs {j['active_tiles']['1']} tiles)")
     if "survey" in rep:
         sv = rep["survey"]
         sp, tg = sv["s_per_frame"], sv["targets"]
@@ -319,6 +393,19 @@ def table(rep: dict) -> str:
         if "bf16_over_fp32_0pt" in sv:
             lines.append(f"    bf16 / fp32 end to end: {sv['bf16_over_fp32_0pt']:.2f}x at 0 points, "
                          f"{sv['bf16_over_fp32_4pt']:.2f}x at 4 (target {tg['bf16_over_fp32']:g}x)")
+    if "memory" in rep:
+        m = rep["memory"]
+        lines.append(f"  peak RSS, {m['frame_hw'][0]}x{m['frame_hw'][1]}, {m['points']} points, fresh process: "
+                     f"{m['peak_mib']:.0f} MiB (models loaded: {m['after_load_mib']:.0f} MiB)")
+    if rep.get("targets"):
+        lines.append("  targets:")
+        for t in rep["targets"]:
+            sign = "<=" if t["at_most"] else ">="
+            lines.append(f"    {'met    ' if t['met'] else 'NOT met'}  {t['name']}: {t['measured']:.3f} "
+                         f"(target {sign} {t['target']:g})")
+    steal = rep.get("machine", {}).get("cpu_steal_fraction")
+    if steal is not None:
+        lines.append(f"  CPU time taken by the hypervisor during the run: {100 * steal:.0f} %")
     return "\n".join(lines)
 
 

@@ -43,6 +43,22 @@ def test_variants_detector_tiles_side_by_side(tmp_path, data_dir, restore_thread
     assert all(0 <= v["box_recall"] <= 1 or v["box_recall"] != v["box_recall"] for v in rep["variants"].values())
 
 
+def test_variants_detector_overlaps_side_by_side(tmp_path, data_dir, restore_threads, capsys):
+    out = tmp_path / "overlaps.json"
+    assert main(["bench", "variants", "--quick", "--random-weights", "--threads", "1", "--max-images", "1",
+                 "--prompts", "detector", "--points", "0", "--det-tile", "64", "--det-overlap", "0", "0.5",
+                 "--data-root", str(data_dir), "--json", str(out), "--no-progress"]) == 0
+    v = _report(out)["variants"]
+    assert set(v) == {"o0/detector/0", "o0.5/detector/0"}
+    assert [v[k]["det_overlap"] for k in ("o0/detector/0", "o0.5/detector/0")] == [0.0, 0.5]
+    assert 1 < v["o0/detector/0"]["det_tiles_per_frame"] < v["o0.5/detector/0"]["det_tiles_per_frame"]
+    capsys.readouterr()
+    assert main(["bench", "variants", "--quick", "--random-weights", "--max-images", "1", "--det-overlap", "0.9",
+                 "--data-root", str(data_dir), "--json", str(tmp_path / "bad.json"), "--no-progress"]) != 0
+    assert "det_overlap" in capsys.readouterr().err
+    assert not (tmp_path / "bad.json").exists()
+
+
 def test_variants_layouts_and_thin_crack_columns(tmp_path, data_dir, restore_threads):
     """Both layouts side by side on a full 1920 x 1080 frame, with the width ratio, component recall and
     per-stage times in every row."""
@@ -89,7 +105,7 @@ def test_oracle_quick(tmp_path, data_dir, restore_threads):
 def test_speed_quick(tmp_path, data_dir, restore_threads):
     out = tmp_path / "speed.json"
     assert main(["bench", "speed", "--quick", "--random-weights", "--threads", "1", "--skip", "ort", "reference",
-                 "--data-root", str(data_dir), "--json", str(out)]) == 0
+                 "memory", "--data-root", str(data_dir), "--json", str(out)]) == 0
     rep = _report(out)
     assert rep["cmrm4_over_none"]["ratio"] > 0 and rep["segmenter_over_sam_vit_b"]["ratio"] > 0
     assert rep["segmenter_over_sam_vit_b"]["params_vit_b_encoder"] > 80e6
@@ -103,6 +119,28 @@ def test_speed_quick(tmp_path, data_dir, restore_threads):
     for p in (0, 4):
         assert sv[f"speed_over_unet_vgg16_fp32_{p}pt"] == sp["unet_vgg16_fp32"] / sp[f"crackess_fp32_{p}pt"] > 0
     assert ("bf16_over_fp32_0pt" in sv) == ("unet_vgg16_bf16" in sp)
+    j = b["jittered"]
+    assert j["boxes"] == 16 and j["ratio"] == j["jittered"]["median_s"] / j["one_box"]["median_s"]
+    assert 1 <= j["active_tiles"]["1"] <= j["active_tiles"]["jittered"]
+    names = [t["name"] for t in rep["targets"]]
+    assert "16 jittered boxes / 1 box" in names and sum("speed over UNet-VGG16" in n for n in names) >= 2
+    steal = rep["machine"]["cpu_steal_fraction"]
+    assert steal is None or 0.0 <= steal <= 1.0
+
+
+def test_speed_targets_say_which_are_met():
+    from benchmarks.harness.speed import targets
+
+    rep = {"ort_over_eager_runs": [{"frame_hw": [1080, 1920], "points": 0, "ratio": 1.1, "mask_iou_ort_vs_eager": 1.0},
+                                   {"frame_hw": [1080, 1920], "points": 4, "ratio": 1.05,
+                                    "mask_iou_ort_vs_eager": 0.98}],
+           "boxes": {"jittered": {"boxes": 16, "ratio": 1.2}},
+           "memory": {"frame_hw": [2000, 3500], "points": 4, "peak_mib": 1500.0, "after_load_mib": 400.0}}
+    got = {t["name"]: t["met"] for t in targets(rep)}
+    assert got == {"1080x1920 graph / eager, 0 points": False, "1080x1920 graph mask IoU, 0 points": True,
+                   "1080x1920 graph / eager, 4 points": True, "1080x1920 graph mask IoU, 4 points": False,
+                   "16 jittered boxes / 1 box": True,
+                   "peak RSS (MB), 2000x3500, 4 points": False}            # 1500 MiB is 1573 MB
 
 
 def test_the_peer_network_keeps_the_frame_size():
