@@ -24,6 +24,7 @@ from crackess.metrics.segmentation import SegMetrics
 from crackess.metrics.thin import ThinCrackMetrics
 from crackess.pipeline.config import PipelineConfig
 from crackess.pipeline.precision import check_precision
+from crackess.pipeline.tiles import frame_tiles
 
 from .common import check_json_path, describe_machine, format_table, set_threads
 from .system import bar_chart_png, build_models, finish, make_pipeline
@@ -35,11 +36,13 @@ QUICK: dict[str, Any] = {"max_images": 3, "points": (0, 4)}
 def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detector"), max_images: int | None = None,
         quick: bool = False, random_weights: bool = False, threads: int = 2, data_root=None,
         progress: bool = True, fallback: str | None = None, layouts=("native",), thresholds=None,
-        weights_dir=None, precisions=("fp32",), confs=None, fuses=None, clearances=None, det_tiles=None) -> dict:
+        weights_dir=None, precisions=("fp32",), confs=None, fuses=None, clearances=None, det_tiles=None,
+        det_overlaps=None) -> dict:
     """``thresholds``: mask thresholds (logits) to run side by side (default: the weights' own);
     ``weights_dir``: a packed weights folder instead of the shipped one; ``precisions``: segmenter
     precisions (``"fp32"``, ``"bf16"``) to run side by side; ``det_tiles``: sliced-detector tile sizes
-    (original pixels; default the weights' own) to run side by side, for box recall against slice size."""
+    (original pixels; default the weights' own) to run side by side, for box recall against slice size;
+    ``det_overlaps``: their overlaps (shares of a tile; default :class:`PipelineConfig`'s)."""
     cfg = dict(QUICK if quick else FULL)
     points = tuple(points or cfg["points"])
     max_images = max_images if max_images is not None else cfg["max_images"]
@@ -60,10 +63,15 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
     fuses = tuple(fuses) if fuses else (PipelineConfig().fuse_boxes,)
     clearances = tuple(clearances) if clearances else (PipelineConfig().neg_clearance,)
     tiles = tuple(det_tiles) if det_tiles else (models[7],)
-    runs = [(pr, lay, src, p, thr, cf, fu, nc, dt) for pr in precisions for lay in layouts for thr in thresholds
-            for cf in confs for fu in fuses for nc in clearances for dt in tiles for src in prompts for p in points]
-    for pr, lay, src, p, thr, cf, fu, nc, dt in runs:
+    overlaps = tuple(det_overlaps) if det_overlaps else (PipelineConfig().det_overlap,)
+    for ov in overlaps:
+        PipelineConfig(det_overlap=ov)      # a bad value is refused before the first run
+    runs = [(pr, lay, src, p, thr, cf, fu, nc, dt, ov) for pr in precisions for lay in layouts for thr in thresholds
+            for cf in confs for fu in fuses for nc in clearances for dt in tiles for ov in overlaps for src in prompts
+            for p in points]
+    for pr, lay, src, p, thr, cf, fu, nc, dt, ov in runs:
         kw: dict[str, Any] = {"max_downscale": None, "det_tile": 0} if lay == "paper" else {"det_tile": dt}
+        kw["det_overlap"] = ov
         kw.update(conf=cf, fuse_boxes=fu, neg_clearance=nc)
         pipe = make_pipeline(models, p, fallback=fallback, mask_threshold=thr, precision=pr, **kw)
         met = SegMetrics()
@@ -106,9 +114,12 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
             key = f"n{nc}/{key}"
         if len(tiles) > 1:
             key = f"d{dt}/{key}"
+        if len(overlaps) > 1:
+            key = f"o{ov:g}/{key}"
         results[key] = {"layout": lay, "prompts": src, "points": p, "mask_threshold": float(thr), "images": n,
                         "conf": float(cf), "fuse_boxes": float(fu), "neg_clearance": int(nc),
-                        "det_tile": int(pipe.config.det_tile or 0),
+                        "det_tile": int(pipe.config.det_tile or 0), "det_overlap": float(ov),
+                        "det_tiles_per_frame": _det_tiles_per_frame(pipe, samples),
                         "boxes": boxes_used,
                         "fps": n / elapsed if elapsed > 0 else float("inf"),
                         "stage_s": {k: v / max(n, 1) for k, v in stages.items()},
@@ -159,13 +170,23 @@ def _flat(scores) -> dict[str, float]:
     return out
 
 
+def _det_tiles_per_frame(pipe, samples) -> int:
+    """Detector tiles of the first frame (all frames of a set share a size): the sliced detector's
+    batch, 1 without slicing."""
+    if not samples or not pipe.core.det_tile:
+        return 1
+    h, w = samples[0].image.shape[:2]
+    t = pipe.core.det_tile
+    return len(frame_tiles((max(h, t), max(w, t)), t, round(pipe.core.det_overlap * t)))
+
+
 def table(report: dict) -> str:
     rows = []
     for v in report["variants"].values():
         rows.append([v.get("layout", "paper"), v.get("dtype", "fp32"),
                      f"{v.get('mask_threshold', report.get('mask_threshold', 0.0)):g}",
                      f"{v.get('conf', float('nan')):g}", f"{v.get('fuse_boxes', 0.0):g}", v.get("neg_clearance", 0),
-                     v.get("det_tile", "?"),
+                     v.get("det_tile", "?"), f"{v.get('det_overlap', 0.2):g}",
                      v["prompts"], v["points"], v["images"], v["boxes"], f"{v.get('precision_per_image', float('nan')):.4f}",
                      f"{v.get('recall_per_image', float('nan')):.4f}", f"{v.get('iou_per_image', float('nan')):.4f}",
                      f"{v.get('dice_per_image', float('nan')):.4f}", f"{v.get('dice_pooled', float('nan')):.4f}",
@@ -178,7 +199,7 @@ def table(report: dict) -> str:
                      f"{v['fps']:.3f}", " ".join(f"{k} {t:.2f}" for k, t in v.get("stage_s", {}).items())])
     head = (f"variants on {report['data']} ({report['weights']} weights, segmenter {report['img_size']} px, "
             f"{report['threads']} threads)")
-    return head + "\n" + format_table(["layout", "dtype", "thr", "conf", "fuse", "clear", "det tile", "prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
+    return head + "\n" + format_table(["layout", "dtype", "thr", "conf", "fuse", "clear", "det tile", "overlap", "prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
                                        "comp. recall", "width ratio", "Dice (crack frames)", "box recall",
                                        "boxes/crack", "false boxes", "free frames w/ cracks", "+pts on crack",
                                        "-pts near crack", "FPS",
@@ -200,7 +221,8 @@ def run_from_args(args) -> int:
     rep = run(args.data, args.points, args.prompts, args.max_images, args.quick, args.random_weights, args.threads,
               args.data_root, progress=not args.no_progress, fallback=args.fallback, layouts=tuple(args.layout),
               thresholds=args.mask_threshold, weights_dir=args.weights, precisions=tuple(args.precision),
-              confs=args.conf, fuses=args.fuse_boxes, clearances=args.neg_clearance, det_tiles=args.det_tile)
+              confs=args.conf, fuses=args.fuse_boxes, clearances=args.neg_clearance, det_tiles=args.det_tile,
+              det_overlaps=args.det_overlap)
     return finish(args, rep, table, plot)
 
 

@@ -93,6 +93,7 @@ class Pipeline:
         fallback: str | None
         max_downscale: float | None
         det_tile: int | None
+        det_overlap: float
         mask_threshold: float
         cmrm_engine: str
         precision: str
@@ -159,7 +160,7 @@ class Pipeline:
                 if m is not None:
                     m.to(torch.bfloat16)
         self.core = PipelineCore(infer, self.refiner, det_infer, post, imgsz, det_tile=int(cfg.det_tile or 0),
-                                 seg_tile=seg_tile, hr_head=hr_infer, precision=cfg.precision,
+                                 det_overlap=float(cfg.det_overlap), seg_tile=seg_tile, hr_head=hr_infer, precision=cfg.precision,
                                  keep_initial=cfg.initial_mask, fuse_boxes=cfg.fuse_boxes)
 
     # ------------------------------------------------------------------ settings

@@ -74,6 +74,9 @@ class PipelineConfig:
             pixels (resized to its input) and their boxes are merged by NMS. ``None`` takes the
             detector file's ``tile`` (or its input size); 0 runs it once on the whole letterboxed
             frame.
+        det_overlap: share of ``det_tile`` that neighbouring detector tiles overlap (0 to 0.75;
+            default 0.2). More overlap puts more cracks whole inside some tile, at the cost of
+            more tiles (``crackess bench variants --det-overlap`` measures both).
         mask_threshold: a pixel is crack where its logit is above this (0: probability 0.5,
             SAM's rule). The shipped weights carry their own (``Pipeline.from_pretrained``).
         cmrm_engine: the code that extracts CMRM's points: ``"auto"`` (OpenCV on a CPU, the
@@ -113,6 +116,7 @@ class PipelineConfig:
     fallback: str | None = None
     max_downscale: float | None = 1.0
     det_tile: int | None = None
+    det_overlap: float = 0.2
     mask_threshold: float = 0.0
     cmrm_engine: str = "auto"
     precision: str = "fp32"
@@ -138,6 +142,9 @@ class PipelineConfig:
             raise InputError(f"max_downscale must be a number in [0.25, 16] or None, got {md!r}")
         if self.det_tile is not None:
             _int_in("det_tile (0: whole frame)", self.det_tile, 0, 8192)
+        ov = self.det_overlap
+        if isinstance(ov, bool) or not isinstance(ov, (int, float)) or not 0.0 <= ov <= 0.75:
+            raise InputError(f"det_overlap must be a number in [0, 0.75] (a share of det_tile), got {ov!r}")
         check_mask_threshold(self.mask_threshold)
         check_engine(self.cmrm_engine)
         if not isinstance(self.precision, str) or self.precision not in PRECISIONS:

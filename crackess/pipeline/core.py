@@ -122,7 +122,7 @@ class PipelineCore(nn.Module):
 
     def __init__(self, segmenter: EdgeSAM, refiner: CrackMaskRefiner, detector: nn.Module | None = None,
                  postprocess: YOLOv8Postprocess | None = None, det_imgsz: int = 640, det_tile: int = 0,
-                 seg_tile: int = 0, hr_head: nn.Module | None = None, tile_batch: int = 8,
+                 det_overlap: float = 0.2, seg_tile: int = 0, hr_head: nn.Module | None = None, tile_batch: int = 8,
                  precision: str = "fp32", dynamic_tiles: bool = True, keep_initial: bool = True,
                  fuse_boxes: float = 0.0):
         super().__init__()
@@ -136,6 +136,7 @@ class PipelineCore(nn.Module):
         self.postprocess = postprocess
         self.det_imgsz = int(det_imgsz)
         self.det_tile = int(det_tile)
+        self.det_overlap = float(det_overlap)
         self.seg_tile = int(seg_tile)
         self.hr_head = hr_head
         self.tile_batch = max(int(tile_batch), 1)
@@ -173,7 +174,7 @@ class PipelineCore(nn.Module):
         return boxes, scores[0], valid
 
     def detect_sliced(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Sliced detection: overlapping ``det_tile`` tiles (20 % overlap), each resized to the
+        """Sliced detection: overlapping ``det_tile`` tiles (``det_overlap`` of a tile), each resized to the
         detector's input, all in one batch; their raw predictions are moved to original pixels and
         merged by one NMS over every tile. Same outputs as :meth:`detect`.
 
@@ -185,7 +186,7 @@ class PipelineCore(nn.Module):
         t, d = self.det_tile, self.det_imgsz
         ph, pw = max(0, t - h), max(0, t - w)
         x = F.pad(image, (0, pw, 0, ph), value=float(PAD_VALUE)) if (ph or pw) else image
-        tiles = frame_tiles((h + ph, w + pw), t, round(0.2 * t))
+        tiles = frame_tiles((h + ph, w + pw), t, round(self.det_overlap * t))
         # channels-last, the layout of the detector's weights: oneDNN then skips a reorder per conv
         crops = torch.cat([x[..., y0:y1, x0:x1] for x0, y0, x1, y1 in tiles], 0)     # (N, 3, t, t)
         crops = crops.contiguous(memory_format=torch.channels_last)

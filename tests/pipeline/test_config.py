@@ -22,7 +22,7 @@ def seg():
 @pytest.mark.parametrize("field,value", [
     ("points", 3), ("max_boxes", 0), ("conf", 1.5), ("conf", float("nan")), ("iou", -0.1), ("det_imgsz", 8),
     ("paste_chunk", 0), ("min_crack_area", -1), ("merge_gap", 2.5), ("fallback", "nearest"),
-    ("max_downscale", 0.1), ("det_tile", -4), ("mask_threshold", 50.0), ("cmrm_engine", "cuda"),
+    ("max_downscale", 0.1), ("det_tile", -4), ("det_overlap", 0.9), ("det_overlap", True), ("mask_threshold", 50.0), ("cmrm_engine", "cuda"),
     ("initial_mask", "yes"), ("max_boxes", True),
 ])
 def test_every_field_is_checked_with_its_name(field, value):
@@ -71,6 +71,18 @@ def _run(pipe, size=64, boxes=None):
     return pipe(img, boxes=boxes)
 
 
+def _detector_batch(pipe, size):
+    """How many tiles the sliced detector runs on a ``size x size`` frame."""
+    seen = []
+    hook = pipe.core.detector.register_forward_pre_hook(lambda _m, args: seen.append(args[0].shape[0]))
+    try:
+        with torch.no_grad():
+            pipe.core.detect(torch.zeros(1, 3, size, size))
+    finally:
+        hook.remove()
+    return seen
+
+
 # field -> (another valid value, what shows that a pipeline runs with it)
 EFFECTS = {
     "points": (2, lambda p: p.refiner.points),
@@ -86,6 +98,7 @@ EFFECTS = {
     "fallback": ("recrop", lambda p: p.refiner.fallback),
     "max_downscale": (1.0, lambda p: p.core.seg_tile),
     "det_tile": (32, lambda p: p.core.det_tile),
+    "det_overlap": (0.5, lambda p: _detector_batch(p, 160)),
     "mask_threshold": (-19.0, lambda p: int(_run(p, boxes=[[0, 0, 63, 63]]).mask.sum())),
     "cmrm_engine": ("tensor", lambda p: p.active_cmrm_engine),
     "precision": ("bf16", lambda p: p.core.precision),
