@@ -187,11 +187,13 @@ class PipelineCore(nn.Module):
         ph, pw = max(0, t - h), max(0, t - w)
         x = F.pad(image, (0, pw, 0, ph), value=float(PAD_VALUE)) if (ph or pw) else image
         tiles = frame_tiles((h + ph, w + pw), t, round(self.det_overlap * t))
-        # channels-last, the layout of the detector's weights: oneDNN then skips a reorder per conv
         crops = torch.cat([x[..., y0:y1, x0:x1] for x0, y0, x1, y1 in tiles], 0)     # (N, 3, t, t)
-        crops = crops.contiguous(memory_format=torch.channels_last)
         if t != d:
+            # resized while the batch is still NCHW: PyTorch's bilinear kernel for 3-channel
+            # channels-last data takes about twice as long (measured on 18 tiles of 448 px)
             crops = F.interpolate(crops, size=(d, d), mode="bilinear", align_corners=False)
+        # channels-last, the layout of the detector's weights: oneDNN then skips a reorder per conv
+        crops = crops.contiguous(memory_format=torch.channels_last)
         detector, post = self._detector()
         with autocast(self.precision, image.device):
             raw = detector(crops / 255.0).float()                                     # (N, 4 + nc, A)
