@@ -3,7 +3,9 @@
 Runs in a fresh subprocess so the figure is not inflated by anything the
 caller loaded: it reports the peak RSS after importing and loading the
 models, and after one pipeline call on a stitched inspection frame, for
-each requested variant (``ru_maxrss``, Linux, in MiB).
+each requested variant (``VmHWM`` of ``/proc/self/status`` on Linux, else
+``ru_maxrss``; MiB). ``ru_maxrss`` alone is not enough: Linux keeps it across
+``exec``, so a probe started by a large process reported that process's peak.
 """
 
 from __future__ import annotations
@@ -29,7 +31,17 @@ import torch
 torch.set_num_threads(int(sys.argv[4]))
 from benchmarks.harness.system import build_models, make_pipeline, stitched_frame
 h, w, points, random_w = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[5] == "1"
-rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+def rss():
+    # VmHWM belongs to this process's own address space; ru_maxrss survives exec on Linux, so a
+    # probe started from a large process would report that process's peak instead
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 models = build_models(random_w)
 pipe = make_pipeline(models, points)
 frame, gt = stitched_frame(None, (h, w))

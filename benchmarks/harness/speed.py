@@ -5,7 +5,7 @@
 * ``ort_over_eager_runs``: the exported single graph in onnxruntime over the
   eager PyTorch pipeline on the same frame (detector boxes), at 0 and 4
   points, on a real 1920 x 1080 frame and the stitched 2000 x 3500 one, in alternating
-  calls; both sides return the same :class:`~crackess.pipeline.result.CrackResult` (final
+  calls (each timed call after an untimed one on the same side); both sides return the same :class:`~crackess.pipeline.result.CrackResult` (final
   mask, boxes, points, measured cracks), so the eager pipeline runs with
   ``initial_mask=False`` (the graph returns only the final mask);
   ``ort_over_eager`` is the stitched frame's 4-point row;
@@ -107,7 +107,8 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
     rep = export_pipeline(pipe, path, h, w, dynamic_tiles=dynamic_tiles)
     export_s = time.perf_counter() - t0
     ort_pipe = OrtPipeline(path, threads=threads)
-    t = time_alternating({"eager": lambda: pipe(frame), "ort": lambda: ort_pipe(frame)}, dev, repeats, warmup)
+    t = time_alternating({"eager": lambda: pipe(frame), "ort": lambda: ort_pipe(frame)}, dev, repeats, warmup,
+                         settle=1)
     eager, ort = t["eager"].to_dict(), t["ort"].to_dict()
     a, b = pipe(frame), ort_pipe(frame)
     u = (a.mask | b.mask).sum()

@@ -179,6 +179,21 @@ def test_memory_quick(tmp_path, restore_threads):
     assert v["peak_mib"] >= v["after_load_mib"] > 50
 
 
+def test_the_memory_probe_reports_its_own_peak_not_its_parents(restore_threads):
+    import resource
+
+    import numpy as np
+
+    from benchmarks.harness import memory
+
+    big = np.ones(2 ** 30, np.uint8)          # 1 GiB touched here, in the parent
+    parent = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    del big
+    (v,) = memory.run(quick=True, random_weights=True, threads=1)["variants"].values()
+    # a quick probe (random weights, 400 x 700, about 0.5 GiB) stays below a parent that held 1 GiB more
+    assert v["peak_mib"] < parent - 256, (v["peak_mib"], parent)
+
+
 def test_bad_json_folder_is_refused_before_work(tmp_path, capsys):
     rc = main(["bench", "efficiency", "--quick", "--json", str(tmp_path / "missing" / "x.json")])
     assert rc != 0
@@ -201,3 +216,15 @@ def test_variants_precisions_side_by_side(tmp_path, data_dir, restore_threads, c
     capsys.readouterr()
     assert main(args) == 1
     assert "precision='bf16' refused" in capsys.readouterr().err
+
+
+def test_alternating_timer_takes_turns_and_settles_before_each_timed_call():
+    import torch
+
+    from benchmarks.harness.common import time_alternating
+
+    calls: list[str] = []
+    out = time_alternating({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, torch.device("cpu"),
+                           rounds=2, warmup=1, settle=1)
+    assert calls == ["a", "b"] + ["a", "a", "b", "b"] * 2
+    assert [len(t.samples) for t in out.values()] == [2, 2] and out["a"].warmup == 1
