@@ -89,15 +89,12 @@ def time_call(fn: Callable[[], object], device: torch.device, repeats: int, warm
 
 
 def time_alternating(fns: dict[str, Callable[[], object]], device: torch.device, rounds: int,
-                     warmup: int = 1, settle: int = 0) -> dict[str, Timing]:
+                     warmup: int = 1) -> dict[str, Timing]:
     """Time several callables in turn: every one ``warmup`` times, then one call of each per round.
 
     On a shared machine a slow spell then hits every callable about equally, where timing one
     after the other would charge it to whichever ran during it. Compare the medians, or the
-    minima when the spells are long (each :class:`Timing` keeps every sample). ``settle``
-    untimed calls run before each timed one: callables on different runtimes (PyTorch and
-    onnxruntime) each keep a thread pool that spins for a while after a call, and the first
-    call after a switch pays for the other's.
+    minima when the spells are long (each :class:`Timing` keeps every sample).
     """
     for fn in fns.values():
         for _ in range(warmup):
@@ -105,8 +102,6 @@ def time_alternating(fns: dict[str, Callable[[], object]], device: torch.device,
     samples: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(rounds):
         for k, fn in fns.items():
-            for _ in range(settle):
-                fn()
             synchronize(device)
             t0 = time.perf_counter()
             fn()

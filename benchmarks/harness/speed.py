@@ -4,8 +4,9 @@
   (the paper reports 0.43), ground-truth boxes, same images;
 * ``ort_over_eager_runs``: the exported single graph in onnxruntime over the
   eager PyTorch pipeline on the same frame (detector boxes), at 0 and 4
-  points, on a real 1920 x 1080 frame and the stitched 2000 x 3500 one, in alternating
-  calls (each timed call after an untimed one on the same side); both sides return the same :class:`~crackess.pipeline.result.CrackResult` (final
+  points, on a real 1920 x 1080 frame and the stitched 2000 x 3500 one; the eager calls run
+  before the onnxruntime session is made and again after it is deleted (a live session slowed
+  PyTorch calls in the same process), the graph's in between; both sides return the same :class:`~crackess.pipeline.result.CrackResult` (final
   mask, boxes, points, measured cracks), so the eager pipeline runs with
   ``initial_mask=False`` (the graph returns only the final mask);
   ``ort_over_eager`` is the stitched frame's 4-point row;
@@ -31,6 +32,7 @@ target of the frame-rate work beside what this run measured (``met`` true or fal
 
 from __future__ import annotations
 
+import gc
 import os
 import tempfile
 import time
@@ -52,7 +54,8 @@ from crackess.pipeline.precision import cpu_has_bf16
 
 from .cmrm import run as cmrm_run
 from . import memory
-from .common import StealMeter, check_json_path, describe_machine, fmt_ms, set_threads, time_alternating, time_call
+from .common import (StealMeter, Timing, check_json_path, describe_machine, fmt_ms, set_threads, time_alternating,
+                     time_call)
 from .peers import unet_vgg16_runner
 from .system import bar_chart_png, build_models, finish, make_pipeline, stitched_frame
 from .vit_b import SamViTB, sam_package_encoder
@@ -98,7 +101,7 @@ def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
 def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | None, points: int = 4,
                dynamic_tiles: bool = True) -> dict:
     """ONNX Runtime on the exported single graph over the eager pipeline, same frame, detector boxes,
-    the same outputs on both sides, in alternating calls."""
+    the same outputs on both sides; eager timed before and after the graph."""
     pipe = make_pipeline(models, points, initial_mask=False)
     h, w = frame.shape[:2]
     folder = tempfile.mkdtemp(prefix="crackess-bench-")
@@ -106,14 +109,21 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
     t0 = time.perf_counter()
     rep = export_pipeline(pipe, path, h, w, dynamic_tiles=dynamic_tiles)
     export_s = time.perf_counter() - t0
+    # Eager calls run before the session exists and again after it is gone: while an onnxruntime
+    # session of this graph is alive, PyTorch calls in the same process ran up to 2x slower here
+    # (the stitched frame: 3.0-4.7 s alone, 6.4-8.4 s beside it, its threads spinning or not).
+    before = time_call(lambda: pipe(frame), dev, repeats, warmup)
     ort_pipe = OrtPipeline(path, threads=threads)
-    t = time_alternating({"eager": lambda: pipe(frame), "ort": lambda: ort_pipe(frame)}, dev, repeats, warmup,
-                         settle=1)
-    eager, ort = t["eager"].to_dict(), t["ort"].to_dict()
-    a, b = pipe(frame), ort_pipe(frame)
+    ort_t = time_call(lambda: ort_pipe(frame), dev, repeats, warmup)
+    b = ort_pipe(frame)
+    del ort_pipe
+    gc.collect()
+    after = time_call(lambda: pipe(frame), dev, repeats, 1)
+    a = pipe(frame)
+    eager = Timing(before.samples + after.samples, warmup).to_dict()
+    ort = ort_t.to_dict()
     u = (a.mask | b.mask).sum()
     iou = 1.0 if u == 0 else float((a.mask & b.mask).sum() / u)
-    del ort_pipe
     if not keep_graph:
         os.unlink(path)
         os.rmdir(folder)
@@ -186,9 +196,9 @@ def _box_counts(models, frame, gt, counts, repeats, warmup, dev) -> dict:
     jittered = np.concatenate([one, jitter_boxes(np.repeat(one, JITTER_BOXES - 1, 0), rng, image_size=(h, w))])
     jt = time_alternating({"1": lambda: pipe(frame, boxes=one), "jittered": lambda: pipe(frame, boxes=jittered)},
                           dev, repeats, warmup)
-    jit = {"boxes": JITTER_BOXES, "one_box": jt["1"].to_dict(), "jittered": jt["jittered"].to_dict(),
+    one_t, jit_t = jt["1"].to_dict(), jt["jittered"].to_dict()
+    jit = {"boxes": JITTER_BOXES, "one_box": one_t, "jittered": jit_t, "ratio": jit_t["median_s"] / one_t["median_s"],
            "active_tiles": {"1": _active_tiles(pipe, one, (h, w)), "jittered": _active_tiles(pipe, jittered, (h, w))}}
-    jit["ratio"] = jit["jittered"]["median_s"] / jit["one_box"]["median_s"]
     # the eager pipeline encodes only the tiles that hold part of a box, so its cost follows the
     # boxes' area: the time per extra tile says more than the time per extra box
     return {"frame_hw": [h, w], "times": out, "active_tiles": tiles, "grid_tiles": _active_tiles(pipe, None, (h, w)),

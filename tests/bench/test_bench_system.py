@@ -218,13 +218,13 @@ def test_variants_precisions_side_by_side(tmp_path, data_dir, restore_threads, c
     assert "precision='bf16' refused" in capsys.readouterr().err
 
 
-def test_alternating_timer_takes_turns_and_settles_before_each_timed_call():
+def test_alternating_timer_takes_turns():
     import torch
 
     from benchmarks.harness.common import time_alternating
 
     calls: list[str] = []
     out = time_alternating({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, torch.device("cpu"),
-                           rounds=2, warmup=1, settle=1)
-    assert calls == ["a", "b"] + ["a", "a", "b", "b"] * 2
+                           rounds=2, warmup=1)
+    assert calls == ["a", "b"] + ["a", "b"] * 2
     assert [len(t.samples) for t in out.values()] == [2, 2] and out["a"].warmup == 1
