@@ -117,6 +117,21 @@ def main(argv=None) -> int:
                          f"(paper: 4.3 on a GPU) | ViT-B {s['sam_vit_b']['median_s']:.2f} s, EdgeSAM "
                          f"{s['edgesam']['median_s']:.3f} s, same 2 box prompts, random weights; ViT-B from "
                          f"{s['vit_b_source']} ({s['params_vit_b_encoder'] / 1e6:.1f} M parameters) |")
+        if "survey" in sp:
+            sv = sp["survey"]
+            spf = sv["s_per_frame"]
+            hw = f"{sv['frame_hw'][0]}x{sv['frame_hw'][1]}"
+            for prec in ("fp32", "bf16"):
+                if f"unet_vgg16_{prec}" not in spf:
+                    continue
+                r0, r4 = (sv[f"speed_over_unet_vgg16_{prec}_{p}pt"] for p in (0, 4))
+                lines.append(f"| survey frame {hw}, self-prompted, {prec}: crackess over UNet-VGG16 at 0 / 4 points | "
+                             f"**{r0:.1f} / {r4:.1f}** | UNet-VGG16 {spf[f'unet_vgg16_{prec}']:.2f} s, crackess "
+                             f"{spf[f'crackess_{prec}_0pt']:.3f} / {spf[f'crackess_{prec}_4pt']:.3f} s a frame; the "
+                             f"minimum of {sv['rounds']} alternating rounds over {sv['frames']} `nha12d_dev` frames |")
+            if "bf16_over_fp32_0pt" in sv:
+                lines.append(f"| survey frame {hw}: bf16 over fp32 end to end at 0 / 4 points | "
+                             f"**{sv['bf16_over_fp32_0pt']:.2f} / {sv['bf16_over_fp32_4pt']:.2f}** | the same rounds |")
         if "boxes" in sp:
             b = sp["boxes"]
             tiles = b.get("active_tiles", {})
