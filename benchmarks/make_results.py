@@ -86,8 +86,9 @@ def main(argv=None) -> int:
                   "older than the variants tables above was taken with the earlier weights and the paper's "
                   "layout.", "", f"Machine: {_machine(sp)}. Weights: {sp['weights']}, segmenter "
                   f"{sp['img_size']} px; median of {sp['repeats']} after {sp['warmup']} warm-up"
-                  + (f" (the graph ratios: {sp['ort_repeats']} after {sp['ort_warmup']}, on both sides)"
-                     if "ort_warmup" in sp else "") + ".", "",
+                  + (f" (the graph ratios: {sp['ort_repeats']} after {sp['ort_warmup']} on both sides; the eager "
+                     "side again after the onnxruntime session is deleted, both sides returning the same "
+                     "result)" if "ort_warmup" in sp else "") + ".", "",
                   "| ratio | value | detail |", "|---|---|---|"]
         if "cmrm4_over_none" in sp:
             c = sp["cmrm4_over_none"]
