@@ -128,6 +128,21 @@ def test_speed_quick(tmp_path, data_dir, restore_threads):
     assert steal is None or 0.0 <= steal <= 1.0
 
 
+def test_speed_graph_rows_time_the_same_result_on_both_sides(tmp_path, data_dir, restore_threads):
+    out = tmp_path / "ort.json"
+    assert main(["bench", "speed", "--quick", "--random-weights", "--threads", "1", "--skip", "cmrm", "reference",
+                 "sam", "survey", "boxes", "memory", "--data-root", str(data_dir), "--json", str(out)]) == 0
+    rep = _report(out)
+    (o,) = rep["ort_over_eager_runs"]
+    # eager before the session and again after it: twice the samples of the graph side
+    assert o["eager"]["repeats"] == 2 * o["ort"]["repeats"] == 2 * rep["ort_repeats"]
+    assert o["ratio"] == o["eager"]["median_s"] / o["ort"]["median_s"]
+    assert o["ratio_of_minima"] == o["eager"]["min_s"] / o["ort"]["min_s"]
+    assert o["mask_iou_ort_vs_eager"] >= 0.99 and o["boxes_found_eager"] == o["boxes_found_ort"]
+    rows = {t["name"] for t in rep["targets"]}
+    assert {f"192x256 graph / eager, {o['points']} points", f"192x256 graph mask IoU, {o['points']} points"} <= rows
+
+
 def test_speed_targets_say_which_are_met():
     from benchmarks.harness.speed import targets
 
