@@ -144,7 +144,8 @@ def main(argv=None) -> int:
                          f"4 points, about {b['per_box_s']:.2f} s per extra box{extra} |")
             if "jittered" in b:
                 j = b["jittered"]
-                lines.append(f"| {j['boxes']} boxes jittered around one crack over its box alone | **{j['ratio']:.2f}** | "
+                lines.append(f"| {j['boxes']} boxes jittered around one crack over its box alone | "
+                             f"**{j['ratio']:.2f}** | "
                              f"{j['jittered']['median_s']:.2f} s vs {j['one_box']['median_s']:.2f} s, "
                              f"{j['active_tiles']['jittered']} vs {j['active_tiles']['1']} tiles encoded |")
         if "memory" in sp:

@@ -6,8 +6,9 @@
   eager PyTorch pipeline on the same frame (detector boxes), at 0 and 4
   points, on a real 1920 x 1080 frame and the stitched 2000 x 3500 one; the eager calls run
   before the onnxruntime session is made and again after it is deleted (a live session slowed
-  PyTorch calls in the same process), the graph's in between; both sides return the same :class:`~crackess.pipeline.result.CrackResult` (final
-  mask, boxes, points, measured cracks), so the eager pipeline runs with
+  PyTorch calls in the same process), the graph's in between; both sides return the same
+  :class:`~crackess.pipeline.result.CrackResult` (final mask, boxes, points, measured cracks),
+  so the eager pipeline runs with
   ``initial_mask=False`` (the graph returns only the final mask);
   ``ort_over_eager`` is the stitched frame's 4-point row;
 * ``tensor_cmrm_over_reference`` and ``cmrm_engine_over_reference`` (the engine

@@ -160,7 +160,8 @@ class Pipeline:
                 if m is not None:
                     m.to(torch.bfloat16)
         self.core = PipelineCore(infer, self.refiner, det_infer, post, imgsz, det_tile=int(cfg.det_tile or 0),
-                                 det_overlap=float(cfg.det_overlap), seg_tile=seg_tile, hr_head=hr_infer, precision=cfg.precision,
+                                 det_overlap=float(cfg.det_overlap), seg_tile=seg_tile, hr_head=hr_infer,
+                                 precision=cfg.precision,
                                  keep_initial=cfg.initial_mask, fuse_boxes=cfg.fuse_boxes)
 
     # ------------------------------------------------------------------ settings

@@ -22,7 +22,8 @@ def seg():
 @pytest.mark.parametrize("field,value", [
     ("points", 3), ("max_boxes", 0), ("conf", 1.5), ("conf", float("nan")), ("iou", -0.1), ("det_imgsz", 8),
     ("paste_chunk", 0), ("min_crack_area", -1), ("merge_gap", 2.5), ("fallback", "nearest"),
-    ("max_downscale", 0.1), ("det_tile", -4), ("det_overlap", 0.9), ("det_overlap", True), ("mask_threshold", 50.0), ("cmrm_engine", "cuda"),
+    ("max_downscale", 0.1), ("det_tile", -4), ("det_overlap", 0.9), ("det_overlap", True),
+    ("mask_threshold", 50.0), ("cmrm_engine", "cuda"),
     ("initial_mask", "yes"), ("max_boxes", True),
 ])
 def test_every_field_is_checked_with_its_name(field, value):
