@@ -232,14 +232,8 @@ def _survey_ratio(models, frames: list[np.ndarray], rounds: int) -> dict:
             runners[f"crackess_{prec}_{p}pt"] = (lambda pipe=pipe: [pipe(f) for f in frames], len(frames))
         # one frame: the peer's cost depends only on the frame size, and it is by far the slowest runner
         runners[f"unet_vgg16_{prec}"] = (unet_vgg16_runner(frames[0].shape[:2], prec), 1)
-    for fn, _ in runners.values():
-        fn()
-    best = {k: float("inf") for k in runners}
-    for _ in range(rounds):
-        for k, (fn, n) in runners.items():
-            t = time.perf_counter()
-            fn()
-            best[k] = min(best[k], (time.perf_counter() - t) / n)
+    times = time_alternating({k: fn for k, (fn, _) in runners.items()}, torch.device("cpu"), rounds, warmup=1)
+    best = {k: min(times[k].samples) / n for k, (_, n) in runners.items()}
     out: dict[str, Any] = {"frame_hw": list(frames[0].shape[:2]), "frames": len(frames), "rounds": rounds,
                            "s_per_frame": best, "targets": SURVEY_TARGETS}
     for prec in precisions:

@@ -24,7 +24,6 @@ from crackess.metrics.segmentation import SegMetrics
 from crackess.metrics.thin import ThinCrackMetrics
 from crackess.pipeline.config import PipelineConfig
 from crackess.pipeline.precision import check_precision
-from crackess.pipeline.tiles import frame_tiles
 
 from .common import check_json_path, describe_machine, format_table, set_threads
 from .system import bar_chart_png, build_models, finish, make_pipeline
@@ -175,9 +174,7 @@ def _det_tiles_per_frame(pipe, samples) -> int:
     batch, 1 without slicing."""
     if not samples or not pipe.core.det_tile:
         return 1
-    h, w = samples[0].image.shape[:2]
-    t = pipe.core.det_tile
-    return len(frame_tiles((max(h, t), max(w, t)), t, round(pipe.core.det_overlap * t)))
+    return len(pipe.core.det_tile_grid(samples[0].image.shape[:2]))
 
 
 def table(report: dict) -> str:

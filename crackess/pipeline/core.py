@@ -186,7 +186,7 @@ class PipelineCore(nn.Module):
         t, d = self.det_tile, self.det_imgsz
         ph, pw = max(0, t - h), max(0, t - w)
         x = F.pad(image, (0, pw, 0, ph), value=float(PAD_VALUE)) if (ph or pw) else image
-        tiles = frame_tiles((h + ph, w + pw), t, round(self.det_overlap * t))
+        tiles = self.det_tile_grid((h, w))
         crops = torch.cat([x[..., y0:y1, x0:x1] for x0, y0, x1, y1 in tiles], 0)     # (N, 3, t, t)
         if t != d:
             # resized while the batch is still NCHW: PyTorch's bilinear kernel for 3-channel
@@ -256,6 +256,13 @@ class PipelineCore(nn.Module):
         pts = out.points_model / cs + rois[:, None, :2]
         pts = torch.where(labels[..., None] >= 0, pts, torch.zeros_like(pts))
         return Segmented(low_full, out.low_res, rois, pts, labels, (nh, nw))
+
+    def det_tile_grid(self, image_hw: tuple[int, int]) -> list[tuple[int, int, int, int]]:
+        """The sliced detector's ``det_tile`` tiles of an ``(H, W)`` frame, ``det_overlap`` of a tile
+        shared; a frame smaller than a tile is padded up to one first (:meth:`detect_sliced`)."""
+        h, w = image_hw
+        t = self.det_tile
+        return frame_tiles((max(h, t), max(w, t)), t, round(self.det_overlap * t))
 
     def tile_grid(self, image_hw: tuple[int, int]) -> list[tuple[int, int, int, int]]:
         """The frame's fixed grid of segmenter tiles (:func:`frame_tiles`, an eighth of a tile shared)."""
