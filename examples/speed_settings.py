@@ -1,4 +1,5 @@
-"""Time the shipped pipeline in fp32 and bf16, with each CMRM engine, on one image, and compare masks.
+"""Time the shipped pipeline in fp32 and bf16, with each CMRM engine, on one image, and compare masks;
+then the sliced detector's tile overlap (``det_overlap``) against its tile count and boxes.
 
     python examples/speed_settings.py [image.jpg]
 
@@ -7,6 +8,8 @@ bf16 needs a CPU with AMX or AVX512-BF16 (or a GPU with bf16); elsewhere it is r
 
 import sys
 import time
+
+import numpy as np
 
 import crackess
 from crackess.data.io import read_image
@@ -30,3 +33,15 @@ ref = masks[("fp32", "auto")]
 for key, m in masks.items():
     union = (m | ref).sum()
     print(f"{key}: mask IoU with fp32/auto {1.0 if union == 0 else (m & ref).sum() / union:.4f}")
+
+# More overlap: more detector tiles, more cracks found whole in some tile, more time (docs/benchmarks.md).
+# The image repeated 3 x 3 stands in for a survey frame, which the detector sees as many tiles.
+frame = np.ascontiguousarray(np.tile(image, (3, 3, 1)))
+base = crackess.Pipeline.from_pretrained(points=0)
+for overlap in (0.1, 0.2, 0.5):
+    pipe = base.with_config(det_overlap=overlap)
+    pipe(frame)                                           # warm-up
+    t = time.perf_counter()
+    result = pipe(frame)
+    tiles = len(pipe.core.det_tile_grid(frame.shape[:2]))
+    print(f"det_overlap={overlap}: {tiles} detector tiles, {len(result.boxes)} boxes, {time.perf_counter() - t:.2f} s")
