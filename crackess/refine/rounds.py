@@ -48,31 +48,35 @@ def rounds_unrolled() -> bool:
     return _UNROLLED_ROUNDS.get()
 
 
-def _round_source(h: int, w: int, offsets: bool) -> list[str]:
-    """``one_round(lab, bg, b0, e0, b1, e1)`` for ``(B, h, w)`` maps.
+def _round_source(hb: int, wb: int, w: int, n: int, offsets: bool) -> list[str]:
+    """``one_round(lab, bg, b0, e0, b1, e1, d0, d1, d2, d3)`` for ``(B, hb, wb)`` block maps of
+    ``(B, H, W)`` pixel maps (``n = H * W`` pixels, ``w = W``).
 
-    Per axis (rows, then columns) the minimum label spreads along whole foreground runs by a
-    forward prefix minimum, and one gather at each pixel's run end (``e0``/``e1``, linear
-    indices) gives every pixel of the run the run's minimum. The run term (``b0``/``b1``) is
-    either an offset per run that keeps runs apart, so a plain prefix minimum of
-    ``label + offset`` along the whole line is the prefix minimum of each run (``offsets``, two
-    ops a doubling step), or, for maps too large for those keys to stay exact in float32,
-    ``-scale * run length``, which gates a masked minimum (``scale`` a power of two above every
-    label: ``barrier + scale * (step + 1)`` is ``<= 0`` exactly when the run is longer than
-    ``step`` and ``>= scale`` otherwise). Then the 3x3 minimum (the diagonal links of
-    8-connectivity) and one pointer jump ``L = L[L]``. Background (``bg = H * W``) is restored
-    with a maximum: masks enter as arithmetic rather than ``Where``, exact on these integer
-    labels and several times cheaper in ONNX Runtime.
+    Each block is 2 x 2 pixels; labels are pixel linear indices. Per axis (block rows, then block
+    columns) the minimum label spreads along whole linked runs of blocks by a forward prefix
+    minimum, and one gather at each block's run end (``e0``/``e1``, linear block indices) gives
+    every block of the run the run's minimum. The run term (``b0``/``b1``) is either an offset per
+    run that keeps runs apart, so a plain prefix minimum of ``label + offset`` along the whole
+    line is the prefix minimum of each run (``offsets``, two ops a doubling step), or, for maps
+    too large for those keys to stay exact in float32, ``-scale * run length``, which gates a
+    masked minimum (``scale`` a power of two above every label: ``barrier + scale * (step + 1)``
+    is ``<= 0`` exactly when the run is longer than ``step`` and ``>= scale`` otherwise). Then
+    the diagonal links, each direction a shifted minimum plus a penalty (``d0``..``d3``: 0 where
+    the link exists, ``n`` where it does not), and one pointer jump (a label is a pixel index;
+    the jump reads the label of that pixel's block). Background (``bg = n``) is restored with a
+    maximum: masks enter as arithmetic rather than ``Where``, exact on these integer labels and
+    several times cheaper in ONNX Runtime.
     """
-    n = h * w
+    nb = hb * wb
     big = float(n)
     scale = pow2_above(n)
     lines = [
-        "def one_round(lab: Tensor, bg: Tensor, b0: Tensor, e0: Tensor, b1: Tensor, e1: Tensor) -> Tensor:",
+        "def one_round(lab: Tensor, bg: Tensor, b0: Tensor, e0: Tensor, b1: Tensor, e1: Tensor,",
+        "              d0: Tensor, d1: Tensor, d2: Tensor, d3: Tensor) -> Tensor:",
         "    m = lab",
     ]
     for r, dim in enumerate((1, 2)):
-        length = h if dim == 1 else w
+        length = hb if dim == 1 else wb
         if offsets:
             lines.append(f"    m = m + b{r}")
         step = 1
@@ -84,16 +88,22 @@ def _round_source(h: int, w: int, offsets: bool) -> list[str]:
                 lines.append(f"    m = torch.minimum(m, torch.maximum(torch.nn.functional.pad(m, {pad}, "
                              f"value={big!r}), b{r} + {scale * (step + 1)!r}))")
             step *= 2
-        lines.append(f"    m = torch.gather(m.reshape(-1, {n}), 1, e{r}).reshape(-1, {h}, {w})")
+        lines.append(f"    m = torch.gather(m.reshape(-1, {nb}), 1, e{r}).reshape(-1, {hb}, {wb})")
         if offsets:
             lines.append(f"    m = m - b{r}")
+    # from the upper-left, lower-right, upper-right and lower-left neighbour (F.pad: left, right, top, bottom)
+    for d, pad in enumerate(([1, -1, 1, -1], [-1, 1, -1, 1], [-1, 1, 1, -1], [1, -1, -1, 1])):
+        if hb > 1 and wb > 1:
+            lines.append(f"    m = torch.minimum(m, torch.nn.functional.pad(m, {pad}, value={big!r}) + d{d})")
     lines += [
-        # (reshape, not squeeze: a scripted squeeze of unknown shape exports as an If)
-        f"    m = -torch.nn.functional.max_pool2d(-m.unsqueeze(1), 3, stride=1, padding=1).reshape(-1, {h}, {w})",
         "    m = torch.maximum(m, bg)",
-        # background points anywhere valid; its result is reset to H * W by the maximum below
-        f"    ptr = torch.clamp(m, max={big - 1!r}).reshape(-1, {n}).long()",
-        f"    jumped = torch.gather(m.reshape(-1, {n}), 1, ptr).reshape(-1, {h}, {w})",
+        # background points anywhere valid; its result is reset to n by the maximum below
+        f"    ptr = torch.clamp(m, max={big - 1!r})",
+        # the block of pixel p = y * W + x is (y // 2) * wb + x // 2; float floors are exact here
+        # (integers below 2**24), and an integer floor division would export with Where
+        f"    x = ptr - torch.floor(ptr / {float(w)!r}) * {float(w)!r}",
+        f"    blk = torch.floor(ptr / {float(2 * w)!r}) * {float(wb)!r} + torch.floor(x / 2.0)",
+        f"    jumped = torch.gather(m.reshape(-1, {nb}), 1, blk.reshape(-1, {nb}).long()).reshape(-1, {hb}, {wb})",
         "    return torch.maximum(torch.minimum(m, jumped), bg)",
     ]
     return lines
@@ -101,7 +111,7 @@ def _round_source(h: int, w: int, offsets: bool) -> list[str]:
 
 _LOOP_SOURCE = [
     "def rounds(lab: Tensor, bg: Tensor, b0: Tensor, e0: Tensor, b1: Tensor, e1: Tensor,",
-    "           max_rounds: int) -> Tensor:",
+    "           d0: Tensor, d1: Tensor, d2: Tensor, d3: Tensor, max_rounds: int) -> Tensor:",
     # the round count is a tensor, and the condition one tensor expression: a Python `and`
     # in the loop condition would export as an ONNX If
     "    rounds_run = torch.zeros([1])",
@@ -114,7 +124,8 @@ _LOOP_SOURCE = [
     "        idx = torch.nonzero(active > 0.5).reshape(-1)",
     "        old = lab.index_select(0, idx)",
     "        new = one_round(old, bg.index_select(0, idx), b0.index_select(0, idx), e0.index_select(0, idx),",
-    "                        b1.index_select(0, idx), e1.index_select(0, idx))",
+    "                        b1.index_select(0, idx), e1.index_select(0, idx), d0.index_select(0, idx),",
+    "                        d1.index_select(0, idx), d2.index_select(0, idx), d3.index_select(0, idx))",
     # labels never grow, so "this map changed" is a float maximum (no int64 cast and sum)
     "        moved = ((old - new).amax(2).amax(1) > 0.0).float()",
     # back into the whole batch without a scatter: each map's row among the active ones
@@ -131,14 +142,17 @@ _LOOP_SOURCE = [
 
 @lru_cache(maxsize=None)
 def label_rounds(h: int, w: int, offsets: bool) -> tuple[Any, Any]:
-    """``(one_round, rounds)`` for ``(B, h, w)`` maps, compiled once per size (see the module docstring).
+    """``(one_round, rounds)`` for ``(B, h, w)`` pixel maps, compiled once per size (see the module
+    docstring). They work on the ``(B, hb, wb)`` map of 2 x 2 blocks, ``hb = ceil(h / 2)``,
+    ``wb = ceil(w / 2)``.
 
-    ``one_round(lab, bg, b0, e0, b1, e1) -> lab`` and
-    ``rounds(lab, bg, b0, e0, b1, e1, max_rounds) -> lab``: ``lab`` and ``bg`` are ``(B, h, w)``
-    float labels and background terms, ``b0``/``b1`` the run terms per axis and ``e0``/``e1``
-    the ``(B, h * w)`` int64 run ends.
+    ``one_round(lab, bg, b0, e0, b1, e1, d0, d1, d2, d3) -> lab`` and
+    ``rounds(lab, bg, b0, e0, b1, e1, d0, d1, d2, d3, max_rounds) -> lab``: ``lab``, ``bg``,
+    ``b0``/``b1`` (the run terms per axis) and ``d0``..``d3`` (the diagonal link penalties) are
+    ``(B, hb, wb)`` floats, ``e0``/``e1`` the ``(B, hb * wb)`` int64 run ends.
     """
-    round_src = "\n".join(_round_source(h, w, offsets)) + "\n"
+    hb, wb = -(-h // 2), -(-w // 2)
+    round_src = "\n".join(_round_source(hb, wb, w, h * w, offsets)) + "\n"
     # The same text twice: run by Python for eager code (TorchScript's interpreter costs about 10 %
     # there), compiled by TorchScript with the loop for export.
     namespace: dict[str, Any] = {"torch": torch, "Tensor": torch.Tensor}

@@ -47,6 +47,29 @@ def test_cmrm_points_export_matches_pytorch(tmp_path, mask_pairs, unrolled):
     assert all(np.array_equal(o, r.numpy()) for o, r in zip(outs, ref))
 
 
+def test_a_graph_traced_on_blank_masks_gives_the_points_of_real_ones(tmp_path, mask_pairs):
+    """Pipeline graphs are traced on a blank frame. The exporter lets a value carried into an
+    ONNX Loop stand for the Loop's result wherever it is used; the starting labels the root
+    test reads after the rounds once came back as the final ones, but only in graphs traced on
+    maps the rounds do not change. Real masks, 256 px, with a batch size other than the trace's."""
+    from crackess.refine.engines import extract_prompts_opencv
+
+    pairs = mask_pairs[:5]
+    m = torch.from_numpy(np.stack([a for a, _, _ in pairs])).float()[:, None]
+    m2 = torch.from_numpy(np.stack([b for _, b, _ in pairs])).float()[:, None]
+    k = torch.tensor([0, 1, 0, 3, 0])
+    blank = torch.zeros(2, 1, *m.shape[-2:])
+    dyn = {name: {0: "crops"} for name in CMRM_IO[0]}
+    path = export_onnx(CMRMPointsGraph(points=4), (blank, blank, torch.tensor([0, 0])), tmp_path / "blank.onnx",
+                       *CMRM_IO, dynamic_axes=dyn)
+    sess = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+    points, labels, _ = sess.run(None, {"m": m.numpy(), "m2": m2.numpy(), "kernel_index": k.numpy()})
+    ref = extract_prompts_opencv(m > 0.5, m2 > 0.5, k, 4)
+    assert (ref.labels >= 0).sum() >= 10                       # the maps do give points
+    assert np.array_equal(labels, ref.labels.float().numpy())
+    assert np.array_equal(points, ref.points.numpy())
+
+
 def test_connected_component_rounds_hold_no_select(tmp_path, mask_pairs):
     """Each propagation round is Pad, Max, Min, MaxPool and one gather: the masks enter as
     arithmetic, because ONNX Runtime's Where costs several Min ops on CPU. Two more rounds

@@ -123,27 +123,51 @@ def test_slice_candidates_match_extract_points(mask_pairs):
 
 @pytest.mark.parametrize("capacity", [16, 5])
 def test_factored_and_sparse_component_statistics_agree(mask_pairs, capacity):
-    """The graph's statistics (slot one-hots factored into two small tables) against the eager
-    scatter-reduce, on real eroded maps; 5 slots is not a multiple of the 8-plane factor."""
+    """The graph's statistics (from the 2 x 2 block map, slot one-hots factored into two small
+    tables) against the eager scatter-reduce over pixels, on real eroded maps, scattered specks
+    (more components than slots) and odd-sized maps; 5 slots is not a multiple of the 8-plane
+    factor."""
     import torch.nn.functional as F
 
-    maps = torch.from_numpy(np.stack([E.erode_ellipse_cv(m.astype(np.uint8), 3) > 0 for m, _, _ in mask_pairs[:10]]))
-    # and scattered specks: more components than slots
-    maps = torch.cat([maps, torch.rand(2, *maps.shape[1:], generator=torch.Generator().manual_seed(1)) < 0.05])
-    b, h, w = maps.shape
-    lab = CC.connected_components(maps)
-    idx = torch.arange(h * w, dtype=torch.float32).reshape(1, h, w)
-    root = maps & (lab == idx)
-    top, _ = torch.topk(torch.where(root, float(h * w) - idx, 0.0).reshape(b, -1), capacity, dim=1)
-    valid, root_id = top > 0, float(h * w) - top
-    assert int(root.flatten(1).sum(1).max()) > capacity      # some maps overflow the table
-    quad = (F.avg_pool2d(maps.float()[:, None], 2, stride=1) * 4.0)[:, 0]
-    qval = (quad > 3.5).float() + 0.5 * ((quad > 2.5) & (quad < 3.5)).float()
-    qlab = -F.max_pool2d(-lab[:, None], 2, stride=1)[:, 0]
-    factored = CC._component_stats_factored(lab, root, capacity)
-    sparse = CC._component_stats_sparse(lab, qlab, qval, root_id, valid)
-    for d, s in zip(factored, sparse):
-        assert torch.equal(torch.where(valid, d, 0.0), torch.where(valid, s, 0.0))
+    gen = torch.Generator().manual_seed(1)
+    real = torch.from_numpy(np.stack([E.erode_ellipse_cv(m.astype(np.uint8), 3) > 0 for m, _, _ in mask_pairs[:10]]))
+    specks = torch.rand(2, *real.shape[1:], generator=gen) < 0.05
+    odd = [torch.rand(3, 45, 61, generator=gen) < p for p in (0.1, 0.4, 0.7)] + [torch.rand(2, 3, 9, generator=gen) < 0.5]
+    overflowed = False
+    for maps in [torch.cat([real, specks])] + odd:
+        b, h, w = maps.shape
+        blocks, blab = CC._label_blocks(maps, None)
+        root = blocks.occupied * (blab == blocks.label).float()
+        nb = root.shape[-2] * root.shape[-1]
+        k = min(capacity, nb)
+        top, _ = torch.topk((root * (h * w - blocks.label)).reshape(b, nb), k, dim=1)
+        valid, root_id = top > 0, float(h * w) - top
+        overflowed |= int(root.flatten(1).sum(1).max()) > k
+        lab = CC._pixel_labels(blab, maps)
+        quad = (F.avg_pool2d(maps.float()[:, None], 2, stride=1) * 4.0)[:, 0]
+        qval = (quad > 3.5).float() + 0.5 * ((quad > 2.5) & (quad < 3.5)).float()
+        qlab = -F.max_pool2d(-lab[:, None], 2, stride=1)[:, 0]
+        factored = CC._component_stats_factored(blocks, blab, root, CC._block_sums(CC._area_shares(maps)), k, w)
+        sparse = CC._component_stats_sparse(lab, qlab, qval, root_id, valid)
+        for d, s in zip(factored, sparse):
+            assert torch.equal(torch.where(valid, d, 0.0), torch.where(valid, s, 0.0)), (h, w)
+    assert overflowed                                          # some maps overflow the table
+
+
+def test_block_labels_are_the_pixel_labels_of_odd_and_tiny_maps():
+    """Labels found on 2 x 2 blocks (odd sides padded with background) against
+    ``cv2.connectedComponents`` on maps of odd, thin and tiny sizes, at several densities."""
+    gen = torch.Generator().manual_seed(4)
+    for h, w in ((45, 61), (1, 7), (7, 1), (2, 2), (3, 3), (33, 32)):
+        for p in (0.3, 0.5, 0.6, 0.8):
+            fg = torch.rand(5, h, w, generator=gen) < p
+            lab = CC.connected_components(fg).numpy()
+            for i, m in enumerate(fg.numpy()):
+                n, ref = cv2.connectedComponents(m.astype(np.uint8), connectivity=8)
+                assert len(set(zip(lab[i][m].tolist(), ref[m].tolist()))) == n - 1 == len(np.unique(lab[i][m]))
+                for v in np.unique(lab[i][m]):
+                    assert np.flatnonzero((lab[i] == v).ravel()).min() == v
+                assert (lab[i][~m] == h * w).all()
 
 
 def test_offset_and_gated_run_minimum_give_the_same_rounds(mask_pairs, monkeypatch):
@@ -181,9 +205,3 @@ def test_erosion_of_narrow_and_tiny_maps_equals_cv2():
         for i, m in enumerate(maps):
             for j, k in enumerate(E.KERNEL_SIZES):
                 assert np.array_equal(bank[i, j].numpy(), E.erode_ellipse_cv(m.astype(np.uint8), k) > 0), (h, w, i, k)
-
-
-def test_prefix_count_is_the_row_major_cumulative_sum():
-    flags = torch.rand(3, 7, 11, generator=torch.Generator().manual_seed(2)) < 0.3
-    want = torch.cumsum(flags.reshape(3, -1).float(), 1).reshape(3, 7, 11)
-    assert torch.equal(CC._prefix_count(flags), want)
