@@ -46,9 +46,10 @@ def positions(x: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.arange(x.shape[dim], device=x.device).float().reshape(shape)
 
 
-def nearest_background(fg: torch.Tensor, dim: int, sign: int, none: float) -> torch.Tensor:
+def nearest_background(fg: torch.Tensor, dim: int, sign: int, none: float, reach: int | None = None) -> torch.Tensor:
     """Index along ``dim`` of the nearest background pixel at or before (``sign=1``) or at or after
-    (``sign=-1``) each pixel; ``none`` where there is none.
+    (``sign=-1``) each pixel; ``none`` where there is none, or (with ``reach``) where there is
+    none within ``reach`` pixels (the doubling then stops once it has seen that far).
 
     A prefix maximum (minimum) of the background indices by doubling: two ops a step, where
     counting the run itself (``a + (a == step) * shifted``) takes five.
@@ -59,8 +60,20 @@ def nearest_background(fg: torch.Tensor, dim: int, sign: int, none: float) -> to
     x = bg * (pos - none) + none
     pick = torch.maximum if sign > 0 else torch.minimum
     step = 1
-    while step < fg.shape[dim]:
+    # before the step s the scan has seen s - 1 pixels back
+    while step < fg.shape[dim] and (reach is None or step - 1 < reach):
         x = pick(x, shift_fill(x, sign * step, dim, none))
+        step *= 2
+    return x
+
+
+def prefix_sum(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Inclusive prefix sum along ``dim`` by doubling (log2 of the length in ``Pad`` + ``Add``
+    steps): exact on integer-valued floats below ``2**24``, and no ``CumSum``, which TensorRT
+    8.x imports as a loop with one step per element."""
+    step = 1
+    while step < x.shape[dim]:
+        x = x + shift_fill(x, step, dim, 0.0)
         step *= 2
     return x
 
@@ -85,5 +98,5 @@ def pow2_above(n: int) -> float:
     return float(2 ** int(n).bit_length())
 
 
-__all__ = ["as_bool", "FAR", "EXACT_FLOAT", "shift_fill", "positions", "nearest_background", "run_lengths_dir",
+__all__ = ["as_bool", "FAR", "EXACT_FLOAT", "shift_fill", "positions", "nearest_background", "prefix_sum", "run_lengths_dir",
            "run_lengths", "pow2_above"]

@@ -17,6 +17,7 @@ import torch
 
 from ..errors import InputError
 from ._scan import FAR, as_bool, nearest_background, positions, shift_fill
+from .rounds import rounds_unrolled
 
 KERNEL_SIZES = tuple(range(3, 32, 2))  # the 15 odd sizes 3..31 (Eq. 6 with n = 15)
 
@@ -59,19 +60,22 @@ def ellipse_half_widths(size: int) -> tuple[int, ...]:
     return tuple(widths)
 
 
-def horizontal_radius(fg: torch.Tensor) -> torch.Tensor:
+def horizontal_radius(fg: torch.Tensor, reach: int | None = None) -> torch.Tensor:
     """For ``(B, H, W)`` 0/1 maps: the largest ``w`` with ``[x - w, x + w]`` all foreground, -1 on background.
 
     Pixels outside the image count as foreground, so the border never erodes
     (OpenCV's default border for erosion): the radius is the distance to the nearest
     background pixel on either side, minus one, and a side without one is at least
     ``FAR`` away (so rows without background get at least ``FAR - 1``, whatever the width).
+    With ``reach``, only radii up to ``reach`` are exact; larger ones are at least ``reach``
+    (the scans stop looking farther than ``reach + 1`` pixels).
     """
     fg = as_bool(fg)
     width = fg.shape[-1]
     pos = positions(fg, -1)
-    left = pos - nearest_background(fg, -1, 1, -FAR)
-    right = nearest_background(fg, -1, -1, FAR + width) - pos
+    far = None if reach is None else int(reach) + 1
+    left = pos - nearest_background(fg, -1, 1, -FAR, far)
+    right = nearest_background(fg, -1, -1, FAR + width, far) - pos
     return torch.minimum(left, right) - 1
 
 
@@ -97,8 +101,8 @@ def erode_ellipse(fg: torch.Tensor, size: torch.Tensor | int, max_size: int = ma
     if fg.dim() != 4 or fg.shape[1] != 1:
         raise InputError(f"erode_ellipse expects (B, 1, H, W), got {tuple(fg.shape)}")
     bsz = fg.shape[0]
-    rad = horizontal_radius(fg[:, 0] > 0.5)
     c_max = max_size // 2
+    rad = horizontal_radius(fg[:, 0] > 0.5, reach=c_max)      # no kernel row is wider than c_max
     if isinstance(size, int):
         size = torch.full((bsz,), size, dtype=torch.long, device=fg.device)
     if not (size.dim() == 1 and size.shape[0] == bsz):
@@ -108,12 +112,45 @@ def erode_ellipse(fg: torch.Tensor, size: torch.Tensor | int, max_size: int = ma
     table = torch.from_numpy(_row_thresholds(max_size))
     thr = table.to(fg.device)[size.long().to(fg.device)]  # (B, 2c+1); -1 = no constraint at that row
     out = fg[:, 0] > 0.5
+    if torch.onnx.is_in_onnx_export() and not rounds_unrolled():
+        # One ONNX Loop over the row offsets the batch's largest kernel has: a graph holds the whole
+        # bank (up to 31 rows), while a frame's kernels are mostly the smallest (3 rows).
+        reach = torch.div(size.max(), 2, rounding_mode="floor")
+        out = out & (rad >= thr[:, c_max].reshape(bsz, 1, 1))
+        return _rows_loop()(rad, out, thr, reach, c_max)[:, None]
     for j in range(2 * c_max + 1):
         r = j - c_max
         # rows outside the image: foreground, as far from background as a row can be
         shifted = shift_fill(rad, -r, 1, FAR) if r else rad  # radius at row y + r
         out = out & (shifted >= thr[:, j].reshape(bsz, 1, 1))
     return out[:, None]
+
+
+# Each round moves both radius maps one row (a Pad of fixed amount, as TensorRT wants) and reads the
+# two kernel rows' thresholds; a round past the last row (ONNX-TensorRT's Loop import is reported to
+# run one more) re-reads the outermost rows, which changes nothing.
+_ROWS_SOURCE = f"""
+def erode_rows(rad: Tensor, out: Tensor, thr: Tensor, reach: Tensor, c_max: int) -> Tensor:
+    below = rad
+    above = rad
+    for i in range(int(reach)):
+        r = i + 1
+        below = torch.nn.functional.pad(below, [0, 0, -1, 1], value={FAR!r})
+        above = torch.nn.functional.pad(above, [0, 0, 1, -1], value={FAR!r})
+        t_below = thr.select(1, min(c_max + r, 2 * c_max)).reshape(-1, 1, 1)
+        t_above = thr.select(1, max(c_max - r, 0)).reshape(-1, 1, 1)
+        out = out & (below >= t_below) & (above >= t_above)
+    return out
+"""
+
+
+@lru_cache(maxsize=None)
+def _rows_loop():
+    """The kernel rows of :func:`erode_ellipse` as a TorchScript loop over row offsets
+    ``1 .. reach``, ``reach`` the largest half-size of the batch's kernels: ``rad`` is the
+    ``(B, H, W)`` radius map, ``out`` the centre row's result, ``thr`` the ``(B, 2 c + 1)``
+    thresholds. Exported graphs only (a data-dependent trip count becomes one ONNX ``Loop``)."""
+    return torch.jit.CompilationUnit(_ROWS_SOURCE).erode_rows
 
 
 def erode_bank(fg: torch.Tensor, sizes: tuple[int, ...] = KERNEL_SIZES) -> torch.Tensor:

@@ -123,9 +123,10 @@ def test_the_tiled_graph_holds_the_head_and_no_frame_sized_constant(tiled):
     from crackess.export.trt_ops import TRT_ALLOWED_OPS, check_trt_compatible
 
     ops = graph_op_types(path)
-    # NonZero picks the tiles to segment; one Loop runs the connected-component rounds until stable
+    # NonZero picks the tiles to segment; one Loop runs the connected-component rounds until stable,
+    # one the erosion's kernel rows up to the batch's largest kernel
     assert not set(ops) & (FORBIDDEN_OPS - {"NonZero", "Loop"})
-    assert ops["Loop"] == 1 and report.cc_loop
+    assert ops["Loop"] == 2 and report.cc_loop
     assert set(ops) <= TRT_ALLOWED_OPS, sorted(set(ops) - TRT_ALLOWED_OPS)
     assert check_trt_compatible(path) == []
     static = tiled[4]                      # --static-tiles: no data-dependent op, the rounds unrolled

@@ -30,7 +30,7 @@ def test_cmrm_points_export_matches_pytorch(tmp_path, mask_pairs, unrolled):
     ops = graph_op_types(path)
     allowed = set() if unrolled else {"Loop", "NonZero"}      # the Loop runs only the maps still changing
     assert not set(ops) & ((FORBIDDEN_OPS - allowed) | {"ScatterND", "ScatterElements", "Trilu"}), ops
-    assert ops.get("Loop", 0) == (0 if unrolled else 1)
+    assert ops.get("Loop", 0) == (0 if unrolled else 2)      # the erosion's kernel rows, the labelling rounds
     assert check_trt_compatible(path) == []
     size = (tmp_path / "cmrm.onnx").stat().st_size
     print(f"CMRM graph: {sum(ops.values())} nodes, {size / 1e6:.2f} MB")

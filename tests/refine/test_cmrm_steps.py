@@ -205,3 +205,21 @@ def test_erosion_of_narrow_and_tiny_maps_equals_cv2():
         for i, m in enumerate(maps):
             for j, k in enumerate(E.KERNEL_SIZES):
                 assert np.array_equal(bank[i, j].numpy(), E.erode_ellipse_cv(m.astype(np.uint8), k) > 0), (h, w, i, k)
+
+
+
+def test_the_exported_erosion_rows_need_only_the_largest_kernel_and_tolerate_one_round_more(mask_pairs):
+    """Exported graphs erode in one Loop over the kernel rows up to the batch's largest kernel.
+    Stopping there, one round later (ONNX-TensorRT's Loop import is reported to run one more),
+    or at the bank's largest kernel all give ``cv2.erode``; one round short does not."""
+    maps = torch.from_numpy(np.stack([m for m, _, _ in mask_pairs[:4]]))
+    sizes = torch.tensor([3, 7, 5, 9])
+    c_max = max(E.KERNEL_SIZES) // 2
+    rad = E.horizontal_radius(maps, reach=c_max)
+    thr = torch.from_numpy(E._row_thresholds(max(E.KERNEL_SIZES)))[sizes]
+    centre = maps & (rad >= thr[:, c_max].reshape(-1, 1, 1))
+    want = np.stack([E.erode_ellipse_cv(m.numpy().astype(np.uint8), int(k)) > 0 for m, k in zip(maps, sizes)])
+    rows = E._rows_loop()
+    for reach in (4, 5, c_max):                                   # 9 // 2 = 4: the largest kernel's reach
+        assert np.array_equal(rows(rad, centre, thr, torch.tensor(reach), c_max).numpy(), want), reach
+    assert not np.array_equal(rows(rad, centre, thr, torch.tensor(3), c_max).numpy(), want)
