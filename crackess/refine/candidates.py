@@ -19,7 +19,7 @@ from typing import TypeVar
 import numpy as np
 import torch
 
-from ._scan import run_lengths
+from ._scan import prefix_sum, run_lengths
 from .components import Components
 
 DEFAULT_SLICES = 4
@@ -88,9 +88,7 @@ def middle_run_centre(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torc
     a, b = run_lengths(v)
     centre = (v > 0) & ((a - 1) == torch.div(a + b - 1, 2, rounding_mode="floor"))
     cf = centre.float()
-    pos_i = torch.arange(length, device=v.device)
-    tri = (pos_i[:, None] < pos_i[None, :]).float()  # strictly upper triangular, no Trilu op
-    before = cf @ tri  # number of centres strictly before each position
+    before = prefix_sum(cf, -1) - cf  # number of centres strictly before each position
     total = cf.sum(-1, keepdim=True)
     pick = centre & (before == torch.div(total, 2, rounding_mode="floor"))
     pos = torch.arange(length, device=v.device).float()
@@ -126,12 +124,12 @@ def slice_candidates(eroded: torch.Tensor, comps: Components, n: int = DEFAULT_S
     q = c * (n - 1)
     xs = torch.arange(w, device=eroded.device).float()
     ys = torch.arange(h, device=eroded.device).float()
-    # Gather columns / rows by one-hot matmuls (static shapes, no data-dependent indexing).
-    col_oh = (xs.reshape(1, 1, w) == col.reshape(bsz, q, 1)).float()          # (B, Q, W)
-    row_oh = (ys.reshape(1, 1, h) == row.reshape(bsz, q, 1)).float()          # (B, Q, H)
+    # Every slice lies inside its rectangle, so inside the map (empty slots: column / row 0).
+    col_at = col.reshape(bsz, q, 1).long().expand(bsz, q, h)
+    row_at = row.reshape(bsz, q, 1).long().expand(bsz, q, w)
     er = eroded.float()
-    col_vals = col_oh @ er.transpose(1, 2)                                     # (B, Q, H)
-    row_vals = row_oh @ er                                                     # (B, Q, W)
+    col_vals = torch.gather(er.transpose(1, 2), 1, col_at)                     # (B, Q, H)
+    row_vals = torch.gather(er, 1, row_at)                                     # (B, Q, W)
     y0 = comps.y[:, :, None].expand(-1, -1, n - 1).reshape(bsz, q, 1)
     hh = comps.h[:, :, None].expand(-1, -1, n - 1).reshape(bsz, q, 1)
     x0 = comps.x[:, :, None].expand(-1, -1, n - 1).reshape(bsz, q, 1)
@@ -149,8 +147,8 @@ def slice_candidates(eroded: torch.Tensor, comps: Components, n: int = DEFAULT_S
     soft_xy = None
     if soft is not None:
         sf = soft.float()
-        scol = col_oh @ sf.transpose(1, 2)
-        srow = row_oh @ sf
+        scol = torch.gather(sf.transpose(1, 2), 1, col_at)
+        srow = torch.gather(sf, 1, row_at)
         sy = _run_centroid(col_vals, yoh, scol, ys)
         sx = _run_centroid(row_vals, xoh, srow, xs)
         soft_xy = torch.stack([torch.where(hz, px, sx), torch.where(hz, sy, py)], dim=-1)
