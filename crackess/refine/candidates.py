@@ -19,7 +19,7 @@ from typing import TypeVar
 import numpy as np
 import torch
 
-from ._scan import prefix_sum, run_lengths
+from ._scan import positions, prefix_sum, run_lengths, shift_fill
 from .components import Components
 
 DEFAULT_SLICES = 4
@@ -82,18 +82,23 @@ def slice_points_cv(eroded: np.ndarray, rect: tuple[int, int, int, int],
 def middle_run_centre(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Run centres plus ``C[len(C) // 2]`` on ``(..., L)`` 0/1 slices.
 
-    Returns ``(position (...), found (...) bool, one_hot (..., L))``.
+    Returns ``(position (...), found (...) bool, one_hot (..., L))``. The runs are numbered by a
+    prefix count of their first pixels; the middle one, number ``len(C) // 2 + 1``, is read off
+    its first and last pixel, and its centre is ``run[len(run) // 2]``. One prefix count instead
+    of two run-length scans: a third of the shifts.
     """
-    length = v.shape[-1]
-    a, b = run_lengths(v)
-    centre = (v > 0) & ((a - 1) == torch.div(a + b - 1, 2, rounding_mode="floor"))
-    cf = centre.float()
-    before = prefix_sum(cf, -1) - cf  # number of centres strictly before each position
-    total = cf.sum(-1, keepdim=True)
-    pick = centre & (before == torch.div(total, 2, rounding_mode="floor"))
-    pos = torch.arange(length, device=v.device).float()
-    pf = pick.float()
-    return (pf * pos).sum(-1), total[..., 0] > 0, pf
+    on = (v > 0.5).float()
+    starts = on * (1.0 - shift_fill(on, 1, -1, 0.0))                 # the first pixel of each run
+    ends = on * (1.0 - shift_fill(on, -1, -1, 0.0))                  # the last
+    run_no = prefix_sum(starts, -1)                                  # 1, 2, ... from each run's start on
+    total = run_no[..., -1:]
+    middle = (run_no == torch.floor(total / 2.0) + 1.0).float()       # the middle run and the gap after it
+    pos = positions(v, -1)
+    first = (middle * starts * pos).sum(-1)
+    last = (middle * ends * pos).sum(-1)
+    centre = first + torch.floor((last - first + 1.0) / 2.0)
+    found = total[..., 0] > 0
+    return centre, found, (pos == centre[..., None]).float() * found[..., None].float()
 
 
 @dataclass
