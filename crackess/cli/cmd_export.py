@@ -22,12 +22,14 @@ def register(sub) -> None:
                    help="encoder fusion upsampling in the graph (TensorRT has no cubic resize)")
     o.add_argument("--no-check", action="store_true", help="skip onnx.checker and the TensorRT op check")
     o.add_argument("--static-tiles", action="store_true",
-                   help="a static graph: every tile of the grid segmented and CMRM's connected-component "
-                        "rounds unrolled, instead of only the tiles that hold a box (NonZero, data-dependent "
-                        "batch; TensorRT 8.5+) and rounds that stop when stable (one Loop)")
+                   help="a static graph: every tile of the grid segmented, CMRM's connected-component "
+                        "rounds unrolled and every erosion kernel row compared, instead of only the tiles that "
+                        "hold a box (NonZero, data-dependent batch; TensorRT 8.5+), rounds that stop when stable "
+                        "and the rows of the largest kernel in use (two Loops)")
     o.add_argument("--unrolled-cc", action="store_true",
-                   help="keep the tile pick but run CMRM's connected components as 24 unrolled rounds instead "
-                        "of one Loop that stops when stable (for runtimes whose Loop support you have not checked)")
+                   help="keep the tile pick but run CMRM's connected components as 24 unrolled rounds and "
+                        "compare every erosion kernel row, instead of two Loops (for runtimes whose Loop support "
+                        "you have not checked)")
     add_pipeline_args(o)
     o.set_defaults(func=run_onnx)
     c = kinds.add_parser("check", help="list what would stop TensorRT 8.6 / 10.x from building a graph")

@@ -188,8 +188,9 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
             ``False``: every tile of the grid, static shapes throughout, for runtimes without
             data-dependent shapes (the graph then costs the same on every frame).
         cc_loop: CMRM's connected components as one ONNX ``Loop`` that stops when a round
-            changes nothing (at most 64 rounds; real crack masks need up to about 11), or as 24 unrolled
-            rounds (``False``), which every frame pays for. Default: a Loop in the dynamic
+            changes nothing (at most 64 rounds; real crack masks need up to about 11) and its erosion
+            as a ``Loop`` over the rows of the batch's largest kernel, or as 24 unrolled rounds and
+            all 31 kernel rows (``False``), which every frame pays for. Default: a Loop in the dynamic
             native-scale graph, unrolled in static graphs and in the paper's layout.
 
     The file is written next to its final name and renamed into place, so a

@@ -27,10 +27,13 @@ restrictions the matrices state for ops we use are checked too:
   ONNX-TensorRT's Loop import is reported to differ from
   ONNX Runtime (onnx/onnx-tensorrt#891, open: one iteration more). A round
   more on converged labels changes nothing, so such an engine gives the same
-  labels (only a map still unconverged at the cap of 64 would differ);
-  ``--unrolled-cc`` or ``--static-tiles`` export the rounds unrolled,
-  without a Loop. Its body is checked like the main graph and may not hold
-  another Loop.
+  labels (only a map still unconverged at the cap of 64 would differ). A
+  second Loop compares the erosion's kernel rows up to the batch's largest
+  kernel, one fixed one-row Pad per round; a round past the last row
+  re-reads the outermost one, which changes nothing.
+  ``--unrolled-cc`` or ``--static-tiles`` export both unrolled,
+  without a Loop. A Loop's body is checked like the main graph and may not
+  hold another Loop.
 * Pad: constant mode. Shifts in CMRM pad one side and crop the other (a
   negative pad, ONNX Pad-11 semantics); ONNX-TensorRT lowers Pad to a
   fill-mode slice with start ``-pad_before``, which crops where pads are

@@ -35,7 +35,9 @@ _UNROLLED_ROUNDS: contextvars.ContextVar[bool] = contextvars.ContextVar("crackes
 def unrolled_cc_rounds(enabled: bool = True):
     """While active, exported graphs run every one of their connected-component rounds as
     plain ops (``iterations`` copies of the round) instead of one ONNX ``Loop`` that stops
-    as soon as a round changes nothing. For runtimes without ``Loop``."""
+    as soon as a round changes nothing, and compare every row of the erosion's kernel bank
+    instead of looping over the rows of the batch's largest kernel. For runtimes without
+    ``Loop``."""
     token = _UNROLLED_ROUNDS.set(bool(enabled))
     try:
         yield
