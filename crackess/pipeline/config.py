@@ -83,7 +83,7 @@ class PipelineConfig:
             batched tensor code on CUDA; an exported graph always holds the tensor code),
             ``"tensor"`` or ``"opencv"``. Both give the same points (:mod:`crackess.refine.engines`).
         precision: ``"fp32"`` or ``"bf16"``: the detector and the segmenter with bf16 weights
-            under bf16 autocast, about 1.35-1.7x as fast end to end on CPUs with AVX512-BF16/AMX;
+            under bf16 autocast, about 1.2-1.7x as fast end to end on CPUs with AVX512-BF16/AMX;
             refused where the hardware lacks native bf16 (:mod:`crackess.pipeline.precision`).
             CMRM's point extraction and the thresholds stay fp32.
         initial_mask: fill ``result.initial_mask`` with the mask before CMRM. With CMRM and the

@@ -4,7 +4,7 @@ Two forms of the same step:
 
 * :func:`component_rects_cv` (OpenCV): external contours, ``cv2.contourArea`` > ``min_area``,
   ``cv2.boundingRect``; the reference and the OpenCV engine.
-* :func:`component_table` (tensor): labels by min-label propagation
+* :func:`component_table` (tensor): labels by min-label propagation over 2 x 2 pixel blocks
   (:func:`connected_components`, whose round lives in :mod:`crackess.refine.rounds`), then a
   fixed-capacity table of areas (bit-quad counts, equal to the contour area of a component
   without holes) and bounding rectangles; the tensor engine and exported graphs.
@@ -206,8 +206,8 @@ def _label_blocks(fg: torch.Tensor, iterations: int | None) -> tuple[_Blocks, to
         terms.append(term)
         ends.append((bidx + (end - positions(link, d)) * stride).reshape(b, nb).long())
     # a diagonal link missing costs H * W: the shifted label then never wins the minimum
-    d0 = (1.0 - blocks.up_left) * float(n)                                  # from the block above left
-    d2 = (1.0 - blocks.up_right) * float(n)                                 # from the block above right
+    d0 = (1.0 - blocks.up_left) * float(n)                           # from the block above left
+    d2 = (1.0 - blocks.up_right) * float(n)                          # from the block above right
     d1 = F.pad(d0, (-1, 1, -1, 1), value=float(n))                   # from the block below right
     d3 = F.pad(d2, (1, -1, -1, 1), value=float(n))                   # from the block below left
     one_round, rounds = label_rounds(h, w, groups is not None)

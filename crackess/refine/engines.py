@@ -9,8 +9,8 @@ then the OpenCV form):
 * selection: :func:`.selection.select_candidates`, :func:`.selection.select_points`.
 
 * ``"tensor"``: static shapes, no Python loop; the only form an exported graph can hold, and the
-  fast one on a GPU. On a CPU its run-length and label-propagation passes cost tens of
-  milliseconds per 256 px crop.
+  fast one on a GPU. On a CPU its run-length and label-propagation passes cost about 15
+  milliseconds per 256 px crop (``crackess bench cmrm``).
 * ``"opencv"``: one erosion per map and one contour search per batch. ``cv2.erode`` and
   ``cv2.findContours`` take well under a millisecond per crop on a CPU, so on a CPU this is the
   fast engine.
@@ -136,7 +136,7 @@ def extract_prompts_opencv(m: torch.Tensor, m2: torch.Tensor, kernel: torch.Tens
     The steps of :func:`~crackess.refine.reference.reference_cmrm_points` with less per-crop
     overhead: one contour search covers the batch, and the slice centres of a rectangle come
     from one pass over its slices' run edges. On a CPU it runs about as fast as the reference
-    loop (``crackess bench cmrm``) and some hundred times faster than the tensor engine.
+    loop (``crackess bench cmrm``) and about a hundred times faster than the tensor engine.
 
     Args:
         m, m2: ``(B, 1, H, W)`` masks ``M`` and ``M'`` (bool, or floats where > 0.5 is crack),
