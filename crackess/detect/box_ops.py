@@ -23,9 +23,13 @@ def box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     batch dimensions broadcast); pairs with no area give 0. The package's one tensor box IoU (NMS
     uses it); :func:`crackess.metrics.detection.box_iou` is its NumPy twin for the metrics, and a
     test holds the two equal."""
-    lt = torch.maximum(a[..., :, None, :2], b[..., None, :, :2])
-    rb = torch.minimum(a[..., :, None, 2:], b[..., None, :, 2:])
-    inter = (rb - lt).clamp(min=0).prod(-1)
+    # one (..., N, M) plane per coordinate: a broadcast over a last axis of 2 ran several times
+    # slower in onnxruntime (the NMS of a sliced frame pairs 1024 candidates)
+    ax1, ay1, ax2, ay2 = (t[..., :, None] for t in a.unbind(-1))
+    bx1, by1, bx2, by2 = (t[..., None, :] for t in b.unbind(-1))
+    iw = (torch.minimum(ax2, bx2) - torch.maximum(ax1, bx1)).clamp(min=0)
+    ih = (torch.minimum(ay2, by2) - torch.maximum(ay1, by1)).clamp(min=0)
+    inter = iw * ih
     area_a = (a[..., 2:] - a[..., :2]).clamp(min=0).prod(-1)
     area_b = (b[..., 2:] - b[..., :2]).clamp(min=0).prod(-1)
     union = area_a[..., :, None] + area_b[..., None, :] - inter
