@@ -98,5 +98,5 @@ def pow2_above(n: int) -> float:
     return float(2 ** int(n).bit_length())
 
 
-__all__ = ["as_bool", "FAR", "EXACT_FLOAT", "shift_fill", "positions", "nearest_background", "prefix_sum", "run_lengths_dir",
-           "run_lengths", "pow2_above"]
+__all__ = ["as_bool", "FAR", "EXACT_FLOAT", "shift_fill", "positions", "nearest_background", "prefix_sum",
+           "run_lengths_dir", "run_lengths", "pow2_above"]

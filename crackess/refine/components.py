@@ -132,8 +132,8 @@ def _block_links(fg: torch.Tensor) -> _Blocks:
 
 def _run_terms(link: torch.Tensor, dim: int, groups: int | None, n: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Along ``dim`` of ``(B, hb, wb)`` block maps, runs are maximal chains of blocks each linked
-    to the previous one (``link``, 0/1). Returns ``(term, end)``: the run term of the forward
-    prefix minimum and the position of each block's run end along ``dim``.
+    to the previous one (``link``, 0/1). Returns ``(term, ahead)``: the run term of the forward
+    prefix minimum and how many blocks along ``dim`` each block's run goes on past it.
 
     With ``groups``, the term is an offset ``(G - s) * (n + 1)`` for a run starting at ``s``,
     constant on the run: every block of an earlier run gets a larger key than any of this run's
@@ -146,10 +146,10 @@ def _run_terms(link: torch.Tensor, dim: int, groups: int | None, n: int) -> tupl
     pos = positions(link, dim)
     start = nearest_background(linked, dim, 1, -1.0)                          # first block of the run
     linked_next = shift_fill(link, -1, dim, 0.0) > 0.5
-    end = nearest_background(linked_next, dim, -1, float(link.shape[dim]))     # last block of the run
+    ahead = nearest_background(linked_next, dim, -1, float(link.shape[dim])) - pos  # to the run's last block
     if groups is not None:
-        return (float(groups) - start) * float(n + 1), end
-    return (pos - start + 1.0) * -pow2_above(n), end
+        return (float(groups) - start) * float(n + 1), ahead
+    return (pos - start + 1.0) * -pow2_above(n), ahead
 
 
 def connected_components(fg: torch.Tensor, iterations: int | None = None) -> torch.Tensor:
@@ -202,9 +202,9 @@ def _label_blocks(fg: torch.Tensor, iterations: int | None) -> tuple[_Blocks, to
     # every block of the run that minimum: what a backward pass would give, at the cost of one op.
     terms, ends = [], []
     for axis, (link, d, stride) in enumerate(((blocks.up, 1, wb), (blocks.left, 2, 1))):
-        term, end = _run_terms(link, d, groups[axis] if groups else None, n)
+        term, ahead = _run_terms(link, d, groups[axis] if groups else None, n)
         terms.append(term)
-        ends.append((bidx + (end - positions(link, d)) * stride).reshape(b, nb).long())
+        ends.append((bidx + ahead * stride).reshape(b, nb).long())
     # a diagonal link missing costs H * W: the shifted label then never wins the minimum
     d0 = (1.0 - blocks.up_left) * float(n)                           # from the block above left
     d2 = (1.0 - blocks.up_right) * float(n)                          # from the block above right
