@@ -152,6 +152,9 @@ def label_rounds(h: int, w: int, offsets: bool) -> tuple[Any, Any]:
     ``rounds(lab, bg, b0, e0, b1, e1, d0, d1, d2, d3, max_rounds) -> lab``: ``lab``, ``bg``,
     ``b0``/``b1`` (the run terms per axis) and ``d0``..``d3`` (the diagonal link penalties) are
     ``(B, hb, wb)`` floats, ``e0``/``e1`` the ``(B, hb * wb)`` int64 run ends.
+
+    Give ``rounds`` a ``lab`` tensor used nowhere else: the ONNX exporter lets a value carried
+    into a ``Loop`` stand for the Loop's result at its other uses too.
     """
     hb, wb = -(-h // 2), -(-w // 2)
     round_src = "\n".join(_round_source(hb, wb, w, h * w, offsets)) + "\n"
