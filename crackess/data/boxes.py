@@ -75,33 +75,36 @@ def label_cracks(
     """
     m = as_bool_mask(mask)
     min_area, merge_gap = _check_params(min_area, merge_gap)
-    m8 = m.astype(np.uint8)
-    lab: np.ndarray
+    m8 = np.ascontiguousarray(m).view(np.uint8)
     if merge_gap > 0:
         k = merge_gap + 1
         # Anchor at the corner: the dilated set contains the original pixels
         # and two pixels join exactly when max(|dx|,|dy|) <= k, i.e. gap <= merge_gap.
         grown = cv2.dilate(m8, np.ones((k, k), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT,
                            borderValue=0)
-        _, glab = cv2.connectedComponents(grown, connectivity=8, ltype=cv2.CV_32S)
-        lab = np.where(m, glab, 0).astype(np.int32)
+        _, lab = cv2.connectedComponents(grown, connectivity=8, ltype=cv2.CV_32S)
     else:
         _, lab = cv2.connectedComponents(m8, connectivity=8, ltype=cv2.CV_32S)
-    return _renumber(lab, min_area)
+    # only the mask's own pixels take a label (the bridged gaps stay 0)
+    return _renumber(lab, np.flatnonzero(m), min_area)
 
 
-def _renumber(lab: np.ndarray, min_area: int) -> tuple[np.ndarray, int]:
-    flat = lab.ravel()
-    fg = np.flatnonzero(flat)
+def _renumber(lab: np.ndarray, fg: np.ndarray, min_area: int) -> tuple[np.ndarray, int]:
+    """Labels ``1..n`` in raster order of each label's first pixel, those under ``min_area``
+    pixels dropped; ``fg``: the flat indices (ascending) of the pixels to label. Works on
+    ``fg`` alone: a frame-sized gather cost more than the labelling itself."""
+    out = np.zeros(lab.size, np.int32)
     if fg.size == 0:
-        return np.zeros_like(lab, dtype=np.int32), 0
-    ids, first, counts = np.unique(flat[fg], return_index=True, return_counts=True)
+        return out.reshape(lab.shape), 0
+    under = lab.reshape(-1)[fg]
+    ids, first, counts = np.unique(under, return_index=True, return_counts=True)
     keep = counts >= max(min_area, 1)
     ids, first = ids[keep], first[keep]
-    order = np.argsort(fg[first], kind="stable")  # raster order of first pixel
-    lut = np.zeros(int(flat.max()) + 1, np.int32)
+    order = np.argsort(first, kind="stable")  # fg ascends, so this is raster order of first pixel
+    lut = np.zeros(int(under.max()) + 1, np.int32)
     lut[ids[order]] = np.arange(1, len(ids) + 1, dtype=np.int32)
-    return lut[lab], len(ids)
+    out[fg] = lut[under]
+    return out.reshape(lab.shape), len(ids)
 
 
 def boxes_from_labels(labels: np.ndarray, n: int) -> np.ndarray:
@@ -109,7 +112,7 @@ def boxes_from_labels(labels: np.ndarray, n: int) -> np.ndarray:
     boxes = np.zeros((n, 4), np.float32)
     if n == 0:
         return boxes
-    ys, xs = np.nonzero(labels)
+    ys, xs = np.nonzero(labels != 0)     # (a bool scan: numpy's nonzero of an int image is 6x slower)
     ls = labels[ys, xs] - 1
     big = np.iinfo(np.int64).max
     x0 = np.full(n, big, np.int64)

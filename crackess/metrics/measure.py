@@ -53,7 +53,7 @@ from typing import Any, cast
 import cv2
 import numpy as np
 
-from ..data.boxes import boxes_from_labels, label_cracks
+from ..data.boxes import label_cracks
 from ..data.io import as_bool_mask
 from ..errors import InputError
 
@@ -118,14 +118,22 @@ del _a, _b, _codes
 
 
 def _thin_padded(s: np.ndarray) -> np.ndarray:
-    """Zhang-Suen on a bool image whose 1-pixel border is background (modified in place).
+    """Zhang-Suen on a bool image whose 1-pixel border is background (modified in place)."""
+    _thin_flat(s.reshape(-1), np.flatnonzero(s), s.shape[1])
+    return s
 
-    Works on the flat indices of foreground pixels only, so the cost follows
-    the crack area, not the image area.
+
+def _thin_flat(flat: np.ndarray, fg: np.ndarray, width: int, phase: np.ndarray | None = None) -> np.ndarray:
+    """Thin the zero-bordered flat bool image ``flat`` (rows of ``width``) in place; ``fg`` are its
+    foreground indices, ascending. Returns the skeleton's indices, ascending.
+
+    ``phase`` (0 or 1 per ``fg`` pixel) shifts the corner passes' checkerboard: with each
+    instance's box origin parity there, every instance is thinned exactly as it would be thinned
+    alone in its own box. Thinning works on the foreground's indices only, so the cost follows
+    the crack area, not the image area; and a pixel's ring code sees only its own 8-connected
+    component, so instances of one frame thin independently (an instance that is done sees
+    passes that remove nothing while the others go on).
     """
-    width = s.shape[1]
-    flat = s.reshape(-1)  # a view: writes go to s
-    fg = np.flatnonzero(flat)
     while fg.size:
         changed = False
         for lut in (_STEP1, _STEP2):
@@ -133,6 +141,8 @@ def _thin_padded(s: np.ndarray) -> np.ndarray:
             if kill.any():
                 flat[fg[kill]] = False
                 fg = fg[~kill]
+                if phase is not None:
+                    phase = phase[~kill]
                 changed = True
         if not changed:
             break
@@ -142,16 +152,22 @@ def _thin_padded(s: np.ndarray) -> np.ndarray:
         changed = False
         for lut in _CORNER_DIRS:
             for par in (0, 1):
-                odd = ((fg // width + fg % width) & 1) == par
-                cand = fg[odd]
-                kill = lut[_codes_at(flat, cand, width)]
+                board = fg // width + fg % width
+                if phase is not None:
+                    board = board + phase
+                odd = np.flatnonzero((board & 1) == par)
+                kill = lut[_codes_at(flat, fg[odd], width)]
                 if kill.any():
-                    flat[cand[kill]] = False
-                    fg = np.setdiff1d(fg, cand[kill], assume_unique=True)
+                    flat[fg[odd[kill]]] = False
+                    keep = np.ones(fg.size, bool)
+                    keep[odd[kill]] = False
+                    fg = fg[keep]
+                    if phase is not None:
+                        phase = phase[keep]
                     changed = True
         if not changed:
             break
-    return s
+    return fg
 
 
 def skeletonize(mask: Any) -> np.ndarray:
@@ -251,8 +267,13 @@ def _orientation(ys: np.ndarray, xs: np.ndarray) -> tuple[float, float]:
         return 0.0, 0.0
     x = xs.astype(np.float64)
     y = -ys.astype(np.float64)  # screen "up" is positive, so angles read counter-clockwise
-    cov = np.cov(np.stack([x, y]))
-    evals, evecs = np.linalg.eigh(cov)
+    evals, evecs = np.linalg.eigh(np.cov(np.stack([x, y])))
+    return _principal_axis(evals, evecs)
+
+
+def _principal_axis(evals: np.ndarray, evecs: np.ndarray) -> tuple[float, float]:
+    """``(orientation_deg, elongation)`` from the ascending eigenvalues ``(2,)`` and eigenvectors
+    ``(2, 2)`` (columns) of a pixel covariance in the ``(x, -y)`` frame."""
     lo, hi = float(max(evals[0], 0.0)), float(evals[1])
     if hi <= 0:
         return 0.0, 0.0
@@ -263,8 +284,17 @@ def _orientation(ys: np.ndarray, xs: np.ndarray) -> tuple[float, float]:
     return angle, 1.0 - lo / hi
 
 
+def _with_mm(m: CrackMeasurement, mm: float | None) -> CrackMeasurement:
+    if mm is None:
+        return m
+    return replace(m, mm_per_px=mm, length_mm=m.length_px * mm, max_width_mm=m.max_width_px * mm,
+                   mean_width_mm=m.mean_width_px * mm, area_mm2=m.area_px * mm * mm)
+
+
 def _measure_crop(inst: np.ndarray, index: int, box: np.ndarray, mm: float | None) -> CrackMeasurement:
-    """``inst``: bool crop of one instance, padded with one background pixel all round."""
+    """One instance on its own: ``inst`` is its bool crop, padded with one background pixel all
+    round. The per-instance form of :func:`measure_labels` (which measures every instance of a
+    frame at once), kept as the reference the frame-wide form is tested against."""
     dt = cv2.distanceTransform(inst.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     skel = _thin_padded(inst.copy())
     if not skel.any():
@@ -274,10 +304,9 @@ def _measure_crop(inst: np.ndarray, index: int, box: np.ndarray, mm: float | Non
     widths = 2.0 * dt[skel] - 1.0
     ys, xs = np.nonzero(inst)
     angle, elong = _orientation(ys, xs)
-    area = int(len(xs))
     m = CrackMeasurement(
         index=index,
-        area_px=area,
+        area_px=int(len(xs)),
         bbox_xyxy=cast("tuple[float, float, float, float]", tuple(float(v) for v in box)),  # box is one (4,) row
         length_px=length,
         max_width_px=float(widths.max()),
@@ -285,24 +314,124 @@ def _measure_crop(inst: np.ndarray, index: int, box: np.ndarray, mm: float | Non
         orientation_deg=angle,
         elongation=elong,
     )
-    if mm is None:
-        return m
-    return replace(m, mm_per_px=mm, length_mm=length * mm, max_width_mm=m.max_width_px * mm,
-                   mean_width_mm=m.mean_width_px * mm, area_mm2=area * mm * mm)
+    return _with_mm(m, mm)
+
+
+def _check_labels(labels: Any, n: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``(fg, lab)``: the flat indices of the labelled pixels (ascending) and their labels - 1."""
+    if not isinstance(labels, np.ndarray) or labels.ndim != 2 or labels.dtype.kind not in "iu":
+        raise InputError("labels must be an (H, W) integer numpy array")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise InputError(f"n must be a non-negative integer (the number of labels), got {n!r}")
+    flat = labels.reshape(-1)
+    fg = np.flatnonzero(flat != 0)      # (a bool scan: numpy's nonzero of an int image is 6x slower)
+    lab = flat[fg].astype(np.int64) - 1
+    if lab.size and (lab.min() < 0 or lab.max() >= n):
+        raise InputError(f"labels must hold 0 (background) and 1..n with n={int(n)}, got values from "
+                         f"{int(flat.min())} to {int(flat.max())}")
+    return fg, lab
 
 
 def measure_labels(labels: np.ndarray, n: int, *, mm_per_px: float | None = None) -> list[CrackMeasurement]:
     """Measure labels ``1..n`` of an ``(H, W)`` integer label image (e.g. from
-    :func:`crackess.data.boxes.label_cracks`). Returns one measurement per label, in label order."""
-    if not isinstance(labels, np.ndarray) or labels.ndim != 2 or labels.dtype.kind not in "iu":
-        raise InputError("labels must be an (H, W) integer numpy array")
+    :func:`crackess.data.boxes.label_cracks`). Returns one measurement per label, in label order.
+
+    Every instance is measured at once: one thinning of the whole frame, and per-label sums over
+    the pixel and skeleton lists, so the cost follows the crack area and hardly the number of
+    cracks (a frame of 60 cracks took 60 ms measured one by one, ``_measure_crop``). Only the
+    distance transform runs per instance, on its box, where it costs microseconds.
+
+    Raises:
+        InputError: ``labels`` not an integer image, values outside ``0..n``, or a label in
+            ``1..n`` that marks no pixel.
+    """
+    fg, lab = _check_labels(labels, n)
     mm = check_mm_per_px(mm_per_px)
-    boxes = boxes_from_labels(labels, n)
+    n = int(n)
+    if n == 0:
+        return []
+    area = np.bincount(lab, minlength=n)
+    if not area.all():
+        missing = (np.flatnonzero(area == 0)[:5] + 1).tolist()
+        raise InputError(f"labels 1..{n} must each mark at least one pixel; label(s) {missing} mark none")
+    h, w = labels.shape
+    ys, xs = np.divmod(fg, w)
+    box = np.empty((4, n), np.int64)
+    box[:2] = np.iinfo(np.int64).max
+    box[2:] = -1
+    for row, op, v in ((0, np.minimum, xs), (1, np.minimum, ys), (2, np.maximum, xs), (3, np.maximum, ys)):
+        op.at(box[row], lab, v)
+    x0, y0, x1, y1 = box
+
+    # skeleton of every instance at once, on the frame padded with one background pixel, each
+    # instance's corner passes in the checkerboard of its own box (as _measure_crop thins it)
+    wp = w + 2
+    pf = (ys + 1) * wp + xs + 1
+    img = np.zeros((h + 2) * wp, bool)
+    img[pf] = True
+    sk = _thin_flat(img, pf, wp, phase=(x0 + y0)[lab] & 1)
+    sl = lab[np.searchsorted(pf, sk)]
+    order = np.argsort(sl, kind="stable")
+    sk, sl = sk[order], sl[order]
+    ends = np.searchsorted(sl, np.arange(n), side="right")
+    starts = np.concatenate([[0], ends[:-1]])
+
+    # the distance transform per instance, on its box: a crack's nearest background pixel lies
+    # inside its padded box, and another crack's pixels count as background there
+    dts = np.empty(sk.size, np.float32)
+    lone, lone_dt = [], []           # instances that thinning erased keep their most interior pixel
+    for i in range(n):
+        crop = np.pad(labels[y0[i]:y1[i] + 1, x0[i]:x1[i] + 1] == i + 1, 1)
+        dt = cv2.distanceTransform(crop.view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        a, b = starts[i], ends[i]
+        if b > a:
+            idx = sk[a:b]
+            dts[a:b] = dt[idx // wp - y0[i], idx % wp - x0[i]]
+        else:
+            r, c = np.unravel_index(int(np.argmax(dt)), dt.shape)
+            lone.append((r + y0[i]) * wp + c + x0[i])
+            lone_dt.append(dt[r, c])
+    if lone:
+        extra = np.asarray(lone, np.int64)
+        img[extra] = True
+        sl = np.concatenate([sl, np.flatnonzero(ends == starts)])
+        sk = np.concatenate([sk, extra])
+        dts = np.concatenate([dts, np.asarray(lone_dt, np.float32)])
+
+    # length: links counted from each link's top or left pixel, as skeleton_length counts them
+    def on(d: int) -> np.ndarray:
+        return img[sk + d]
+
+    right, left, down = on(1), on(-1), on(wp)
+    n4 = right.view(np.uint8) + down.view(np.uint8)
+    nd = (on(wp + 1) & ~right & ~down).view(np.uint8) + (on(wp - 1) & ~left & ~down).view(np.uint8)
+    nb = sum(on(dr * wp + dc).view(np.uint8) for dr, dc in _RING)
+    tip = np.clip(dts - 0.5, 0.0, None)
+    links = np.bincount(sl, n4, minlength=n) + SQRT2 * np.bincount(sl, nd, minlength=n)
+    tips = (np.bincount(sl, np.where(nb == 1, tip, 0.0), minlength=n)
+            + 2.0 * np.bincount(sl, np.where(nb == 0, tip, 0.0), minlength=n))
+    length = links + tips
+    widths = 2.0 * dts - 1.0
+    wmax = np.full(n, -np.inf, np.float32)
+    np.maximum.at(wmax, sl, widths)
+    wmean = np.bincount(sl, widths, minlength=n) / np.bincount(sl, minlength=n)
+
+    # orientation: each instance's pixel covariance in the (x, -y) frame, centred first
+    xf, yf = xs.astype(np.float64), -ys.astype(np.float64)
+    dx = xf - (np.bincount(lab, xf, minlength=n) / area)[lab]
+    dy = yf - (np.bincount(lab, yf, minlength=n) / area)[lab]
+    dof = np.maximum(area - 1, 1)
+    cxx, cxy, cyy = (np.bincount(lab, u * v, minlength=n) / dof for u, v in ((dx, dx), (dx, dy), (dy, dy)))
+    evals, evecs = np.linalg.eigh(np.stack([np.stack([cxx, cxy], -1), np.stack([cxy, cyy], -1)], -2))
+
     out = []
     for i in range(n):
-        x0, y0, x1, y1 = (int(v) for v in boxes[i])
-        crop = np.pad(labels[y0:y1, x0:x1] == i + 1, 1)
-        out.append(_measure_crop(crop, i + 1, boxes[i], mm))
+        angle, elong = _principal_axis(evals[i], evecs[i]) if area[i] >= 2 else (0.0, 0.0)
+        m = CrackMeasurement(index=i + 1, area_px=int(area[i]),
+                             bbox_xyxy=(float(x0[i]), float(y0[i]), float(x1[i] + 1), float(y1[i] + 1)),
+                             length_px=float(length[i]), max_width_px=float(wmax[i]),
+                             mean_width_px=float(wmean[i]), orientation_deg=angle, elongation=elong)
+        out.append(_with_mm(m, mm))
     return out
 
 

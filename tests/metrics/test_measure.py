@@ -12,7 +12,8 @@ import pytest
 from crackess.data.boxes import label_cracks
 from crackess.data.io import read_mask
 from crackess.errors import InputError
-from crackess.metrics.measure import measure_cracks, measure_labels, skeleton_length, skeletonize
+from crackess.data.boxes import boxes_from_labels
+from crackess.metrics.measure import _measure_crop, measure_cracks, measure_labels, skeleton_length, skeletonize
 
 
 def test_horizontal_bar_200x5():
@@ -125,6 +126,88 @@ def test_real_masks_skeleton_properties(data_dir, name):
         assert len(cs) == n
         assert all(c.length_px > 0 and c.max_width_px >= c.mean_width_px >= 1 - 1e-6 for c in cs)
         assert all(0 <= c.orientation_deg < 180 for c in cs)
+
+
+def _one_by_one(labels, n, mm=None):
+    """The per-instance reference: each instance cut out of its box and measured alone."""
+    boxes = boxes_from_labels(labels, n)
+    out = []
+    for i in range(n):
+        x0, y0, x1, y1 = (int(v) for v in boxes[i])
+        out.append(_measure_crop(np.pad(labels[y0:y1, x0:x1] == i + 1, 1), i + 1, boxes[i], mm))
+    return out
+
+
+def _assert_same(frame, ref):
+    assert len(frame) == len(ref)
+    for a, b in zip(frame, ref):
+        assert (a.index, a.area_px, a.bbox_xyxy, a.max_width_px) == (b.index, b.area_px, b.bbox_xyxy, b.max_width_px)
+        # sums in another order (float64 bincounts against float32 array sums)
+        assert a.length_px == pytest.approx(b.length_px, rel=1e-6)
+        assert a.mean_width_px == pytest.approx(b.mean_width_px, rel=1e-6)
+        assert a.elongation == pytest.approx(b.elongation, abs=1e-9)
+        if b.elongation > 1e-6:     # a round instance has no axis to compare
+            d = abs(a.orientation_deg - b.orientation_deg)
+            assert min(d, 180 - d) < 1e-6
+        for f in ("length_mm", "max_width_mm", "mean_width_mm", "area_mm2"):
+            u, v = getattr(a, f), getattr(b, f)
+            assert (u is None and v is None) or u == pytest.approx(v, rel=1e-6)
+
+
+@pytest.mark.parametrize("merge_gap", [0, 10])
+def test_frame_wide_measurement_equals_each_instance_measured_alone(data_dir, merge_gap):
+    # real thin-crack masks, many instances per mask, boxes that overlap and touch the border
+    files = sorted((data_dir / "deepcrack" / "masks").glob("*.png"))[:4]
+    files += sorted((data_dir / "crackforest_cfd" / "masks").glob("*.png"))[:4]
+    files += sorted((data_dir / "nha12d_dev" / "masks").glob("*.png"))[:2]     # full survey frames
+    assert files
+    seen = 0
+    for f in files:
+        labels, n = label_cracks(read_mask(f), merge_gap=merge_gap, min_area=1)
+        _assert_same(measure_labels(labels, n, mm_per_px=0.25), _one_by_one(labels, n, 0.25))
+        seen += n
+    assert seen > (40 if merge_gap == 0 else 20)
+
+
+def test_frame_wide_measurement_on_shapes_thinning_erases_and_at_every_box_parity():
+    rng = np.random.default_rng(3)
+    m = np.zeros((90, 120), bool)
+    m[0:2, 0:2] = True                  # a 2x2 block at the corner: thinning erases it
+    m[40:42, 117:119] = True            # and one near the right edge
+    m[10:13, 20:80] = True              # a bar
+    m[60:89, 5] = True                  # a one-pixel line down to the border
+    for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1)):
+        # the same staircase at the four parities of its box origin: corner passes follow the box
+        y, x = 20 + dy + 25 * (dx + 2 * dy) % 50, 90 + dx
+        for k in range(12):
+            m[y + k, x + k:x + k + 2] = True
+    m[70:88, 30:110] |= rng.random((18, 80)) < 0.35          # speckle: many small instances
+    labels, n = label_cracks(m, merge_gap=0, min_area=1)
+    ref = _one_by_one(labels, n)
+    _assert_same(measure_labels(labels, n), ref)
+    # a shape measures the same wherever it lies (each instance thins in its own box's checkerboard)
+    stair = np.zeros((40, 40), bool)
+    for k in range(14):
+        stair[5 + k, 5 + k:5 + k + 3] = True
+    for dy, dx in ((0, 1), (1, 0), (1, 1)):
+        moved = np.roll(stair, (dy, dx), (0, 1))
+        (a,), (b,) = measure_cracks(stair), measure_cracks(moved)
+        assert (a.length_px, a.mean_width_px, a.max_width_px) == (b.length_px, b.mean_width_px, b.max_width_px)
+
+
+def test_bad_labels():
+    lab = np.zeros((6, 6), np.int32)
+    lab[1, 1], lab[4, 4] = 1, 3
+    with pytest.raises(InputError, match="mark none"):
+        measure_labels(lab, 3)          # label 2 marks no pixel
+    with pytest.raises(InputError, match="1..n with n=2"):
+        measure_labels(lab, 2)          # a value above n
+    with pytest.raises(InputError, match="1..n"):
+        measure_labels(-lab, 3)
+    for bad in (-1, 2.0, True, None):
+        with pytest.raises(InputError, match="n must be"):
+            measure_labels(lab, bad)
+    assert measure_labels(np.zeros((3, 3), np.uint8), 0) == []
 
 
 def test_bad_input():
