@@ -99,6 +99,29 @@ class Segmented:
                        tile_initial=f(self.tile_initial), tile_final=f(self.tile_final))
 
 
+def detector_tiles(image: torch.Tensor, tiles: list[tuple[int, int, int, int]], size: int,
+                   per_tile: bool = True) -> torch.Tensor:
+    """The sliced detector's input: ``image (1, 3, H, W)`` cut into ``tiles`` (``x0, y0, x1, y1``
+    pixels, all of one size) and resized to ``size`` -> ``(N, 3, size, size)`` channels-last.
+
+    ``per_tile`` resizes each tile straight from its view of the frame. An eager frame comes
+    from an HWC array, so gathering the tiles first is a channels-last-to-NCHW copy of the
+    full-size tiles, and the resized batch goes back to channels-last in a second copy (18 tiles
+    of 448 px: 35-45 ms against 23-25 ms). Both forms give the same floats bit for bit; a
+    traced graph takes the batched one (one Resize node, not one per tile).
+    """
+    x0, y0, x1, y1 = tiles[0]
+    if per_tile and (x1 - x0 != size or y1 - y0 != size):
+        crops = torch.cat([F.interpolate(image[..., b:d, a:c], size=(size, size), mode="bilinear",
+                                         align_corners=False) for a, b, c, d in tiles], 0)
+    else:
+        crops = torch.cat([image[..., b:d, a:c] for a, b, c, d in tiles], 0)               # (N, 3, t, t)
+        if crops.shape[-1] != size or crops.shape[-2] != size:
+            crops = F.interpolate(crops, size=(size, size), mode="bilinear", align_corners=False)
+    # channels-last, the layout of the detector's weights: oneDNN then skips a reorder per conv
+    return crops.contiguous(memory_format=torch.channels_last)
+
+
 class PipelineCore(nn.Module):
     """Detector, segmenter and CMRM on one image tensor, static shapes throughout.
 
@@ -187,13 +210,8 @@ class PipelineCore(nn.Module):
         ph, pw = max(0, t - h), max(0, t - w)
         x = F.pad(image, (0, pw, 0, ph), value=float(PAD_VALUE)) if (ph or pw) else image
         tiles = self.det_tile_grid((h, w))
-        crops = torch.cat([x[..., y0:y1, x0:x1] for x0, y0, x1, y1 in tiles], 0)     # (N, 3, t, t)
-        if t != d:
-            # resized while the batch is still NCHW: PyTorch's bilinear kernel for 3-channel
-            # channels-last data takes about twice as long (measured on 18 tiles of 448 px)
-            crops = F.interpolate(crops, size=(d, d), mode="bilinear", align_corners=False)
-        # channels-last, the layout of the detector's weights: oneDNN then skips a reorder per conv
-        crops = crops.contiguous(memory_format=torch.channels_last)
+        per_tile = not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export())
+        crops = detector_tiles(x, tiles, d, per_tile=per_tile)
         detector, post = self._detector()
         with autocast(self.precision, image.device):
             raw = detector(crops / 255.0).float()                                     # (N, 4 + nc, A)

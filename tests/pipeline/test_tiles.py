@@ -11,6 +11,7 @@ from crackess.data.boxes import gt_box_prompts
 from crackess.data.io import read_image, read_mask
 from crackess.detect import YOLOv8
 from crackess.pipeline import Pipeline
+from crackess.pipeline.core import detector_tiles
 from crackess.pipeline.tiles import frame_tiles, inside_any_box, tile_prompts, tile_starts
 from crackess.refine.crops import crop_scale
 from crackess.segment import EdgeSAM
@@ -118,6 +119,22 @@ def test_sliced_detection_of_one_tile_equals_the_whole_frame(models):
         a, sa, va = whole.core.detect(x)
         b, sb, vb = sliced.core.detect(x)
     assert torch.equal(va, vb) and torch.allclose(a, b, atol=1e-3) and torch.allclose(sa, sb)
+
+
+@pytest.mark.parametrize("size", [320, 448, 97])
+def test_detector_tiles_resized_one_by_one_equal_the_batched_resize(size):
+    # an eager frame is an HWC array seen as (1, 3, H, W); a tensor caller may pass NCHW
+    rng = np.random.default_rng(0)
+    hwc = torch.from_numpy(rng.integers(0, 256, (700, 1000, 3)).astype(np.float32))
+    tiles = frame_tiles((700, 1000), 448, 90)
+    for image in (hwc.permute(2, 0, 1)[None], hwc.permute(2, 0, 1)[None].contiguous()):
+        one = detector_tiles(image, tiles, size, per_tile=True)
+        batched = detector_tiles(image, tiles, size, per_tile=False)
+        assert one.shape == (len(tiles), 3, size, size) and one.is_contiguous(memory_format=torch.channels_last)
+        assert torch.equal(one, batched)
+        x0, y0, x1, y1 = tiles[-1]
+        if size == 448:
+            assert torch.equal(one[-1], image[0, :, y0:y1, x0:x1])
 
 
 def test_sliced_detection_boxes_are_in_frame_pixels(models):
