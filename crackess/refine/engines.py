@@ -33,9 +33,10 @@ from torch import nn
 from ..errors import InputError
 from .candidates import DEFAULT_SLICES, slice_candidates, slice_points_cv
 from .components import DEFAULT_MIN_AREA, component_rects_cv, component_table
-from .erosion import KERNEL_SIZES, erode_ellipse_cv, erode_for_kernel
+from .erosion import KERNEL_SIZES, check_kernel_indices, erode_ellipse_cv, erode_for_kernel
 from ._scan import as_bool
 from .prompts import CMRMPrompts, check_cmrm_points, check_prompt_inputs
+from .rounds import rounds_unrolled
 from .selection import select_candidates, select_points
 
 ENGINES = ("auto", "tensor", "opencv")
@@ -92,10 +93,16 @@ def extract_prompts(m: torch.Tensor, m2: torch.Tensor, kernel: torch.Tensor, poi
     a, b2 = as_bool(m), as_bool(m2)
     bsz = m.shape[0]
     maps = torch.cat([a & ~b2, a & b2], dim=0)  # (2B, 1, H, W): diff then inter
-    eroded, soft = erode_for_kernel(maps, kernel, sizes, repeat=2)
-    comps = component_table(eroded, capacity, min_area, cc_iterations)
-    cands = slice_candidates(eroded.float(), comps, n, soft)
-    pts, ok, soft_pts = select_candidates(cands, per, m.shape[-1], generator, deterministic)
+    if kernel.dim() == 1 and deterministic and not rounds_unrolled():
+        eroded, pts, ok, overflow = _points_of_maps_with_foreground(maps, kernel, sizes, capacity, min_area,
+                                                                    cc_iterations, n, per)
+        soft_pts = None
+    else:
+        eroded, soft = erode_for_kernel(maps, kernel, sizes, repeat=2)
+        comps = component_table(eroded, capacity, min_area, cc_iterations)
+        cands = slice_candidates(eroded.float(), comps, n, soft)
+        pts, ok, soft_pts = select_candidates(cands, per, m.shape[-1], generator, deterministic)
+        overflow = comps.overflow
     neg, pos = pts[:bsz], pts[bsz:]
     lab_neg = torch.where(ok[:bsz], 0, -1)
     lab_pos = torch.where(ok[bsz:], 1, -1)
@@ -106,7 +113,42 @@ def extract_prompts(m: torch.Tensor, m2: torch.Tensor, kernel: torch.Tensor, poi
     if soft_pts is not None:
         soft_out = torch.cat([soft_pts[:bsz], soft_pts[bsz:]], dim=1)
     return CMRMPrompts(points=points_t, labels=labels, refine=(labels >= 0).any(1), diff=eroded[:bsz],
-                       inter=eroded[bsz:], soft_points=soft_out, overflow=comps.overflow.reshape(2, bsz).T)
+                       inter=eroded[bsz:], soft_points=soft_out, overflow=overflow.reshape(2, bsz).T)
+
+
+def _points_of_maps_with_foreground(maps: torch.Tensor, kernel: torch.Tensor, sizes: tuple[int, ...],
+                                    capacity: int, min_area: float, cc_iterations: int | None, n: int,
+                                    per: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The hard-kernel, deterministic steps on the maps that hold foreground only.
+
+    A map with no foreground has no component and no point, yet costs the labelling rounds
+    and the statistics as much as any other; on real frames a third to a half of CMRM's maps
+    are empty (an ``M'`` that covers all of ``M`` leaves no difference). The batch of maps with
+    foreground is data-dependent (``NonZero``, as the dynamic tile batch is); at least one map
+    always runs, so no step sees an empty batch, and the results go back into the full batch by
+    gathers (no ``ScatterND``, which TensorRT 8.6 mishandles). Each map's points are those of the
+    full batch: every step works map by map.
+
+    ``maps (2B, 1, H, W)`` bool, ``kernel (B,)`` indices. Returns ``eroded (2B, H, W)``,
+    ``points (2B, per, 2)``, ``ok (2B, per)`` and ``overflow (2B,)``.
+    """
+    total = maps.shape[0]
+    check_kernel_indices(kernel, total // 2, sizes)     # every crop's, not only those that run
+    has = maps.flatten(1).any(1)
+    first = torch.arange(total, device=maps.device) == 0
+    pick = has | (first & ~has.any())
+    idx = torch.nonzero(pick)[:, 0]
+    sub_kernel = torch.cat([kernel, kernel])[idx]
+    eroded, _ = erode_for_kernel(maps[idx], sub_kernel, sizes)
+    comps = component_table(eroded, capacity, min_area, cc_iterations)
+    cands = slice_candidates(eroded.float(), comps, n)
+    pts, ok, _ = select_candidates(cands, per, maps.shape[-1])
+    slot = (torch.cumsum(pick.long(), 0) - 1).clamp(min=0)          # map -> its row of the sub-batch
+    pts = torch.where(pick[:, None, None], pts[slot], torch.zeros_like(pts[slot]))
+    ok = pick[:, None] & ok[slot]
+    eroded = pick[:, None, None] & eroded[slot]
+    overflow = torch.where(pick, comps.overflow[slot], torch.zeros_like(comps.overflow[slot]))
+    return eroded, pts, ok, overflow
 
 
 class CMRMPointExtractor(nn.Module):

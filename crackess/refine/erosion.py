@@ -161,6 +161,15 @@ def erode_bank(fg: torch.Tensor, sizes: tuple[int, ...] = KERNEL_SIZES) -> torch
     return erode_ellipse(rep, size, max_size=max(sizes)).reshape(k, bsz, *fg.shape[-2:]).transpose(0, 1)
 
 
+def check_kernel_indices(kernel: torch.Tensor, crops: int, sizes: tuple[int, ...] = KERNEL_SIZES) -> None:
+    """A typed error unless ``kernel`` holds ``crops`` indices into ``sizes`` (values are checked in
+    eager code only: a graph cannot raise)."""
+    if kernel.dim() != 1 or kernel.shape[0] != crops:
+        raise InputError(f"kernel has {tuple(kernel.shape)} entries for {crops} crops")
+    if not torch.onnx.is_in_onnx_export() and ((kernel < 0) | (kernel >= len(sizes))).any():
+        raise InputError(f"kernel indices must lie in 0..{len(sizes) - 1}, got {kernel.tolist()}")
+
+
 def erode_for_kernel(maps: torch.Tensor, kernel: torch.Tensor, sizes: tuple[int, ...] = KERNEL_SIZES,
                      repeat: int = 1) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Erode ``(R * B, 1, H, W)`` maps by the kernel chosen for each of the ``B`` crops.
@@ -174,10 +183,7 @@ def erode_for_kernel(maps: torch.Tensor, kernel: torch.Tensor, sizes: tuple[int,
     """
     bsz = maps.shape[0] // repeat
     if kernel.dim() == 1:
-        if kernel.shape[0] != bsz:
-            raise InputError(f"kernel has {kernel.shape[0]} entries for {bsz} crops")
-        if not torch.onnx.is_in_onnx_export() and ((kernel < 0) | (kernel >= len(sizes))).any():
-            raise InputError(f"kernel indices must lie in 0..{len(sizes) - 1}, got {kernel.tolist()}")
+        check_kernel_indices(kernel, bsz, sizes)
         size = torch.tensor(sizes, device=maps.device)[kernel.long().clamp(0, len(sizes) - 1)]
         # Eager code only compares the rows the largest chosen kernel has; a graph keeps the whole bank.
         top = max(sizes) if torch.onnx.is_in_onnx_export() else int(size.max())
@@ -192,5 +198,5 @@ def erode_for_kernel(maps: torch.Tensor, kernel: torch.Tensor, sizes: tuple[int,
     raise InputError(f"kernel must be (B,) indices or (B, {len(sizes)}) weights, got {tuple(kernel.shape)}")
 
 
-__all__ = ["KERNEL_SIZES", "ellipse_kernel", "erode_ellipse_cv", "ellipse_half_widths", "horizontal_radius",
+__all__ = ["KERNEL_SIZES", "check_kernel_indices", "ellipse_kernel", "erode_ellipse_cv", "ellipse_half_widths", "horizontal_radius",
            "erode_ellipse", "erode_bank", "erode_for_kernel"]

@@ -36,8 +36,9 @@ def unrolled_cc_rounds(enabled: bool = True):
     """While active, exported graphs run every one of their connected-component rounds as
     plain ops (``iterations`` copies of the round) instead of one ONNX ``Loop`` that stops
     as soon as a round changes nothing, and compare every row of the erosion's kernel bank
-    instead of looping over the rows of the batch's largest kernel. For runtimes without
-    ``Loop``."""
+    instead of looping over the rows of the batch's largest kernel; and CMRM's steps run on
+    every map, not on the data-dependent batch of maps that hold foreground. For runtimes
+    without ``Loop`` and for static graphs."""
     token = _UNROLLED_ROUNDS.set(bool(enabled))
     try:
         yield

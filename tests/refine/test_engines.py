@@ -45,6 +45,42 @@ def test_engines_give_identical_prompts_on_real_masks(mask_pairs, points, kernel
         assert np.array_equal(o.diff[i].numpy(), ref.diff_eroded > 0)
 
 
+def test_the_tensor_engine_skips_empty_maps_without_changing_any_point(mask_pairs):
+    # the engine runs only the maps with foreground; the full batch through every step gives
+    # the same points, labels, eroded maps and overflow counts
+    from crackess.refine._scan import as_bool
+    from crackess.refine.candidates import slice_candidates
+    from crackess.refine.components import component_table
+    from crackess.refine.erosion import erode_for_kernel
+    from crackess.refine.selection import select_candidates
+    m, m2, k = _batch(mask_pairs)
+    b = m.shape[0]
+    m = torch.cat([m, torch.zeros_like(m[:3]), m[:2]])           # crops with no crack at all
+    m2 = torch.cat([m2, torch.zeros_like(m2[:3]), m[:2]])        # and crops where M' is M: no difference
+    k = torch.cat([k, torch.tensor([0, 1, 2, 0, 1])])
+    t = extract_prompts(m, m2, k, 4, capacity=4)
+    a, a2 = as_bool(m), as_bool(m2)
+    maps = torch.cat([a & ~a2, a & a2])
+    assert 0 < int(maps.flatten(1).any(1).sum()) < maps.shape[0]
+    er, _ = erode_for_kernel(maps, k, repeat=2)
+    comps = component_table(er, 4)
+    pts, ok, _ = select_candidates(slice_candidates(er.float(), comps), 2, m.shape[-1])
+    n = m.shape[0]
+    assert torch.equal(t.diff, er[:n]) and torch.equal(t.inter, er[n:])
+    assert torch.equal(t.labels, torch.cat([torch.where(ok[:n], 0, -1), torch.where(ok[n:], 1, -1)], 1))
+    full = torch.cat([pts[:n], pts[n:]], 1)
+    assert torch.equal(t.points, torch.where(t.labels[..., None] >= 0, full, 0.0))
+    assert torch.equal(t.overflow, comps.overflow.reshape(2, n).T)
+    assert int(t.overflow.sum()) > 0 and int(t.refine[:b].sum()) > 0       # capacity 4 overflows here
+    assert not t.refine[b:b + 3].any()
+    # all maps empty: one map still runs, and nothing comes back
+    z = extract_prompts(torch.zeros_like(m[:3]), torch.zeros_like(m[:3]), k[:3], 4)
+    assert not z.refine.any() and (z.labels == -1).all() and not z.diff.any()
+    # every crop's kernel is checked, not only the kernels of crops that run
+    with pytest.raises(crackess.InputError, match="kernel indices"):
+        extract_prompts(torch.zeros_like(m[:2]), torch.zeros_like(m[:2]), torch.tensor([0, 99]), 4)
+
+
 def test_opencv_engine_accepts_logit_like_floats_and_rejects_soft_weights(mask_pairs):
     m, m2, k = _batch(mask_pairs[:3])
     hard = extract_prompts_opencv(m, m2, k, 4)
