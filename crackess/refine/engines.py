@@ -134,7 +134,9 @@ def _points_of_maps_with_foreground(maps: torch.Tensor, kernel: torch.Tensor, si
     """
     total = maps.shape[0]
     check_kernel_indices(kernel, total // 2, sizes)     # every crop's, not only those that run
-    has = maps.flatten(1).any(1)
+    flat = maps.flatten(1)
+    # a graph's any() is an int64 cast and a sum over every pixel; a float max reads half the bytes
+    has = flat.to(torch.float32).amax(1) > 0 if tracing() else flat.any(1)
     first = torch.arange(total, device=maps.device) == 0
     pick = has | (first & ~has.any())
     idx = torch.nonzero(pick)[:, 0]
