@@ -92,6 +92,8 @@ def extract_prompts(m: torch.Tensor, m2: torch.Tensor, kernel: torch.Tensor, poi
         raise InputError(f"the tensor CMRM needs maps of at least 2 x 2 pixels, got {tuple(m.shape[-2:])}")
     a, b2 = as_bool(m), as_bool(m2)
     bsz = m.shape[0]
+    if bsz == 0 and not tracing():
+        return _no_prompts(m, kernel, per, sizes)
     maps = torch.cat([a & ~b2, a & b2], dim=0)  # (2B, 1, H, W): diff then inter
     if kernel.dim() == 1 and deterministic and not rounds_unrolled():
         eroded, pts, ok, overflow = _points_of_maps_with_foreground(maps, kernel, sizes, capacity, min_area,
@@ -114,6 +116,22 @@ def extract_prompts(m: torch.Tensor, m2: torch.Tensor, kernel: torch.Tensor, poi
         soft_out = torch.cat([soft_pts[:bsz], soft_pts[bsz:]], dim=1)
     return CMRMPrompts(points=points_t, labels=labels, refine=(labels >= 0).any(1), diff=eroded[:bsz],
                        inter=eroded[bsz:], soft_points=soft_out, overflow=overflow.reshape(2, bsz).T)
+
+
+def _no_prompts(m: torch.Tensor, kernel: torch.Tensor, per: int, sizes: tuple[int, ...]) -> CMRMPrompts:
+    """The result for an empty batch ``(0, 1, H, W)``, as the OpenCV engine gives it."""
+    if kernel.dim() == 1:
+        check_kernel_indices(kernel, 0, sizes)
+    elif kernel.dim() != 2 or kernel.shape != (0, len(sizes)):
+        raise InputError(f"kernel must be (0,) indices or (0, {len(sizes)}) weights for 0 crops, "
+                         f"got {tuple(kernel.shape)}")
+    dev, (h, w) = m.device, m.shape[-2:]
+    return CMRMPrompts(points=torch.zeros(0, 2 * per, 2, device=dev),
+                       labels=torch.zeros(0, 2 * per, dtype=torch.long, device=dev),
+                       refine=torch.zeros(0, dtype=torch.bool, device=dev),
+                       diff=torch.zeros(0, h, w, dtype=torch.bool, device=dev),
+                       inter=torch.zeros(0, h, w, dtype=torch.bool, device=dev),
+                       overflow=torch.zeros(0, 2, dtype=torch.long, device=dev))
 
 
 def _points_of_maps_with_foreground(maps: torch.Tensor, kernel: torch.Tensor, sizes: tuple[int, ...],

@@ -99,7 +99,8 @@ class MaskDecoder(nn.Module):
             [mlp(mask_tokens_out[:, i, :]) for i, mlp in enumerate(self.output_hypernetworks_mlps)], dim=1
         )
         _, uc, uh, uw = upscaled.shape
-        masks = (hyper_in @ upscaled.reshape(b, uc, uh * uw)).reshape(b, -1, uh, uw)
+        # (the mask count, not -1: an empty prompt batch has no size to infer)
+        masks = (hyper_in @ upscaled.reshape(b, uc, uh * uw)).reshape(b, self.num_mask_tokens, uh, uw)
         iou_pred = self.iou_prediction_head(iou_token_out)
         return masks, iou_pred
 

@@ -81,6 +81,24 @@ def test_the_tensor_engine_skips_empty_maps_without_changing_any_point(mask_pair
         extract_prompts(torch.zeros_like(m[:2]), torch.zeros_like(m[:2]), torch.tensor([0, 99]), 4)
 
 
+def test_both_engines_take_an_empty_batch():
+    m = torch.zeros(0, 1, 64, 64, dtype=torch.bool)
+    for fn in (extract_prompts, extract_prompts_opencv):
+        r = fn(m, m, torch.zeros(0, dtype=torch.long), 4)
+        assert r.points.shape == (0, 4, 2) and r.labels.shape == (0, 4) and r.refine.shape == (0,)
+        assert r.diff.shape == r.inter.shape == (0, 64, 64) and r.overflow.shape == (0, 2)
+        assert r.points.dtype == torch.float32 and r.labels.dtype == torch.long
+    with pytest.raises(crackess.InputError, match="kernel"):
+        extract_prompts(m, m, torch.zeros(2, dtype=torch.long), 4)
+    # and the refiner around them, whose decoder then sees no prompt
+    seg = EdgeSAM(img_size=64).eval()
+    low = torch.zeros(0, 1, 16, 16)
+    for engine in ("tensor", "opencv"):
+        with torch.no_grad():
+            out = CrackMaskRefiner(seg, points=4, engine=engine)(torch.zeros(0, 256, 4, 4), torch.zeros(0, 4), low, low)
+        assert out.low_res.shape == (0, 1, 16, 16) and out.prompts.labels.shape == (0, 4)
+
+
 def test_opencv_engine_accepts_logit_like_floats_and_rejects_soft_weights(mask_pairs):
     m, m2, k = _batch(mask_pairs[:3])
     hard = extract_prompts_opencv(m, m2, k, 4)
