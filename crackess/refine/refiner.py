@@ -21,6 +21,7 @@ from .engines import check_engine, extract_prompts, extract_prompts_opencv, reso
 from .erosion import KERNEL_SIZES
 from .kernel_head import KernelHead
 from .prompts import CMRMPrompts
+from .rounds import rounds_unrolled
 
 DEFAULT_KERNEL = 5  # fixed kernel size when no head is given
 
@@ -177,11 +178,36 @@ class CrackMaskRefiner(nn.Module):
         # Centre of low-res pixel p in model pixels (the prompt encoder adds the other 0.5 itself).
         points_model = (pts + 0.5) * scale - 0.5
         points_model = torch.where(prompts.labels[..., None] >= 0, points_model, torch.zeros_like(points_model))
-        refined, _ = self.segmenter.decode(crop_embeddings, points=(points_model, prompts.labels), boxes=crop_boxes,
-                                           multimask_output=False, dense_extra=self._dense(points_model, prompts.labels))
         keep = m2_low if self.fallback == "recrop" else m_low
+        if soft or rounds_unrolled():
+            refined, _ = self.segmenter.decode(crop_embeddings, points=(points_model, prompts.labels),
+                                               boxes=crop_boxes, multimask_output=False,
+                                               dense_extra=self._dense(points_model, prompts.labels))
+        else:
+            refined = self._decode_refined(crop_embeddings, crop_boxes, points_model, prompts.labels, prompts.refine)
         out = torch.where(prompts.refine[:, None, None, None], refined, keep)
         return RefineOutput(out, prompts, points_model, kernel_index, logits)
+
+    def _decode_refined(self, emb: torch.Tensor, boxes: torch.Tensor, points: torch.Tensor, labels: torch.Tensor,
+                        refine: torch.Tensor) -> torch.Tensor:
+        """The prompted decoder pass on the crops CMRM found points for; ``(B, 1, L, L)``, whose
+        rows for the other crops are placeholders (the caller keeps ``M`` or ``M'`` there).
+
+        About half the crops of a real frame get no point, and their pass would be thrown away.
+        The crops with points are a data-dependent batch (``NonZero``; at least one crop runs, so
+        the decoder never sees an empty batch in a graph), gathered back by slot. Static
+        (unrolled) graphs decode every crop.
+        """
+        b = refine.shape[0]
+        first = torch.arange(b, device=refine.device) == 0
+        pick = refine | (first & ~refine.any())
+        idx = torch.nonzero(pick)[:, 0]
+        pts, labs = points[idx], labels[idx]
+        emb = emb[idx] if emb.shape[0] == b else emb         # (one embedding shared by every crop)
+        refined, _ = self.segmenter.decode(emb, points=(pts, labs), boxes=boxes[idx], multimask_output=False,
+                                           dense_extra=self._dense(pts, labs))
+        slot = (torch.cumsum(pick.long(), 0) - 1).clamp(min=0)
+        return refined[slot]
 
 
     def _mixture(self, emb, boxes, m_low, m2_low, m, m2, logits, generator) -> RefineOutput:

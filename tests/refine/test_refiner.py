@@ -56,6 +56,35 @@ def test_refines_with_the_decoder_only_and_falls_back_to_m(seg):
     assert torch.allclose(out.points_model[0, 0], (p + 0.5) * 4 - 0.5)
 
 
+def test_only_the_crops_with_points_are_decoded_again(seg):
+    # crops 1 and 3 get no point (empty M): the prompted pass runs on crops 0 and 2 only, and
+    # their masks are those of a pass over every crop
+    m, m2 = _masks()
+    m, m2 = torch.cat([m, m]), torch.cat([m2, m2])
+    m[2, :, 10:50, 20:30] = 5.0
+    emb = torch.randn(4, 256, 16, 16)
+    boxes = torch.tensor([[20.0, 20.0, 160.0, 240.0]] * 4)
+    seen = []
+    hook = seg.mask_decoder.register_forward_hook(lambda mod, args, kw, out: seen.append(kw["image_embeddings"].shape[0]),
+                                                  with_kwargs=True)
+    ref = CrackMaskRefiner(seg, points=4, work_size=64)
+    try:
+        with torch.no_grad():
+            out = ref(emb, boxes, m, m2)
+    finally:
+        hook.remove()
+    assert out.prompts.refine.tolist() == [True, False, True, False] and seen == [2]
+    with torch.no_grad():
+        full, _ = seg.decode(emb, points=(out.points_model, out.prompts.labels), boxes=boxes, multimask_output=False,
+                             dense_extra=ref._dense(out.points_model, out.prompts.labels))
+    assert torch.allclose(out.low_res[[0, 2]], full[[0, 2]], atol=1e-5)
+    assert torch.equal(out.low_res[[1, 3]], m[[1, 3]])
+    # no crop with points: one crop still runs (a graph never decodes an empty batch), nothing changes
+    with torch.no_grad():
+        none = ref(emb[1::2], boxes[1::2], m[1::2], m2[1::2])
+    assert torch.equal(none.low_res, m[1::2])
+
+
 def test_zero_points_is_a_pass_through(seg):
     m, m2 = _masks()
     out = CrackMaskRefiner(seg, points=0)(torch.randn(2, 256, 16, 16), torch.zeros(2, 4), m, m2)
