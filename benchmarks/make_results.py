@@ -133,6 +133,15 @@ def main(argv=None) -> int:
             if "bf16_over_fp32_0pt" in sv:
                 lines.append(f"| survey frame {hw}: bf16 over fp32 end to end at 0 / 4 points | "
                              f"**{sv['bf16_over_fp32_0pt']:.2f} / {sv['bf16_over_fp32_4pt']:.2f}** | the same rounds |")
+            st = sv.get("stage_s_per_frame", {})
+            for npts in (0, 4):
+                by_prec = [(prec, st[f"crackess_{prec}_{npts}pt"]) for prec in ("fp32", "bf16")
+                           if st.get(f"crackess_{prec}_{npts}pt")]
+                if by_prec:
+                    cells = ", ".join(f"{n} " + " / ".join(f"{r[n]:.3f}" for _, r in by_prec) for n in by_prec[0][1])
+                    lines.append(f"| survey frame {hw}, {npts} points: seconds a frame by stage, "
+                                 f"{' / '.join(prec for prec, _ in by_prec)} | {cells} | each stage's minimum over "
+                                 "the same rounds |")
         if "boxes" in sp:
             b = sp["boxes"]
             tiles = b.get("active_tiles", {})

@@ -24,7 +24,9 @@
 * ``survey``: self-prompted survey frames (``nha12d_dev``, 1920 x 1080) with the shipped
   defaults at 0 and 4 points, in fp32 and (where the CPU has it) bf16, against the network of the
   best published model there, UNet-VGG16 (:mod:`.peers`, channels-last, same precision), timed in
-  alternating rounds (the minimum of the rounds); with the issue's targets beside the ratios.
+  alternating rounds (the minimum of the rounds); with the issue's targets beside the ratios,
+  and ``stage_s_per_frame``: each pipeline stage's seconds a frame (detect, segment, paste,
+  measure; the minimum over the rounds), which says where bf16 gains and where it does not.
 
 Each timing is the median of ``repeats`` calls after ``warmup`` calls. ``targets`` lists every
 target of the frame-rate work beside what this run measured (``met`` true or false), and
@@ -226,16 +228,29 @@ def _survey_ratio(models, frames: list[np.ndarray], rounds: int) -> dict:
     """
     precisions = ["fp32"] + (["bf16"] if cpu_has_bf16() else [])
     runners: dict[str, Any] = {}
+    calls: dict[str, list[dict[str, float]]] = {}      # per call: each stage's seconds a frame
+
+    def crackess_runner(pipe, key: str):
+        def run():
+            res = [pipe(f) for f in frames]
+            calls.setdefault(key, []).append({s: sum(r.timings.get(s, 0.0) for r in res) / len(res)
+                                              for s in res[0].timings})
+            return res
+        return run
+
     for prec in precisions:
         for p in (0, 4):
-            pipe = make_pipeline(models, p, precision=prec)
-            runners[f"crackess_{prec}_{p}pt"] = (lambda pipe=pipe: [pipe(f) for f in frames], len(frames))
+            key = f"crackess_{prec}_{p}pt"
+            runners[key] = (crackess_runner(make_pipeline(models, p, precision=prec), key), len(frames))
         # one frame: the peer's cost depends only on the frame size, and it is by far the slowest runner
         runners[f"unet_vgg16_{prec}"] = (unet_vgg16_runner(frames[0].shape[:2], prec), 1)
     times = time_alternating({k: fn for k, (fn, _) in runners.items()}, torch.device("cpu"), rounds, warmup=1)
     best = {k: min(times[k].samples) / n for k, (_, n) in runners.items()}
+    # each stage's minimum over the timed rounds (the first call is the warm-up): where the time
+    # goes, and which stages bf16 speeds up
+    stages = {k: {s: min(c[s] for c in v[1:]) for s in v[-1]} for k, v in calls.items() if len(v) > 1}
     out: dict[str, Any] = {"frame_hw": list(frames[0].shape[:2]), "frames": len(frames), "rounds": rounds,
-                           "s_per_frame": best, "targets": SURVEY_TARGETS}
+                           "s_per_frame": best, "stage_s_per_frame": stages, "targets": SURVEY_TARGETS}
     for prec in precisions:
         for p in (0, 4):
             out[f"speed_over_unet_vgg16_{prec}_{p}pt"] = best[f"unet_vgg16_{prec}"] / best[f"crackess_{prec}_{p}pt"]
@@ -399,6 +414,8 @@ def table(rep: dict) -> str:
         if "bf16_over_fp32_0pt" in sv:
             lines.append(f"    bf16 / fp32 end to end: {sv['bf16_over_fp32_0pt']:.2f}x at 0 points, "
                          f"{sv['bf16_over_fp32_4pt']:.2f}x at 4 (target {tg['bf16_over_fp32']:g}x)")
+        for key, st in sv.get("stage_s_per_frame", {}).items():
+            lines.append(f"    stages, {key[len('crackess_'):]}: " + ", ".join(f"{s} {v:.3f} s" for s, v in st.items()))
     if "memory" in rep:
         m = rep["memory"]
         lines.append(f"  peak RSS, {m['frame_hw'][0]}x{m['frame_hw'][1]}, {m['points']} points, fresh process: "

@@ -119,6 +119,10 @@ def test_speed_quick(tmp_path, data_dir, restore_threads):
     for p in (0, 4):
         assert sv[f"speed_over_unet_vgg16_fp32_{p}pt"] == sp["unet_vgg16_fp32"] / sp[f"crackess_fp32_{p}pt"] > 0
     assert ("bf16_over_fp32_0pt" in sv) == ("unet_vgg16_bf16" in sp)
+    for p in (0, 4):              # each stage's time, within the frame's
+        st = sv["stage_s_per_frame"][f"crackess_fp32_{p}pt"]
+        assert {"detect", "segment", "paste", "measure"} <= set(st) and min(st.values()) >= 0
+        assert 0 < sum(st.values()) <= sp[f"crackess_fp32_{p}pt"] * 1.001
     j = b["jittered"]
     assert j["boxes"] == 16 and j["ratio"] == j["jittered"]["median_s"] / j["one_box"]["median_s"]
     assert 1 <= j["active_tiles"]["1"] <= j["active_tiles"]["jittered"]
