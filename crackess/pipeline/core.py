@@ -27,6 +27,7 @@ from ..detect.box_ops import fuse_contained
 from ..detect.letterbox import PAD_VALUE, Letterbox, boxes_to_original, letterbox_params, letterbox_tensor
 from ..detect.postprocess import YOLOv8Postprocess
 from ..errors import InputError
+from ..layers.rows import pick_rows, rows_back
 from ..refine.crops import (
     boxes_to_crop_frame,
     crop_images,
@@ -333,21 +334,14 @@ class PipelineCore(nn.Module):
             # only those, and gathers their outputs back into the fixed grid (no ScatterND, which
             # TensorRT 8.6 mishandles): its cost follows the cracks, not the frame size. One tile
             # always runs, so no batch is ever empty; ``active`` masks it out of the paste.
-            first = torch.arange(n, device=active.device) == 0
-            pick = active | (first & ~active.any())
-            idx = torch.nonzero(pick)[:, 0]
+            pick, idx, slot = pick_rows(active)
             # (the graph cuts every tile of the grid, a cheap copy, and gathers the picked ones)
             grid_crops = crop_tile_grid(image, grid, s) if native else None
             sub = self._tiles_forward(image, tiles[idx], prompts[idx], full_map, (nh, nw), (h, w),
                                       None if grid_crops is None else grid_crops[idx])
-            slot = (torch.cumsum(pick.long(), 0) - 1).clamp(min=0)          # grid tile -> row of sub
-
-            def back(t, fill):
-                keep = pick.reshape(n, *([1] * (t.dim() - 1)))
-                return torch.where(keep, t[slot], t.new_tensor(fill))
-
             fills = (FILL_LOGIT, FILL_LOGIT, FILL_LOGIT, FILL_LOGIT, 0.0, -1)
-            low_full, final_low, initial, final, pts, labels = (back(t, f) for t, f in zip(sub, fills))
+            low_full, final_low, initial, final, pts, labels = (rows_back(t, pick, slot, f)
+                                                                 for t, f in zip(sub, fills))
             return Segmented(low_full, final_low if p > 0 else None, tiles, pts, labels, (nh, nw), tiles, active,
                              initial, final, box_rois, box_valid)
         # Eager calls bound memory by running tiles in chunks (a 3500 x 2000 frame has up to 144

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from ..errors import InputError
+from ..layers.rows import pick_rows, rows_back
 from .candidates import DEFAULT_SLICES, slice_candidates, slice_points_cv
 from .components import DEFAULT_MIN_AREA, component_rects_cv, component_table
 from .erosion import KERNEL_SIZES, check_kernel_indices, erode_ellipse_cv, erode_for_kernel
@@ -142,10 +143,8 @@ def _points_of_maps_with_foreground(maps: torch.Tensor, kernel: torch.Tensor, si
     A map with no foreground has no component and no point, yet costs the labelling rounds
     and the statistics as much as any other; on real frames a third to a half of CMRM's maps
     are empty (an ``M'`` that covers all of ``M`` leaves no difference). The batch of maps with
-    foreground is data-dependent (``NonZero``, as the dynamic tile batch is); at least one map
-    always runs, so no step sees an empty batch, and the results go back into the full batch by
-    gathers (no ``ScatterND``, which TensorRT 8.6 mishandles). Each map's points are those of the
-    full batch: every step works map by map.
+    foreground runs (:func:`~crackess.layers.rows.pick_rows`, as the dynamic tile batch does).
+    Each map's points are those of the full batch: every step works map by map.
 
     ``maps (2B, 1, H, W)`` bool, ``kernel (B,)`` indices. Returns ``eroded (2B, H, W)``,
     ``points (2B, per, 2)``, ``ok (2B, per)`` and ``overflow (2B,)``.
@@ -155,20 +154,13 @@ def _points_of_maps_with_foreground(maps: torch.Tensor, kernel: torch.Tensor, si
     flat = maps.flatten(1)
     # a graph's any() is an int64 cast and a sum over every pixel; a float max reads half the bytes
     has = flat.to(torch.float32).amax(1) > 0 if tracing() else flat.any(1)
-    first = torch.arange(total, device=maps.device) == 0
-    pick = has | (first & ~has.any())
-    idx = torch.nonzero(pick)[:, 0]
-    sub_kernel = torch.cat([kernel, kernel])[idx]
-    eroded, _ = erode_for_kernel(maps[idx], sub_kernel, sizes)
+    pick, idx, slot = pick_rows(has)
+    eroded, _ = erode_for_kernel(maps[idx], torch.cat([kernel, kernel])[idx], sizes)
     comps = component_table(eroded, capacity, min_area, cc_iterations)
     cands = slice_candidates(eroded.float(), comps, n)
     pts, ok, _ = select_candidates(cands, per, maps.shape[-1])
-    slot = (torch.cumsum(pick.long(), 0) - 1).clamp(min=0)          # map -> its row of the sub-batch
-    pts = torch.where(pick[:, None, None], pts[slot], torch.zeros_like(pts[slot]))
-    ok = pick[:, None] & ok[slot]
-    eroded = pick[:, None, None] & eroded[slot]
-    overflow = torch.where(pick, comps.overflow[slot], torch.zeros_like(comps.overflow[slot]))
-    return eroded, pts, ok, overflow
+    return (rows_back(eroded, pick, slot, False), rows_back(pts, pick, slot), rows_back(ok, pick, slot, False),
+            rows_back(comps.overflow, pick, slot))
 
 
 class CMRMPointExtractor(nn.Module):

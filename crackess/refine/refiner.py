@@ -16,6 +16,7 @@ from torch import nn
 
 from .._checks import check_point_variant
 from ..errors import InputError
+from ..layers.rows import pick_rows
 from ..segment.edge_sam import EdgeSAM
 from .engines import check_engine, extract_prompts, extract_prompts_opencv, resolve_engine
 from .erosion import KERNEL_SIZES
@@ -194,19 +195,14 @@ class CrackMaskRefiner(nn.Module):
         rows for the other crops are placeholders (the caller keeps ``M`` or ``M'`` there).
 
         About half the crops of a real frame get no point, and their pass would be thrown away.
-        The crops with points are a data-dependent batch (``NonZero``; at least one crop runs, so
-        the decoder never sees an empty batch in a graph), gathered back by slot. Static
-        (unrolled) graphs decode every crop.
+        The crops with points run as a sub-batch (:func:`~crackess.layers.rows.pick_rows`),
+        gathered back by slot. Static (unrolled) graphs decode every crop.
         """
-        b = refine.shape[0]
-        first = torch.arange(b, device=refine.device) == 0
-        pick = refine | (first & ~refine.any())
-        idx = torch.nonzero(pick)[:, 0]
+        _, idx, slot = pick_rows(refine)
         pts, labs = points[idx], labels[idx]
-        emb = emb[idx] if emb.shape[0] == b else emb         # (one embedding shared by every crop)
+        emb = emb[idx] if emb.shape[0] == refine.shape[0] else emb      # (one embedding shared by every crop)
         refined, _ = self.segmenter.decode(emb, points=(pts, labs), boxes=boxes[idx], multimask_output=False,
                                            dense_extra=self._dense(pts, labs))
-        slot = (torch.cumsum(pick.long(), 0) - 1).clamp(min=0)
         return refined[slot]
 
 
