@@ -113,18 +113,21 @@ def boxes_from_labels(labels: np.ndarray, n: int) -> np.ndarray:
     if n == 0:
         return boxes
     ys, xs = np.nonzero(labels != 0)     # (a bool scan: numpy's nonzero of an int image is 6x slower)
-    ls = labels[ys, xs] - 1
-    big = np.iinfo(np.int64).max
-    x0 = np.full(n, big, np.int64)
-    y0 = np.full(n, big, np.int64)
-    x1 = np.full(n, -1, np.int64)
-    y1 = np.full(n, -1, np.int64)
-    np.minimum.at(x0, ls, xs)
-    np.minimum.at(y0, ls, ys)
-    np.maximum.at(x1, ls, xs)
-    np.maximum.at(y1, ls, ys)
+    x0, y0, x1, y1 = label_bounds(ys, xs, labels[ys, xs] - 1, n)
     boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3] = x0, y0, x1 + 1, y1 + 1
     return boxes
+
+
+def label_bounds(ys: np.ndarray, xs: np.ndarray, ls: np.ndarray, n: int) -> np.ndarray:
+    """``(4, n)`` int64 inclusive pixel bounds ``x0, y0, x1, y1`` of labels ``0..n-1``, from the
+    labelled pixels' rows ``ys``, columns ``xs`` and 0-based labels ``ls``; a label without
+    pixels keeps ``x0, y0`` at the int64 maximum and ``x1, y1`` at -1."""
+    bounds = np.empty((4, n), np.int64)
+    bounds[:2] = np.iinfo(np.int64).max
+    bounds[2:] = -1
+    for row, op, v in ((0, np.minimum, xs), (1, np.minimum, ys), (2, np.maximum, xs), (3, np.maximum, ys)):
+        op.at(bounds[row], ls, v)
+    return bounds
 
 
 def mask_to_boxes(
@@ -308,6 +311,7 @@ __all__ = [
     "GT_PROMPT_MODES",
     "label_cracks",
     "boxes_from_labels",
+    "label_bounds",
     "mask_to_boxes",
     "gt_box_prompts",
     "jitter_boxes",

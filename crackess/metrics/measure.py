@@ -53,7 +53,7 @@ from typing import Any, cast
 import cv2
 import numpy as np
 
-from ..data.boxes import label_cracks
+from ..data.boxes import label_bounds, label_cracks
 from ..data.io import as_bool_mask
 from ..errors import InputError
 
@@ -356,12 +356,7 @@ def measure_labels(labels: np.ndarray, n: int, *, mm_per_px: float | None = None
         raise InputError(f"labels 1..{n} must each mark at least one pixel; label(s) {missing} mark none")
     h, w = labels.shape
     ys, xs = np.divmod(fg, w)
-    box = np.empty((4, n), np.int64)
-    box[:2] = np.iinfo(np.int64).max
-    box[2:] = -1
-    for row, op, v in ((0, np.minimum, xs), (1, np.minimum, ys), (2, np.maximum, xs), (3, np.maximum, ys)):
-        op.at(box[row], lab, v)
-    x0, y0, x1, y1 = box
+    x0, y0, x1, y1 = label_bounds(ys, xs, lab, n)
 
     # skeleton of every instance at once, on the frame padded with one background pixel, each
     # instance's corner passes in the checkerboard of its own box (as _measure_crop thins it)
