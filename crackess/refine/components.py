@@ -179,7 +179,7 @@ def connected_components(fg: torch.Tensor, iterations: int | None = None) -> tor
     or k unrolled rounds under :func:`~crackess.refine.rounds.unrolled_cc_rounds`. Returns
     float32 labels (exact integers below 2**24).
     """
-    blocks, lab = _label_blocks(fg, iterations)
+    _, lab = _label_blocks(fg, iterations)
     return _pixel_labels(lab, fg)
 
 
@@ -232,12 +232,12 @@ def _label_blocks(fg: torch.Tensor, iterations: int | None) -> tuple[_Blocks, to
     return blocks, lab
 
 
-def _pixel_labels(blocks: torch.Tensor, fg: torch.Tensor) -> torch.Tensor:
+def _pixel_labels(labels: torch.Tensor, fg: torch.Tensor) -> torch.Tensor:
     """``(B, hb, wb)`` block labels -> ``(B, H, W)`` pixel labels: each foreground pixel takes its
     block's label, background ``H * W``."""
     b, h, w = fg.shape
-    hb, wb = blocks.shape[-2:]
-    up = blocks[:, :, None, :, None].expand(b, hb, 2, wb, 2).reshape(b, 2 * hb, 2 * wb)
+    hb, wb = labels.shape[-2:]
+    up = labels[:, :, None, :, None].expand(b, hb, 2, wb, 2).reshape(b, 2 * hb, 2 * wb)
     if (2 * hb, 2 * wb) != (h, w):
         up = up[:, :h, :w]
     return torch.maximum(up, (~fg).float() * float(h * w))
