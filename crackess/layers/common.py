@@ -35,6 +35,32 @@ class LayerNorm2d(nn.Module):
         return self.weight[:, None, None] * x + self.bias[:, None, None]
 
 
+def gelu(x: torch.Tensor, approximate: str = "none") -> torch.Tensor:
+    """``F.gelu`` of ``x`` in any layout, at the speed of a contiguous tensor.
+
+    PyTorch's CPU GELU kernel is about twice as slow on a channels-last ``(B, C, H, W)``
+    tensor as on a contiguous one of the same size (measured in fp32 and bf16), and the
+    channels-last layout is what the inference copies' convolutions produce. Such a tensor is
+    a contiguous ``(B, H, W, C)`` one in memory, and GELU acts on each element alone, so it runs
+    on that view and the result is viewed back: the same layout, and the values of the
+    contiguous call (to the last bit: PyTorch's vector loop and its scalar tail may round an
+    element differently).
+    Traced graphs take the plain call (an exported graph has no layouts, only two Transposes).
+    """
+    if (x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
+            and not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export())):
+        return F.gelu(x.permute(0, 2, 3, 1), approximate=approximate).permute(0, 3, 1, 2)
+    return F.gelu(x, approximate=approximate)
+
+
+class GELU(nn.GELU):
+    """``nn.GELU`` that runs :func:`gelu` (the same function, and no parameters, so checkpoints
+    and ``isinstance(m, nn.GELU)`` are unchanged)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return gelu(x, self.approximate)
+
+
 class MLP(nn.Module):
     """Stack of linear layers with ReLU between them (none after the last)."""
 
@@ -119,4 +145,4 @@ def conv_with(conv: nn.Conv2d, weight: torch.Tensor, bias: torch.Tensor | None) 
     return out
 
 
-__all__ = ["LayerNorm2d", "MLP", "Conv2dBN", "fold_bn", "conv_with", "pair", "to_channels_last"]
+__all__ = ["LayerNorm2d", "GELU", "gelu", "MLP", "Conv2dBN", "fold_bn", "conv_with", "pair", "to_channels_last"]

@@ -40,7 +40,7 @@ from torch import nn
 
 from ..checkpoints import ConfigField, atomic_save, int_in, is_bool, load_module, make_checkpoint
 from ..errors import CheckpointError, InputError
-from ..layers.common import LayerNorm2d, conv_with, fold_bn
+from ..layers.common import GELU, LayerNorm2d, conv_with, fold_bn
 
 ARCH = "crackess-hr-head"
 
@@ -127,8 +127,8 @@ class PointMapPrompt(nn.Module):
     def __init__(self, embed_dim: int = 256, sigma: float = 2.0):
         super().__init__()
         self.embed_dim, self.sigma = int(embed_dim), float(sigma)
-        self.net = nn.Sequential(nn.Conv2d(2, 16, 3, stride=2, padding=1), LayerNorm2d(16), nn.GELU(),
-                                 nn.Conv2d(16, 64, 3, stride=2, padding=1), LayerNorm2d(64), nn.GELU(),
+        self.net = nn.Sequential(nn.Conv2d(2, 16, 3, stride=2, padding=1), LayerNorm2d(16), GELU(),
+                                 nn.Conv2d(16, 64, 3, stride=2, padding=1), LayerNorm2d(64), GELU(),
                                  nn.Conv2d(64, embed_dim, 1))
         last = self.net[-1]
         assert isinstance(last, nn.Conv2d) and last.bias is not None

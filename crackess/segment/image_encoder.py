@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..layers.common import Conv2dBN, LayerNorm2d
+from ..layers.common import GELU, Conv2dBN, LayerNorm2d
 
 
 def _make_divisible(v: float, divisor: int = 8) -> int:
@@ -98,7 +98,7 @@ class RepViTBlock(nn.Module):
                 raise ValueError("a stride-1 RepViT block keeps its width")
             self.token_mixer = nn.Sequential(RepVGGDW(in_ch), se)
         hidden = 2 * out_ch
-        self.channel_mixer = Residual(nn.Sequential(Conv2dBN(out_ch, hidden), nn.GELU(), Conv2dBN(hidden, out_ch)))
+        self.channel_mixer = Residual(nn.Sequential(Conv2dBN(out_ch, hidden), GELU(), Conv2dBN(hidden, out_ch)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.channel_mixer(self.token_mixer(x))
@@ -141,7 +141,7 @@ class RepViTImageEncoder(nn.Module):
             raise ValueError(f"upsample_mode must be 'bicubic' or 'bilinear', got {mode!r}")
         self.config = cfg
         s0, s1 = cfg.stem_channels
-        layers: list[nn.Module] = [nn.Sequential(Conv2dBN(3, s0, 3, 2, 1), nn.GELU(), Conv2dBN(s0, s1, 3, 2, 1))]
+        layers: list[nn.Module] = [nn.Sequential(Conv2dBN(3, s0, 3, 2, 1), GELU(), Conv2dBN(s0, s1, 3, 2, 1))]
         in_ch = s1
         self.stage_ends: list[int] = []
         for si, (ch, n) in enumerate(cfg.stages):

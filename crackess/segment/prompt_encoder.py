@@ -13,7 +13,7 @@ from typing import cast
 import torch
 from torch import nn
 
-from ..layers.common import LayerNorm2d
+from ..layers.common import GELU, LayerNorm2d
 
 
 class PositionEmbeddingRandom(nn.Module):
@@ -73,10 +73,10 @@ class PromptEncoder(nn.Module):
         self.mask_downscaling = nn.Sequential(
             nn.Conv2d(1, mask_in_chans // 4, kernel_size=2, stride=2),
             LayerNorm2d(mask_in_chans // 4),
-            nn.GELU(),
+            GELU(),
             nn.Conv2d(mask_in_chans // 4, mask_in_chans, kernel_size=2, stride=2),
             LayerNorm2d(mask_in_chans),
-            nn.GELU(),
+            GELU(),
             nn.Conv2d(mask_in_chans, embed_dim, kernel_size=1),
         )
         self.no_mask_embed = nn.Embedding(1, embed_dim)
