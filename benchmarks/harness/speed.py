@@ -26,7 +26,11 @@
   best published model there, UNet-VGG16 (:mod:`.peers`, channels-last, same precision), timed in
   alternating rounds (the minimum of the rounds); with the issue's targets beside the ratios,
   and ``stage_s_per_frame``: each pipeline stage's seconds a frame (detect, segment, paste,
-  measure; the minimum over the rounds), which says where bf16 gains and where it does not.
+  measure; the minimum over the rounds), which says where bf16 gains and where it does not;
+  and ``bf16_gain_by_op``: one profiled pass of the 0-point pipelines (after the timed rounds)
+  split into convolutions, matrix products and every other op, each class's seconds a frame in
+  fp32 and bf16 and its gain. The end-to-end gain is the fp32-share-weighted harmonic mean of
+  the class gains, so it cannot pass the convolutions' gain unless the other ops gain more.
 
 Each timing is the median of ``repeats`` calls after ``warmup`` calls. ``targets`` lists every
 target of the frame-rate work beside what this run measured (``met`` true or false), and
@@ -220,6 +224,49 @@ def _survey_frames(cfg, data_root) -> list[np.ndarray]:
     return frames
 
 
+#: Op classes of :func:`_op_class_seconds`: a profiler key (``aten::...``) goes to the first class
+#: one of whose names it contains; everything else is ``other``.
+OP_CLASSES: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("convolution", ("conv",)),
+    ("matmul", ("addmm", "aten::mm", "bmm", "aten::matmul", "aten::linear", "scaled_dot_product")),
+)
+
+
+def op_class_of(key: str) -> str:
+    """The :data:`OP_CLASSES` class of a profiler op name, or ``"other"``."""
+    for name, parts in OP_CLASSES:
+        if any(part in key for part in parts):
+            return name
+    return "other"
+
+
+def _op_class_seconds(fn, calls: int) -> dict[str, float]:
+    """Self CPU seconds per call of ``fn`` in each op class, from one profiled run of ``calls`` calls.
+
+    Self times (an op's own time, without the ops it calls) add up to the profiled wall time
+    of the ops, so the classes split the frame without counting anything twice. The profiler's
+    own overhead lands mostly on the many small ops, so ``other`` reads somewhat high.
+    """
+    from torch.profiler import ProfilerActivity, profile
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    out = {name: 0.0 for name, _ in OP_CLASSES} | {"other": 0.0}
+    for ev in prof.key_averages():
+        out[op_class_of(ev.key)] += ev.self_cpu_time_total * 1e-6 / calls
+    return out
+
+
+def _bf16_gain_by_op(runners: dict[str, Any]) -> dict:
+    """``bf16_gain_by_op`` of the survey: the 0-point pipelines' op classes in fp32 and bf16."""
+    (f32, n), (b16, _) = runners["crackess_fp32_0pt"], runners["crackess_bf16_0pt"]
+    fp32_s, bf16_s = _op_class_seconds(f32, n), _op_class_seconds(b16, n)
+    total = sum(fp32_s.values())
+    return {"points": 0, "fp32_s": fp32_s, "bf16_s": bf16_s,
+            "gain": {k: fp32_s[k] / bf16_s[k] if bf16_s[k] > 0 else float("nan") for k in fp32_s},
+            "fp32_share": {k: v / total if total > 0 else float("nan") for k, v in fp32_s.items()},
+            "profiled_gain": total / sum(bf16_s.values()) if sum(bf16_s.values()) > 0 else float("nan")}
+
+
 def _survey_ratio(models, frames: list[np.ndarray], rounds: int) -> dict:
     """Seconds per frame, self-prompted, for crackess (0 and 4 points) and UNet-VGG16, per precision.
 
@@ -257,6 +304,7 @@ def _survey_ratio(models, frames: list[np.ndarray], rounds: int) -> dict:
     if "bf16" in precisions:
         for p in (0, 4):
             out[f"bf16_over_fp32_{p}pt"] = best[f"crackess_fp32_{p}pt"] / best[f"crackess_bf16_{p}pt"]
+        out["bf16_gain_by_op"] = _bf16_gain_by_op(runners)
     return out
 
 
@@ -414,6 +462,16 @@ def table(rep: dict) -> str:
         if "bf16_over_fp32_0pt" in sv:
             lines.append(f"    bf16 / fp32 end to end: {sv['bf16_over_fp32_0pt']:.2f}x at 0 points, "
                          f"{sv['bf16_over_fp32_4pt']:.2f}x at 4 (target {tg['bf16_over_fp32']:g}x)")
+        g = sv.get("bf16_gain_by_op")
+        if g:
+            names = {"convolution": "convolutions", "matmul": "matrix products", "other": "other ops"}
+            parts = [f"{names.get(k, k)} {g['gain'][k]:.2f}x ({100 * g['fp32_share'][k]:.0f} % of fp32)"
+                     for k in g["gain"]]
+            vgg = ""
+            if "unet_vgg16_bf16" in sp:
+                vgg = f"; UNet-VGG16 end to end {sp['unet_vgg16_fp32'] / sp['unet_vgg16_bf16']:.2f}x"
+            lines.append(f"    bf16 gain by op class, {g['points']} points (one profiled pass): " + ", ".join(parts)
+                         + f"; profiled frame {g['profiled_gain']:.2f}x" + vgg)
         for key, st in sv.get("stage_s_per_frame", {}).items():
             lines.append(f"    stages, {key[len('crackess_'):]}: " + ", ".join(f"{s} {v:.3f} s" for s, v in st.items()))
     if "memory" in rep:

@@ -123,6 +123,14 @@ def test_speed_quick(tmp_path, data_dir, restore_threads):
         st = sv["stage_s_per_frame"][f"crackess_fp32_{p}pt"]
         assert {"detect", "segment", "paste", "measure"} <= set(st) and min(st.values()) >= 0
         assert 0 < sum(st.values()) <= sp[f"crackess_fp32_{p}pt"] * 1.001
+    assert ("bf16_gain_by_op" in sv) == ("unet_vgg16_bf16" in sp)
+    if "bf16_gain_by_op" in sv:   # the op classes split the profiled frame, and each gain is their ratio
+        g = sv["bf16_gain_by_op"]
+        assert set(g["gain"]) == set(g["fp32_s"]) == set(g["bf16_s"]) == {"convolution", "matmul", "other"}
+        assert g["fp32_s"]["convolution"] > 0 and abs(sum(g["fp32_share"].values()) - 1) < 1e-9
+        for k, v in g["gain"].items():
+            assert v == g["fp32_s"][k] / g["bf16_s"][k]
+        assert g["profiled_gain"] == sum(g["fp32_s"].values()) / sum(g["bf16_s"].values())
     j = b["jittered"]
     assert j["boxes"] == 16 and j["ratio"] == j["jittered"]["median_s"] / j["one_box"]["median_s"]
     assert 1 <= j["active_tiles"]["1"] <= j["active_tiles"]["jittered"]
@@ -247,3 +255,11 @@ def test_alternating_timer_takes_turns():
                            rounds=2, warmup=1)
     assert calls == ["a", "b"] + ["a", "b"] * 2
     assert [len(t.samples) for t in out.values()] == [2, 2] and out["a"].warmup == 1
+
+
+def test_op_classes_of_profiler_keys():
+    from benchmarks.harness.speed import op_class_of
+    assert op_class_of("aten::mkldnn_convolution") == op_class_of("aten::_convolution") == "convolution"
+    assert op_class_of("aten::addmm") == op_class_of("aten::bmm") == op_class_of("aten::mm") == "matmul"
+    for key in ("aten::gelu", "aten::add", "aten::copy_", "aten::upsample_bilinear2d", "aten::mul"):
+        assert op_class_of(key) == "other"
