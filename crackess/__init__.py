@@ -20,6 +20,7 @@ from .errors import (
     PromptError,
     UnsafeCheckpointError,
 )
+from .runtime import tune_allocator
 
 if TYPE_CHECKING:  # editors and type checkers see the lazily exported names
     from .pipeline import Crack, CrackResult, Pipeline, PipelineConfig
@@ -51,4 +52,5 @@ __all__ = [
     "UnsafeCheckpointError",
     "ExportError",
     "OutputError",
+    "tune_allocator",
 ]

@@ -23,6 +23,7 @@ from crackess.checkpoints import atomic_write_bytes
 from crackess.data.datasets import default_data_roots
 from crackess.data.io import read_mask
 from crackess.errors import DataError, InputError
+from crackess.runtime import allocator_state
 
 # ----------------------------------------------------------------------------- arguments
 
@@ -199,6 +200,9 @@ def describe_machine(device: torch.device) -> dict:
         "torch_num_interop_threads": torch.get_num_interop_threads(),
         "opencv_num_threads": cv2.getNumThreads(),
         "device": str(device),
+        # the crackess command tunes glibc's malloc thresholds (crackess.runtime); code that calls
+        # the harness itself does not, and page faults then cost 5-12 % of an fp32 frame
+        "allocator": allocator_state(),
     }
     try:
         import kornia  # optional: kornia is the [bench] extra

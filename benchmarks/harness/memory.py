@@ -19,6 +19,8 @@ from pathlib import Path
 
 import torch
 
+from crackess.runtime import allocator_state
+
 from .common import check_json_path, describe_machine
 from .system import bar_chart_png, finish
 
@@ -29,6 +31,9 @@ _CHILD = r"""
 import json, resource, sys, time
 import torch
 torch.set_num_threads(int(sys.argv[4]))
+if sys.argv[6] == "1":       # the allocator settings of the process that started the probe
+    from crackess.runtime import tune_allocator
+    tune_allocator()
 from benchmarks.harness.system import build_models, make_pipeline, stitched_frame
 h, w, points, random_w = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[5] == "1"
 def rss():
@@ -64,7 +69,8 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, hw=
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     for p in points or cfg["points"]:
         out = subprocess.run([sys.executable, "-c", _CHILD, str(h), str(w), str(p), str(threads),
-                              "1" if random_weights else "0"], capture_output=True, text=True, env=env)
+                              "1" if random_weights else "0", "1" if allocator_state()["tuned"] else "0"],
+                             capture_output=True, text=True, env=env)
         if out.returncode != 0:
             raise RuntimeError(f"memory probe failed: {out.stderr.strip().splitlines()[-1:]}")
         rows[str(p)] = json.loads(out.stdout.strip().splitlines()[-1])

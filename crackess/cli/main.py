@@ -17,6 +17,7 @@ import traceback
 
 from .._version import __version__
 from ..errors import CrackessError
+from ..runtime import tune_from_env
 from . import __path__ as cli_path
 
 DEBUG_ENV = "CRACKESS_DEBUG"   # set to 1 to see the traceback of an unexpected failure
@@ -64,5 +65,14 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+def entry() -> int:
+    """The ``crackess`` console command: :func:`main` in a process whose allocator is tuned for a
+    stream of frames (:func:`crackess.runtime.tune_allocator`; ``CRACKESS_TUNE_MALLOC=0`` keeps the
+    C library's defaults). :func:`main` itself changes nothing process-wide, so code and tests can
+    call it freely."""
+    tune_from_env()
+    return main()
+
+
 if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())
+    raise SystemExit(entry())

@@ -1,0 +1,86 @@
+"""crackess.runtime: the allocator settings of the ``crackess`` command."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from crackess import InputError
+from crackess.runtime import TUNE_ENV, allocator_state, tune_allocator, tune_from_env
+
+GLIBC_LINUX = sys.platform.startswith("linux") and os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc")
+
+# A stream of freed and re-made 8 MB blocks, the size of a tile batch's activations: page faults
+# per round with the C library's defaults and after tune_allocator() (a fresh process each, so the
+# test process keeps its own settings)
+_PROBE = r"""
+import json, resource, sys
+import torch
+from crackess.runtime import tune_allocator, allocator_state
+tuned = tune_allocator() if sys.argv[1] == "1" else False
+keep = [torch.ones(2 << 20) for _ in range(4)]        # live activations around the churn
+for _ in range(3):
+    for _ in range(8):
+        t = torch.ones(2 << 20); del t
+        keep.append(torch.ones(2 << 20)); del keep[0]
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(20):
+    for _ in range(8):
+        t = torch.ones(2 << 20); del t
+        keep.append(torch.ones(2 << 20)); del keep[0]
+faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+print(json.dumps({"tuned": tuned, "faults": faults / 20, "state": allocator_state()}))
+"""
+
+
+def _probe(tune: bool) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
+    out = subprocess.run([sys.executable, "-c", _PROBE, "1" if tune else "0"], capture_output=True, text=True,
+                         env=env, timeout=120, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.skipif(not GLIBC_LINUX, reason="the allocator settings are glibc's")
+def test_tuned_allocator_reuses_freed_blocks_instead_of_refaulting_them():
+    base, tuned = _probe(False), _probe(True)
+    assert tuned["tuned"] is True and tuned["state"]["tuned"] is True
+    assert "64 MiB" in tuned["state"]["reason"]
+    # each fresh 8 MB block from the kernel is 2048 page faults; reused heap blocks need none
+    assert base["faults"] > 1000, base
+    assert tuned["faults"] < base["faults"] / 10, (base, tuned)
+
+
+@pytest.mark.parametrize("kwargs", [{"mmap_threshold_mib": 0}, {"trim_threshold_mib": -5},
+                                    {"mmap_threshold_mib": 1.5}, {"trim_threshold_mib": True},
+                                    {"mmap_threshold_mib": 1 << 20}])
+def test_bad_thresholds_are_typed_errors(kwargs):
+    with pytest.raises(InputError, match="threshold_mib"):
+        tune_allocator(**kwargs)
+
+
+@pytest.mark.parametrize("env, word", [({"MALLOC_MMAP_THRESHOLD_": "1000000"}, "MALLOC_MMAP_THRESHOLD_"),
+                                       ({"MALLOC_TRIM_THRESHOLD_": "1000000"}, "MALLOC_TRIM_THRESHOLD_"),
+                                       ({"GLIBC_TUNABLES": "glibc.malloc.mmap_threshold=1000000"}, "GLIBC_TUNABLES"),
+                                       ({"LD_PRELOAD": "/usr/lib/libjemalloc.so.2"}, "jemalloc")])
+def test_the_users_own_allocator_settings_are_left_alone(monkeypatch, env, word):
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    assert tune_allocator() is False
+    state = allocator_state()
+    assert state["tuned"] is False and word in str(state["reason"])
+
+
+def test_the_command_can_be_told_not_to_tune(monkeypatch):
+    monkeypatch.setenv(TUNE_ENV, "0")
+    assert tune_from_env() is False
+    assert allocator_state() == {"tuned": False, "reason": f"{TUNE_ENV}=0"}
+
+
+def test_the_console_command_runs_through_the_tuning_entry():
+    out = subprocess.run([sys.executable, "-m", "crackess", "--version"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0 and out.stdout.startswith("crackess ")
