@@ -14,6 +14,9 @@ import numpy as np
 import crackess
 from crackess.data.io import read_image
 
+# glibc's malloc would hand every frame's activations back to the kernel and fault them in
+# again; the crackess command does this itself (docs/pipeline.md, "Speed settings")
+crackess.tune_allocator()
 image = read_image(sys.argv[1] if len(sys.argv) > 1 else "examples/uav_crack.jpg")
 settings = [("fp32", "auto"), ("fp32", "tensor"), ("bf16", "auto")]
 masks = {}
