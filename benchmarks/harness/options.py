@@ -126,7 +126,8 @@ def add_speed_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-sam-package", action="store_true",
                    help="time crackess' own ViT-B even if the segment-anything package is installed")
     p.add_argument("--keep-graph", metavar="FILE", help="keep the exported graph here")
-    p.add_argument("--skip", nargs="+", choices=["cmrm", "ort", "reference", "sam", "boxes", "survey", "memory"])
+    p.add_argument("--skip", nargs="+", choices=["cmrm", "ort", "reference", "sam", "boxes", "survey", "memory",
+                                                "allocator"])
 
 
 def add_efficiency_arguments(p: argparse.ArgumentParser) -> None:

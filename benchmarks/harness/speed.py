@@ -21,6 +21,10 @@
   calls);
 * ``memory``: peak resident memory of one stitched 2000 x 3500 frame end to end, 4 points,
   in a fresh process (:mod:`.memory`);
+* ``allocator``: survey frames at 0 points with glibc's default ``malloc`` thresholds against
+  :func:`crackess.runtime.tune_allocator` (what the ``crackess`` command runs), in fresh
+  subprocesses started in turns (:mod:`.allocator`); this report's other rows run in the
+  allocator of the process that runs the harness (``machine.allocator``);
 * ``survey``: self-prompted survey frames (``nha12d_dev``, 1920 x 1080) with the shipped
   defaults at 0 and 4 points, in fp32 and (where the CPU has it) bf16, against the network of the
   best published model there, UNet-VGG16 (:mod:`.peers`, channels-last, same precision), timed in
@@ -60,7 +64,7 @@ from crackess.segment import EdgeSAM
 from crackess.pipeline.precision import cpu_has_bf16
 
 from .cmrm import run as cmrm_run
-from . import memory
+from . import allocator, memory
 from .common import (StealMeter, Timing, check_json_path, describe_machine, fmt_ms, set_threads, time_alternating,
                      time_call)
 from .peers import unet_vgg16_runner
@@ -365,6 +369,8 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
     if "memory" not in skip:
         m = memory.run(quick, random_weights, threads, points=(4,))
         rep["memory"] = m["variants"]["4"]
+    if "allocator" not in skip:
+        rep["allocator"] = allocator.run(quick, random_weights, threads, data_root)
     rep["targets"] = targets(rep)
     rep["machine"] = describe_machine(dev)
     rep["machine"]["cpu_steal_fraction"] = steal.fraction()
@@ -478,6 +484,8 @@ def table(rep: dict) -> str:
         m = rep["memory"]
         lines.append(f"  peak RSS, {m['frame_hw'][0]}x{m['frame_hw'][1]}, {m['points']} points, fresh process: "
                      f"{m['peak_mib']:.0f} MiB (models loaded: {m['after_load_mib']:.0f} MiB)")
+    if "allocator" in rep:
+        lines.extend(allocator.table_lines(rep["allocator"]))
     if rep.get("targets"):
         lines.append("  targets:")
         for t in rep["targets"]:

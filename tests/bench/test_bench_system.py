@@ -13,6 +13,8 @@ import cv2
 
 from crackess.cli.main import main
 
+from ..test_runtime import GLIBC_LINUX
+
 
 def _report(path):
     rep = json.loads(path.read_text())
@@ -131,6 +133,15 @@ def test_speed_quick(tmp_path, data_dir, restore_threads):
         for k, v in g["gain"].items():
             assert v == g["fp32_s"][k] / g["bf16_s"][k]
         assert g["profiled_gain"] == sum(g["fp32_s"].values()) / sum(g["bf16_s"].values())
+    al = rep["allocator"]                  # fresh processes: glibc defaults against tune_allocator()
+    assert set(al) >= {"fp32", "pairs", "frame_hw"} and ("bf16" in al) == ("unet_vgg16_bf16" in sp)
+    for prec in ("fp32", "bf16"):
+        if prec in al:
+            r = al[prec]
+            assert r["untuned_over_tuned"] == r["s_per_frame"]["untuned"] / r["s_per_frame"]["tuned"] > 0
+            assert min(r["faults_per_frame"].values()) >= 0
+            assert r["tuned_allocator"]["tuned"] is GLIBC_LINUX
+    assert isinstance(rep["machine"]["allocator"]["tuned"], bool)
     j = b["jittered"]
     assert j["boxes"] == 16 and j["ratio"] == j["jittered"]["median_s"] / j["one_box"]["median_s"]
     assert 1 <= j["active_tiles"]["1"] <= j["active_tiles"]["jittered"]
@@ -143,7 +154,8 @@ def test_speed_quick(tmp_path, data_dir, restore_threads):
 def test_speed_graph_rows_time_the_same_result_on_both_sides(tmp_path, data_dir, restore_threads):
     out = tmp_path / "ort.json"
     assert main(["bench", "speed", "--quick", "--random-weights", "--threads", "1", "--skip", "cmrm", "reference",
-                 "sam", "survey", "boxes", "memory", "--data-root", str(data_dir), "--json", str(out)]) == 0
+                 "sam", "survey", "boxes", "memory", "allocator", "--data-root", str(data_dir), "--json",
+                 str(out)]) == 0
     rep = _report(out)
     (o,) = rep["ort_over_eager_runs"]
     # eager before the session and again after it: twice the samples of the graph side
