@@ -133,6 +133,15 @@ def main(argv=None) -> int:
             if "bf16_over_fp32_0pt" in sv:
                 lines.append(f"| survey frame {hw}: bf16 over fp32 end to end at 0 / 4 points | "
                              f"**{sv['bf16_over_fp32_0pt']:.2f} / {sv['bf16_over_fp32_4pt']:.2f}** | the same rounds |")
+            g = sv.get("bf16_gain_by_op")
+            if g:
+                names = {"convolution": "convolutions", "matmul": "matrix products", "other": "other ops"}
+                cells = ", ".join(f"{names.get(k, k)} **{g['gain'][k]:.2f}x** ({100 * g['fp32_share'][k]:.0f} % of fp32)"
+                                  for k in g["gain"])
+                lines.append(f"| survey frame {hw}, {g['points']} points: bf16 gain by op class | {cells} | one "
+                             f"profiled pass (`torch.profiler` self times; the profiled frame gained "
+                             f"{g['profiled_gain']:.2f}x): the end-to-end gain is their fp32-share-weighted "
+                             "harmonic mean |")
             st = sv.get("stage_s_per_frame", {})
             for npts in (0, 4):
                 by_prec = [(prec, st[f"crackess_{prec}_{npts}pt"]) for prec in ("fp32", "bf16")
@@ -157,6 +166,16 @@ def main(argv=None) -> int:
                              f"**{j['ratio']:.2f}** | "
                              f"{j['jittered']['median_s']:.2f} s vs {j['one_box']['median_s']:.2f} s, "
                              f"{j['active_tiles']['jittered']} vs {j['active_tiles']['1']} tiles encoded |")
+        if "allocator" in sp:
+            al = sp["allocator"]
+            for prec in ("fp32", "bf16"):
+                if prec in al:
+                    r = al[prec]
+                    lines.append(f"| survey frame {al['frame_hw'][0]}x{al['frame_hw'][1]}, 0 points, {prec}: glibc's "
+                                 f"default malloc over `crackess.tune_allocator()` | **{r['untuned_over_tuned']:.2f}** | "
+                                 f"{r['s_per_frame']['untuned']:.3f} vs {r['s_per_frame']['tuned']:.3f} s a frame, "
+                                 f"{r['faults_per_frame']['untuned']:.0f} vs {r['faults_per_frame']['tuned']:.0f} page "
+                                 f"faults a frame; fresh processes in turns, {al['pairs']} pairs |")
         if "memory" in sp:
             m = sp["memory"]
             lines.append(f"| peak RSS, {m['frame_hw'][0]}x{m['frame_hw'][1]}, {m['points']} points | "
