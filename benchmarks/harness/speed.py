@@ -471,12 +471,12 @@ def table(rep: dict) -> str:
         g = sv.get("bf16_gain_by_op")
         if g:
             names = {"convolution": "convolutions", "matmul": "matrix products", "other": "other ops"}
-            parts = [f"{names.get(k, k)} {g['gain'][k]:.2f}x ({100 * g['fp32_share'][k]:.0f} % of fp32)"
-                     for k in g["gain"]]
+            by_class = [f"{names.get(k, k)} {g['gain'][k]:.2f}x ({100 * g['fp32_share'][k]:.0f} % of fp32)"
+                        for k in g["gain"]]
             vgg = ""
             if "unet_vgg16_bf16" in sp:
                 vgg = f"; UNet-VGG16 end to end {sp['unet_vgg16_fp32'] / sp['unet_vgg16_bf16']:.2f}x"
-            lines.append(f"    bf16 gain by op class, {g['points']} points (one profiled pass): " + ", ".join(parts)
+            lines.append(f"    bf16 gain by op class, {g['points']} points (one profiled pass): " + ", ".join(by_class)
                          + f"; profiled frame {g['profiled_gain']:.2f}x" + vgg)
         for key, st in sv.get("stage_s_per_frame", {}).items():
             lines.append(f"    stages, {key[len('crackess_'):]}: " + ", ".join(f"{s} {v:.3f} s" for s, v in st.items()))
