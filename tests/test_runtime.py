@@ -12,7 +12,14 @@ import pytest
 from crackess import InputError
 from crackess.runtime import TUNE_ENV, allocator_state, tune_allocator, tune_from_env
 
-GLIBC_LINUX = sys.platform.startswith("linux") and os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc")
+def _is_glibc_linux() -> bool:
+    try:
+        return sys.platform.startswith("linux") and (os.confstr("CS_GNU_LIBC_VERSION") or "").startswith("glibc")
+    except (ValueError, OSError, AttributeError):     # musl, macOS, Windows: no such name
+        return False
+
+
+GLIBC_LINUX = _is_glibc_linux()
 
 # A stream of freed and re-made 8 MB blocks, the size of a tile batch's activations: page faults
 # per round with the C library's defaults and after tune_allocator() (a fresh process each, so the
