@@ -5,10 +5,10 @@ threshold (which it raises up to 32 MB as blocks are freed) with fresh pages fro
 and gives the top of its heap back once more than twice that threshold is free there. The
 pipeline's activations are a few MB to a few tens of MB (a batch of eight 256-pixel tiles), so in
 a steady stream of frames most of them land on pages the kernel has just handed back and must
-zero again: 13 000-35 000 page faults a 1920 x 1080 frame on the project's CPU. With the
-thresholds fixed above those sizes, the same memory is reused from frame to frame (about 400
-faults a frame): measured 5-12 % off an fp32 frame and 3-7 % off a bf16 one, and the encoder's
-fp32 batch of eight tiles went from 87-102 ms to 69-74 ms (``docs/benchmarks.md``).
+zero again: 13 000-47 000 page faults a 1920 x 1080 fp32 frame on the project's CPU. With the
+thresholds fixed above those sizes, the same memory is reused from frame to frame (a few
+faults a frame): fp32 frames ran 1.09-1.22x and bf16 ones 1.02-1.24x as fast in three runs of
+``crackess bench speed`` (its ``allocator`` rows; ``docs/benchmarks.md``).
 
 The cost is memory that stays with the process: up to ``trim_threshold_mib`` of freed heap is
 kept for the next frame instead of going back to the system. That is why the library does not
