@@ -15,10 +15,11 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 from typing import Any
 
 from crackess.pipeline.precision import cpu_has_bf16
+
+from .common import child_env
 
 _CHILD = r"""
 import json, resource, sys, time
@@ -30,13 +31,8 @@ torch.set_num_threads(threads)
 from crackess.runtime import allocator_state, tune_allocator
 if tune:
     tune_allocator()
-import cv2
-from crackess.data.datasets import open_dataset
-from benchmarks.harness.system import build_models, make_pipeline
-ds = open_dataset("nha12d_dev:val", data_root=data_root)
-frames = [ds[i].image for i in range(min(n_frames, len(ds)))]
-if h > 0:
-    frames = [cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames]
+from benchmarks.harness.system import build_models, make_pipeline, survey_frames
+frames = survey_frames(n_frames, data_root, (h, w) if h > 0 else None)
 pipe = make_pipeline(build_models(random_w), 0, precision=prec, initial_mask=False)
 for f in frames:
     pipe(f)
@@ -60,9 +56,7 @@ def run(quick: bool, random_weights: bool, threads: int, data_root=None, pairs: 
     if quick:
         pairs, frames, passes, hw = 1, 1, 1, hw or (135, 240)
     h, w = hw or (0, 0)
-    env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[2])
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env = child_env()
     precisions = ["fp32"] + (["bf16"] if cpu_has_bf16() else [])
     rows: dict[str, dict[str, list[dict]]] = {p: {"untuned": [], "tuned": []} for p in precisions}
     for _ in range(pairs):

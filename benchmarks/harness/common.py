@@ -216,6 +216,17 @@ def describe_machine(device: torch.device) -> dict:
     return meta
 
 
+def child_env(**extra: str) -> dict[str, str]:
+    """This process's environment for a probe run with ``python -c``: the checkout that holds
+    ``crackess`` and ``benchmarks`` first on ``PYTHONPATH`` (the child imports this harness from
+    it, wherever it is started), plus ``extra`` variables."""
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.update(extra)
+    return env
+
+
 def set_threads(threads: int) -> None:
     """Same thread count for torch and OpenCV, so neither side of a comparison gets more cores."""
     torch.set_num_threads(threads)

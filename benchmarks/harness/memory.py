@@ -11,17 +11,15 @@ each requested variant (``VmHWM`` of ``/proc/self/status`` on Linux, else
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import torch
 
 from crackess.runtime import allocator_state
 
-from .common import check_json_path, describe_machine
+from .common import check_json_path, child_env, describe_machine
 from .system import bar_chart_png, finish
 
 FULL = {"hw": (2000, 3500), "points": (0, 4)}
@@ -63,10 +61,7 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, hw=
     h, w = hw or cfg["hw"]
     t0 = time.perf_counter()
     rows = {}
-    # the child imports this harness from the checkout, wherever it is started
-    env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[2])
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env = child_env()
     for p in points or cfg["points"]:
         out = subprocess.run([sys.executable, "-c", _CHILD, str(h), str(w), str(p), str(threads),
                               "1" if random_weights else "0", "1" if allocator_state()["tuned"] else "0"],

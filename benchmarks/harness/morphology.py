@@ -67,6 +67,7 @@ from crackess.refine.erosion import KERNEL_SIZES, ellipse_kernel, erode_ellipse
 from .common import (
     check_json_path,
     check_positive,
+    child_env,
     describe_machine,
     fmt_ms,
     format_table,
@@ -183,10 +184,7 @@ def _probe(cfg: dict) -> dict:
 
 def measure_memory(engine: str, batch: int, side: int, size: int, timeout: float = 300.0) -> dict:
     """Peak RSS growth of one call, measured in a fresh Python process."""
-    env = dict(os.environ)
-    pkg_root = str(Path(__file__).resolve().parents[2])     # the folder that holds the crackess package
-    env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    env["OMP_NUM_THREADS"] = "1"
+    env = child_env(OMP_NUM_THREADS="1")
     code = ("import json, sys\nfrom benchmarks.harness.morphology import _probe\n"
             "print('PROBE' + json.dumps(_probe(json.loads(sys.argv[1]))))")
     cfg = {"engine": engine, "batch": batch, "side": side, "kernel": size}

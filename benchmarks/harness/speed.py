@@ -68,7 +68,7 @@ from . import allocator, memory
 from .common import (StealMeter, Timing, check_json_path, describe_machine, fmt_ms, set_threads, time_alternating,
                      time_call)
 from .peers import unet_vgg16_runner
-from .system import bar_chart_png, build_models, finish, make_pipeline, stitched_frame
+from .system import bar_chart_png, build_models, finish, make_pipeline, stitched_frame, survey_frames
 from .vit_b import SamViTB, sam_package_encoder
 
 FULL: dict[str, Any] = {"images": 8, "repeats": 3, "warmup": 1, "graph_hw": (2000, 3500), "box_counts": (1, 4, 16),
@@ -151,7 +151,7 @@ def _ort_frames(cfg, data_root, frame) -> list[tuple[str, np.ndarray]]:
     out = []
     if cfg["ort_real"]:
         try:
-            out.append(("nha12d_dev", open_dataset("nha12d_dev:val", data_root=data_root)[0].image))
+            out.append(("nha12d_dev", survey_frames(1, data_root)[0]))
         except (DataError, FileNotFoundError, IndexError):
             pass
     out.append(("stitched", frame))
@@ -217,15 +217,6 @@ def _box_counts(models, frame, gt, counts, repeats, warmup, dev) -> dict:
             "tile_ratio": tiles[last] / max(tiles[first], 1),
             "per_box_s": dt / max(counts[-1] - counts[0], 1),
             "per_tile_s": dt / max(tiles[last] - tiles[first], 1), "jittered": jit}
-
-
-def _survey_frames(cfg, data_root) -> list[np.ndarray]:
-    ds = open_dataset("nha12d_dev:val", data_root=data_root)
-    frames = [ds[i].image for i in range(min(cfg["survey_frames"], len(ds)))]
-    if cfg["survey_hw"] is not None:
-        h, w = cfg["survey_hw"]
-        frames = [cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames]
-    return frames
 
 
 #: Op classes of :func:`_op_class_seconds`: a profiler key (``aten::...``) goes to the first class
@@ -363,7 +354,8 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
     if "sam" not in skip:
         rep["segmenter_over_sam_vit_b"] = _sam_ratio(cfg["sam_repeats"], 1, dev, sam_package, cfg["sam_size"])
     if "survey" not in skip:
-        rep["survey"] = _survey_ratio(models, _survey_frames(cfg, data_root), cfg["survey_rounds"])
+        rep["survey"] = _survey_ratio(models, survey_frames(cfg["survey_frames"], data_root, cfg["survey_hw"]),
+                                      cfg["survey_rounds"])
     if "boxes" not in skip:
         rep["boxes"] = _box_counts(models, frame, gt, cfg["box_counts"], cfg["repeats"], cfg["warmup"], dev)
     if "memory" not in skip:

@@ -51,6 +51,16 @@ def make_pipeline(models, points: int, **kw):
     return Pipeline(seg, det, head, points, det_imgsz=det_imgsz, **kw)
 
 
+def survey_frames(count: int, data_root: str | os.PathLike | None = None,
+                  hw: tuple[int, int] | None = None) -> list[np.ndarray]:
+    """The first ``count`` ``nha12d_dev`` frames (``(H, W, 3)`` RGB), shrunk to ``hw`` when given."""
+    ds = open_dataset("nha12d_dev:val", data_root=data_root)
+    frames = [ds[i].image for i in range(min(count, len(ds)))]
+    if hw is not None:
+        frames = [cv2.resize(f, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) for f in frames]
+    return frames
+
+
 def stitched_frame(data_root: str | os.PathLike | None = None, hw: tuple[int, int] = (2000, 3500), seed: int = 0,
                    set_name: str = "uav_crack_kaggle", split: str = "test") -> tuple[np.ndarray, np.ndarray]:
     """A ``(H, W, 3)`` inspection-sized frame tiled from one dataset's images (and its ``(H, W)`` mask)."""
