@@ -21,44 +21,62 @@ def _is_glibc_linux() -> bool:
 
 GLIBC_LINUX = _is_glibc_linux()
 
-# A stream of freed and re-made 8 MB blocks, the size of a tile batch's activations: page faults
-# per round with the C library's defaults and after tune_allocator() (a fresh process each, so the
-# test process keeps its own settings)
+# A stream of freed and re-made 8 MB blocks, the size of a tile batch's activations: the bytes the
+# kernel had to hand out afresh per round (a fresh process each, so the test process keeps its own
+# settings). Bytes, not page faults: a kernel with transparent huge pages set to "always" fills 2 MB
+# pages, 512 times fewer faults for the same fresh memory.
 _PROBE = r"""
-import json, resource, sys
+import ctypes, json, os, sys
 import torch
 from crackess.runtime import tune_allocator, allocator_state
-tuned = tune_allocator() if sys.argv[1] == "1" else False
-keep = [torch.ones(2 << 20) for _ in range(4)]        # live activations around the churn
+mode = sys.argv[1]
+tuned = tune_allocator() if mode == "tuned" else False
+if mode == "mmap":                                     # every block from the kernel and back again
+    ctypes.CDLL(None).mallopt(-3, 1 << 20)             # M_MMAP_THRESHOLD: 1 MiB
+page = os.sysconf("SC_PAGE_SIZE")
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * page
+fresh = 0
+def make():
+    global fresh
+    before = rss()
+    t = torch.ones(2 << 20)                           # written, so every page is resident
+    fresh += max(0, rss() - before)
+    return t
+keep = [make() for _ in range(4)]                     # live activations around the churn
 for _ in range(3):
     for _ in range(8):
-        t = torch.ones(2 << 20); del t
-        keep.append(torch.ones(2 << 20)); del keep[0]
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        t = make(); del t
+        keep.append(make()); del keep[0]
+fresh = 0
 for _ in range(20):
     for _ in range(8):
-        t = torch.ones(2 << 20); del t
-        keep.append(torch.ones(2 << 20)); del keep[0]
-faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-print(json.dumps({"tuned": tuned, "faults": faults / 20, "state": allocator_state()}))
+        t = make(); del t
+        keep.append(make()); del keep[0]
+print(json.dumps({"mode": mode, "tuned": tuned, "fresh_mib": fresh / 20 / 2**20, "state": allocator_state()}))
 """
 
 
-def _probe(tune: bool) -> dict:
+def _probe(mode: str) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
-    out = subprocess.run([sys.executable, "-c", _PROBE, "1" if tune else "0"], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", _PROBE, mode], capture_output=True, text=True,
                          env=env, timeout=120, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 @pytest.mark.skipif(not GLIBC_LINUX, reason="the allocator settings are glibc's")
 def test_tuned_allocator_reuses_freed_blocks_instead_of_refaulting_them():
-    base, tuned = _probe(False), _probe(True)
+    tuned, control = _probe("tuned"), _probe("mmap")
     assert tuned["tuned"] is True and tuned["state"]["tuned"] is True
     assert "64 MiB" in tuned["state"]["reason"]
-    # each fresh 8 MB block from the kernel is 2048 page faults; reused heap blocks need none
-    assert base["faults"] > 1000, base
-    assert tuned["faults"] < base["faults"] / 10, (base, tuned)
+    # the control hands each of the round's 16 blocks back to the kernel: the probe sees refaults
+    assert control["fresh_mib"] >= 64, control
+    # tuned, the freed blocks stay in the heap and are reused: nothing new from the kernel
+    assert tuned["fresh_mib"] < 1, (tuned, control)
+    # The C library's own defaults sit in between, and where depends on the heap's layout (it varies
+    # between runs with address randomisation) and on the kernel's huge pages: 0 to 21 MiB a round
+    # here, so only `crackess bench speed`'s allocator rows, which time real frames, compare them.
 
 
 @pytest.mark.parametrize("kwargs", [{"mmap_threshold_mib": 0}, {"trim_threshold_mib": -5},
