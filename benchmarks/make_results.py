@@ -176,6 +176,15 @@ def main(argv=None) -> int:
                                  f"{r['s_per_frame']['untuned']:.3f} vs {r['s_per_frame']['tuned']:.3f} s a frame, "
                                  f"{r['faults_per_frame']['untuned']:.0f} vs {r['faults_per_frame']['tuned']:.0f} page "
                                  f"faults a frame; fresh processes in turns, {al['pairs']} pairs |")
+        if "ort_session" in sp and "second_call_on_over_off" in sp["ort_session"]:
+            o = sp["ort_session"]
+            on, off = o["on"], o["off"]
+            lines.append(f"| graph {o['frame_hw'][0]}x{o['frame_hw'][1]}, {o['points']} points, second call: ONNX "
+                         f"Runtime's memory pattern on over off (`OrtPipeline`'s) | "
+                         f"**{o['second_call_on_over_off']:.2f}** | first {o['calls']} calls "
+                         + " / ".join(f"{t:.2f}" for t in on["calls_s"]) + " s against "
+                         + " / ".join(f"{t:.2f}" for t in off["calls_s"])
+                         + f" s; peak {on['peak_mib']:.0f} vs {off['peak_mib']:.0f} MiB; fresh processes |")
         if "memory" in sp:
             m = sp["memory"]
             lines.append(f"| peak RSS, {m['frame_hw'][0]}x{m['frame_hw'][1]}, {m['points']} points | "

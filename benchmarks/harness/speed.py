@@ -21,6 +21,9 @@
   calls);
 * ``memory``: peak resident memory of one stitched 2000 x 3500 frame end to end, 4 points,
   in a fresh process (:mod:`.memory`);
+* ``ort_session``: the stitched frame's 0-point graph, its first calls and peak memory with
+  ONNX Runtime's memory pattern on (its default) and off (what :class:`OrtPipeline` runs), in
+  fresh subprocesses in turns (:mod:`.ort_session`); skipped with ``ort``;
 * ``allocator``: survey frames at 0 points with glibc's default ``malloc`` thresholds against
   :func:`crackess.runtime.tune_allocator` (what the ``crackess`` command runs), in fresh
   subprocesses started in turns (:mod:`.allocator`); this report's other rows run in the
@@ -64,7 +67,7 @@ from crackess.segment import EdgeSAM
 from crackess.pipeline.precision import cpu_has_bf16
 
 from .cmrm import run as cmrm_run
-from . import allocator, memory
+from . import allocator, memory, ort_session
 from .common import (StealMeter, Timing, check_json_path, describe_machine, fmt_ms, set_threads, time_alternating,
                      time_call)
 from .peers import unet_vgg16_runner
@@ -73,10 +76,10 @@ from .vit_b import SamViTB, sam_package_encoder
 
 FULL: dict[str, Any] = {"images": 8, "repeats": 3, "warmup": 1, "graph_hw": (2000, 3500), "box_counts": (1, 4, 16),
         "sam_repeats": 2, "sam_size": 1024, "ort_points": (0, 4), "ort_repeats": 3, "ort_warmup": 2,
-        "ort_real": True, "survey_frames": 3, "survey_rounds": 3, "survey_hw": None}
+        "ort_real": True, "ort_session_calls": 5, "survey_frames": 3, "survey_rounds": 3, "survey_hw": None}
 QUICK: dict[str, Any] = {"images": 2, "repeats": 1, "warmup": 1, "graph_hw": (192, 256), "box_counts": (1, 4),
                          "sam_repeats": 1, "sam_size": 256, "ort_points": (0,), "ort_repeats": 1, "ort_warmup": 1,
-                         "ort_real": False, "survey_frames": 1, "survey_rounds": 1, "survey_hw": (135, 240)}
+                         "ort_real": False, "ort_session_calls": 2, "survey_frames": 1, "survey_rounds": 1, "survey_hw": (135, 240)}
 # What the frame-rate work aims at (speed over UNet-VGG16 on a 1920 x 1080 frame, 2 threads).
 SURVEY_TARGETS: dict[str, Any] = {"fp32": {"0": 14.0, "4": 10.0}, "bf16": {"0": 20.0, "4": 14.0},
                                   "bf16_over_fp32": 1.8}
@@ -110,9 +113,11 @@ def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
 
 
 def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | None, points: int = 4,
-               dynamic_tiles: bool = True) -> dict:
+               dynamic_tiles: bool = True, probe=None) -> dict:
     """ONNX Runtime on the exported single graph over the eager pipeline, same frame, detector boxes,
-    the same outputs on both sides; eager timed before and after the graph."""
+    the same outputs on both sides; eager timed before and after the graph. The session's warm-up
+    calls are timed too (``ort.first_calls_s``). ``probe(path)``, when given, runs on the graph
+    file before it is deleted; its result is the row's ``probe``."""
     pipe = make_pipeline(models, points, initial_mask=False)
     h, w = frame.shape[:2]
     folder = tempfile.mkdtemp(prefix="crackess-bench-")
@@ -125,16 +130,18 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
     # (the stitched frame: 3.0-4.7 s alone, 6.4-8.4 s beside it, its threads spinning or not).
     before = time_call(lambda: pipe(frame), dev, repeats, warmup)
     ort_pipe = OrtPipeline(path, threads=threads)
-    ort_t = time_call(lambda: ort_pipe(frame), dev, repeats, warmup)
+    first = time_call(lambda: ort_pipe(frame), dev, warmup, 0).samples
+    ort_t = time_call(lambda: ort_pipe(frame), dev, repeats, 0)
     b = ort_pipe(frame)
     del ort_pipe
     gc.collect()
     after = time_call(lambda: pipe(frame), dev, repeats, 1)
     a = pipe(frame)
     eager = Timing(before.samples + after.samples, warmup).to_dict()
-    ort = ort_t.to_dict()
+    ort = {**Timing(ort_t.samples, warmup).to_dict(), "first_calls_s": first}
     u = (a.mask | b.mask).sum()
     iou = 1.0 if u == 0 else float((a.mask & b.mask).sum() / u)
+    probed = probe(path) if probe is not None else None
     if not keep_graph:
         os.unlink(path)
         os.rmdir(folder)
@@ -142,7 +149,7 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
             "export_s": export_s, "graph_mb": rep.bytes / 1e6, "graph_nodes": rep.nodes,
             "max_boxes": rep.max_boxes, "boxes_found_eager": len(a.boxes), "boxes_found_ort": len(b.boxes),
             "mask_iou_ort_vs_eager": iou, "eager": eager, "ort": ort, "ratio": eager["median_s"] / ort["median_s"],
-            "ratio_of_minima": eager["min_s"] / ort["min_s"]}
+            "ratio_of_minima": eager["min_s"] / ort["min_s"], **({"probe": probed} if probe is not None else {})}
 
 
 def _ort_frames(cfg, data_root, frame) -> list[tuple[str, np.ndarray]]:
@@ -340,7 +347,14 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
             for p in cfg["ort_points"]:
                 # two warm-up calls each: ONNX Runtime's arena grows over its first calls on the graph's
                 # data-dependent tile batch (measured: 3.9, 4.9, then 3.1-3.3 s at 2000 x 3500)
-                r = _ort_ratio(models, f, cfg["ort_repeats"], cfg["ort_warmup"], dev, threads, keep_graph, p)
+                probe = None
+                if name == "stitched" and p == cfg["ort_points"][0] and "ort_session" not in skip:
+                    def probe(path: str, f: np.ndarray = f) -> dict:
+                        return ort_session.run(path, f, threads, calls=cfg["ort_session_calls"])
+                r = _ort_ratio(models, f, cfg["ort_repeats"], cfg["ort_warmup"], dev, threads, keep_graph, p,
+                               probe=probe)
+                if "probe" in r:
+                    rep["ort_session"] = {"points": p, **r.pop("probe")}
                 runs.append({"frame": name, **r})
         rep["ort_over_eager_runs"] = runs
         # the headline row: the inspection-sized frame with the most points timed
@@ -476,6 +490,8 @@ def table(rep: dict) -> str:
         m = rep["memory"]
         lines.append(f"  peak RSS, {m['frame_hw'][0]}x{m['frame_hw'][1]}, {m['points']} points, fresh process: "
                      f"{m['peak_mib']:.0f} MiB (models loaded: {m['after_load_mib']:.0f} MiB)")
+    if "ort_session" in rep:
+        lines.extend(ort_session.table_lines(rep["ort_session"]))
     if "allocator" in rep:
         lines.extend(allocator.table_lines(rep["allocator"]))
     if rep.get("targets"):

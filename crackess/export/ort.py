@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from ..data.io import as_rgb_uint8
-from ..errors import CheckpointError, ImageError
+from ..errors import CheckpointError, ImageError, InputError
 from ..metrics.measure import check_mm_per_px
 from ..pipeline.result import CrackResult, measure_mask
 
@@ -37,18 +37,28 @@ class OrtPipeline:
             the image is resized to the graph's size (OpenCV, area filter)
             and the mask and coordinates are mapped back.
         min_crack_area, merge_gap: as in :class:`crackess.Pipeline`.
+        mem_pattern: ONNX Runtime's memory pattern (off by default). The
+            pattern is planned from one call's tensor sizes and replayed on
+            the next, but the graph's tile batch depends on where the boxes
+            are, so a plan rarely fits the next frame. On a 2000 x 3500
+            frame, 0 points, leaving it on made the second call take 15-22 s
+            instead of 2-4 s and raised peak memory from 2.2 to 3.6 GB. It
+            made no difference to the calls after that (``docs/export.md``).
     """
 
     def __init__(self, path: str | os.PathLike, providers: list[str] | None = None, threads: int | None = None,
-                 resize: bool = False, min_crack_area: int = 16, merge_gap: int = 0):
+                 resize: bool = False, min_crack_area: int = 16, merge_gap: int = 0, mem_pattern: bool = False):
         import onnxruntime as ort  # loaded when a session is made: importing the runner stays cheap
 
+        if not isinstance(mem_pattern, bool):
+            raise InputError(f"mem_pattern must be True or False, got {mem_pattern!r}")
         p = Path(path)
         if not p.is_file():
             raise CheckpointError(f"ONNX graph not found: {p}")
         opts = ort.SessionOptions()
         if threads:
             opts.intra_op_num_threads = int(threads)
+        opts.enable_mem_pattern = bool(mem_pattern)
         try:
             self.session = ort.InferenceSession(os.fspath(p), opts, providers=providers or ["CPUExecutionProvider"])
         except Exception as e:  # noqa: BLE001 - onnxruntime raises its own exception types

@@ -163,6 +163,15 @@ def test_speed_graph_rows_time_the_same_result_on_both_sides(tmp_path, data_dir,
     assert o["ratio"] == o["eager"]["median_s"] / o["ort"]["median_s"]
     assert o["ratio_of_minima"] == o["eager"]["min_s"] / o["ort"]["min_s"]
     assert o["mask_iou_ort_vs_eager"] >= 0.99 and o["boxes_found_eager"] == o["boxes_found_ort"]
+    assert len(o["ort"]["first_calls_s"]) == rep["ort_warmup"] and min(o["ort"]["first_calls_s"]) > 0
+    # the memory pattern on and off, each in processes of its own, on the same graph and frame
+    s = rep["ort_session"]
+    assert s["frame_hw"] == o["frame_hw"] and s["points"] == o["points"]
+    for side in ("on", "off"):
+        assert len(s[side]["calls_s"]) == s["calls"] == 2 and min(s[side]["calls_s"]) > 0
+        assert s[side]["peak_mib"] > 0 and 0 <= s[side]["peak_over_start_mib"] <= s[side]["peak_mib"]
+    assert s["second_call_on_over_off"] == s["on"]["calls_s"][1] / s["off"]["calls_s"][1]
+    assert s["peak_on_over_off"] == s["on"]["peak_mib"] / s["off"]["peak_mib"]
     rows = {t["name"] for t in rep["targets"]}
     assert {f"192x256 graph / eager, {o['points']} points", f"192x256 graph mask IoU, {o['points']} points"} <= rows
 

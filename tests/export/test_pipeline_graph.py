@@ -189,6 +189,21 @@ def test_ort_pipeline_rejects_wrong_sizes_and_other_graphs(exported, images, tmp
         pipe(np.zeros((H, W), np.float64) - 1)
 
 
+def test_ort_pipeline_leaves_the_memory_pattern_off_unless_asked(exported, images):
+    # a pattern planned from one frame's tile batch is replayed on the next (bench speed's
+    # ort_session rows: a 15-22 s second call at 2000 x 3500 with it on)
+    path = exported[0]
+    off, on = OrtPipeline(path), OrtPipeline(path, mem_pattern=True)
+    assert off.session.get_session_options().enable_mem_pattern is False
+    assert on.session.get_session_options().enable_mem_pattern is True
+    for img in images + images[::-1]:           # the same outputs, call after call, either way
+        a, b = off.run_raw(img), on.run_raw(img)
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    with pytest.raises(InputError, match="mem_pattern"):
+        OrtPipeline(path, mem_pattern="no")
+
+
 def test_export_argument_errors(exported, tmp_path):
     pipe = exported[3]
     with pytest.raises(InputError, match="height"):
