@@ -52,6 +52,20 @@ def _oracle(rep) -> list[str]:
             f"| {rep['dice_box']:.4f} | {rep['dice_oracle']:.4f} | **{rep['gain']:+.4f}** |", ""]
 
 
+def _graph_protocol(sp: dict) -> str:
+    """How the graph rows of a speed report were timed (reports before the worker process timed
+    the eager side before and after the session)."""
+    if "ort_warmup" not in sp:
+        return ""
+    rows = sp.get("ort_over_eager_runs", [])
+    if rows and str(rows[0].get("protocol", "")).startswith("alternating"):
+        return (f" (the graph ratios: {sp['ort_repeats']} alternating rounds of one call a side after "
+                f"{sp['ort_warmup']} warm-up calls each, the graph in a process of its own, both sides returning "
+                "the same result)")
+    return (f" (the graph ratios: {sp['ort_repeats']} after {sp['ort_warmup']} on both sides; the eager side again "
+            "after the onnxruntime session is deleted, both sides returning the same result)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--results", default=str(HERE / "results"))
@@ -86,9 +100,7 @@ def main(argv=None) -> int:
                   "older than the variants tables above was taken with the earlier weights and the paper's "
                   "layout.", "", f"Machine: {_machine(sp)}. Weights: {sp['weights']}, segmenter "
                   f"{sp['img_size']} px; median of {sp['repeats']} after {sp['warmup']} warm-up"
-                  + (f" (the graph ratios: {sp['ort_repeats']} after {sp['ort_warmup']} on both sides; the eager "
-                     "side again after the onnxruntime session is deleted, both sides returning the same "
-                     "result)" if "ort_warmup" in sp else "") + ".", "",
+                  + _graph_protocol(sp) + ".", "",
                   "| ratio | value | detail |", "|---|---|---|"]
         if "cmrm4_over_none" in sp:
             c = sp["cmrm4_over_none"]

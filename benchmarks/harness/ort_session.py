@@ -14,6 +14,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 from typing import Any
 
 import numpy as np
@@ -40,6 +41,108 @@ peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 print(json.dumps({"session_s": session_s, "calls_s": times, "peak_mib": peak / 1024,
                   "peak_over_start_mib": (peak - rss0) / 1024}))
 """
+
+
+_WORKER = r"""
+import sys, time
+import numpy as np
+from crackess.export.ort import OrtPipeline
+path, frame_path, threads, out_path = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+frame = np.load(frame_path)
+pipe = OrtPipeline(path, threads=threads)
+print("ready", flush=True)
+for line in sys.stdin:
+    cmd = line.strip()
+    if cmd == "run":
+        t = time.perf_counter()
+        pipe(frame)
+        print(time.perf_counter() - t, flush=True)
+    elif cmd == "keep":
+        r = pipe(frame)
+        np.savez(out_path, mask=r.mask, boxes=r.boxes)
+        print("kept", flush=True)
+    else:
+        break
+"""
+
+
+class OrtWorker:
+    """An :class:`~crackess.export.ort.OrtPipeline` on one frame in a process of its own, called
+    one frame at a time, so its calls can take turns with eager PyTorch calls in this process.
+
+    Turns make a slow spell of a shared host hit both sides alike (the same eager call read
+    2.3-4.2 s within minutes here); a separate process keeps the session from slowing the eager
+    calls (a live session in the same process once made them up to 2x slower) and the eager
+    side's memory out of the session's. The worker waits on a pipe between calls.
+    """
+
+    def __init__(self, graph: str | os.PathLike, frame: np.ndarray, threads: int):
+        self.folder = tempfile.mkdtemp(prefix="crackess-ort-worker-")
+        self.frame_path = os.path.join(self.folder, "frame.npy")
+        self.out_path = os.path.join(self.folder, "result.npz")
+        self.err_path = os.path.join(self.folder, "stderr.txt")
+        np.save(self.frame_path, np.ascontiguousarray(frame))
+        # stderr to a file: a pipe nobody reads would stall the worker once onnxruntime's warnings fill it
+        with open(self.err_path, "w") as err:
+            self.proc = subprocess.Popen([sys.executable, "-c", _WORKER, os.fspath(graph), self.frame_path,
+                                          str(threads), self.out_path], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                         stderr=err, text=True, env=child_env())
+        try:
+            self._expect("ready")
+        except RuntimeError:
+            self.close()
+            raise
+
+    def _line(self) -> str:
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if not line:
+            self.proc.wait()
+            with open(self.err_path) as f:
+                err = f.read()
+            raise RuntimeError(f"ORT worker stopped: {err.strip().splitlines()[-1:]}")
+        return line.strip()
+
+    def _expect(self, word: str) -> None:
+        got = self._line()
+        if got != word:
+            raise RuntimeError(f"ORT worker said {got!r}, expected {word!r}")
+
+    def _send(self, cmd: str) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(cmd + "\n")
+        self.proc.stdin.flush()
+
+    def call(self) -> float:
+        """One call on the frame; its seconds, timed in the worker (no pipe time)."""
+        self._send("run")
+        return float(self._line())
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(mask (H, W) bool, boxes (N, 4))`` of one more call."""
+        self._send("keep")
+        self._expect("kept")
+        with np.load(self.out_path) as z:
+            return z["mask"], z["boxes"]
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self._send("quit")
+                self.proc.wait(timeout=30)
+            except (OSError, subprocess.TimeoutExpired):
+                self.proc.kill()
+                self.proc.wait()
+        for f in (self.frame_path, self.out_path, self.err_path):
+            if os.path.exists(f):
+                os.unlink(f)
+        os.rmdir(self.folder)
+
+    def __enter__(self) -> "OrtWorker":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def run(graph: str | os.PathLike, frame: np.ndarray, threads: int, pairs: int = 1, calls: int = 5) -> dict[str, Any]:
@@ -85,4 +188,4 @@ def table_lines(rep: dict) -> list[str]:
     return lines
 
 
-__all__ = ["run", "table_lines"]
+__all__ = ["OrtWorker", "run", "table_lines"]

@@ -4,9 +4,9 @@
   (the paper reports 0.43), ground-truth boxes, same images;
 * ``ort_over_eager_runs``: the exported single graph in onnxruntime over the
   eager PyTorch pipeline on the same frame (detector boxes), at 0 and 4
-  points, on a real 1920 x 1080 frame and the stitched 2000 x 3500 one; the eager calls run
-  before the onnxruntime session is made and again after it is deleted (a live session slowed
-  PyTorch calls in the same process), the graph's in between; both sides return the same
+  points, on a real 1920 x 1080 frame and the stitched 2000 x 3500 one; the two sides take
+  turns, one call each a round, the graph in a worker process of its own (a live session slowed
+  PyTorch calls in the same process; :class:`.ort_session.OrtWorker`); both sides return the same
   :class:`~crackess.pipeline.result.CrackResult` (final mask, boxes, points, measured cracks),
   so the eager pipeline runs with
   ``initial_mask=False`` (the graph returns only the final mask);
@@ -22,7 +22,7 @@
 * ``memory``: peak resident memory of one stitched 2000 x 3500 frame end to end, 4 points,
   in a fresh process (:mod:`.memory`);
 * ``ort_session``: the stitched frame's 0-point graph, its first calls and peak memory with
-  ONNX Runtime's memory pattern on (its default) and off (what :class:`OrtPipeline` runs), in
+  ONNX Runtime's memory pattern on (its default) and off (what :class:`~crackess.export.ort.OrtPipeline` runs), in
   fresh subprocesses in turns (:mod:`.ort_session`); skipped with ``ort``;
 * ``allocator``: survey frames at 0 points with glibc's default ``malloc`` thresholds against
   :func:`crackess.runtime.tune_allocator` (what the ``crackess`` command runs), in fresh
@@ -59,7 +59,6 @@ import torch
 from crackess.data.boxes import gt_box_prompts, jitter_boxes
 from crackess.data.datasets import open_dataset
 from crackess.errors import DataError
-from crackess.export.ort import OrtPipeline
 from crackess.export.pipeline_graph import export_pipeline
 from crackess.pipeline.tiles import tile_prompts
 from crackess.segment import EdgeSAM
@@ -68,17 +67,17 @@ from crackess.pipeline.precision import cpu_has_bf16
 
 from .cmrm import run as cmrm_run
 from . import allocator, memory, ort_session
-from .common import (StealMeter, Timing, check_json_path, describe_machine, fmt_ms, set_threads, time_alternating,
-                     time_call)
+from .common import (StealMeter, Timing, check_json_path, describe_machine, fmt_ms, set_threads, synchronize,
+                     time_alternating, time_call)
 from .peers import unet_vgg16_runner
 from .system import bar_chart_png, build_models, finish, make_pipeline, stitched_frame, survey_frames
 from .vit_b import SamViTB, sam_package_encoder
 
 FULL: dict[str, Any] = {"images": 8, "repeats": 3, "warmup": 1, "graph_hw": (2000, 3500), "box_counts": (1, 4, 16),
-        "sam_repeats": 2, "sam_size": 1024, "ort_points": (0, 4), "ort_repeats": 3, "ort_warmup": 2,
+        "sam_repeats": 2, "sam_size": 1024, "ort_points": (0, 4), "ort_repeats": 5, "ort_warmup": 2,
         "ort_real": True, "ort_session_calls": 5, "survey_frames": 3, "survey_rounds": 3, "survey_hw": None}
 QUICK: dict[str, Any] = {"images": 2, "repeats": 1, "warmup": 1, "graph_hw": (192, 256), "box_counts": (1, 4),
-                         "sam_repeats": 1, "sam_size": 256, "ort_points": (0,), "ort_repeats": 1, "ort_warmup": 1,
+                         "sam_repeats": 1, "sam_size": 256, "ort_points": (0,), "ort_repeats": 2, "ort_warmup": 1,
                          "ort_real": False, "ort_session_calls": 2, "survey_frames": 1, "survey_rounds": 1, "survey_hw": (135, 240)}
 # What the frame-rate work aims at (speed over UNet-VGG16 on a 1920 x 1080 frame, 2 threads).
 SURVEY_TARGETS: dict[str, Any] = {"fp32": {"0": 14.0, "4": 10.0}, "bf16": {"0": 20.0, "4": 14.0},
@@ -115,7 +114,8 @@ def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
 def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | None, points: int = 4,
                dynamic_tiles: bool = True, probe=None) -> dict:
     """ONNX Runtime on the exported single graph over the eager pipeline, same frame, detector boxes,
-    the same outputs on both sides; eager timed before and after the graph. The session's warm-up
+    the same outputs on both sides, in ``repeats`` rounds of one call each (the order flips every
+    round); the graph runs in an :class:`~.ort_session.OrtWorker` process. The session's warm-up
     calls are timed too (``ort.first_calls_s``). ``probe(path)``, when given, runs on the graph
     file before it is deleted; its result is the row's ``probe``."""
     pipe = make_pipeline(models, points, initial_mask=False)
@@ -125,31 +125,39 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
     t0 = time.perf_counter()
     rep = export_pipeline(pipe, path, h, w, dynamic_tiles=dynamic_tiles)
     export_s = time.perf_counter() - t0
-    # Eager calls run before the session exists and again after it is gone: while an onnxruntime
-    # session of this graph is alive, PyTorch calls in the same process ran up to 2x slower here
-    # (the stitched frame: 3.0-4.7 s alone, 6.4-8.4 s beside it, its threads spinning or not).
-    before = time_call(lambda: pipe(frame), dev, repeats, warmup)
-    ort_pipe = OrtPipeline(path, threads=threads)
-    first = time_call(lambda: ort_pipe(frame), dev, warmup, 0).samples
-    ort_t = time_call(lambda: ort_pipe(frame), dev, repeats, 0)
-    b = ort_pipe(frame)
-    del ort_pipe
     gc.collect()
-    after = time_call(lambda: pipe(frame), dev, repeats, 1)
+
+    def eager_call() -> float:
+        synchronize(dev)
+        t = time.perf_counter()
+        pipe(frame)
+        synchronize(dev)
+        return time.perf_counter() - t
+
+    with ort_session.OrtWorker(path, frame, threads) as worker:
+        first = [worker.call() for _ in range(warmup)]
+        for _ in range(warmup):
+            pipe(frame)
+        samples: dict[str, list[float]] = {"eager": [], "ort": []}
+        for r in range(repeats):
+            for side in (("eager", "ort") if r % 2 == 0 else ("ort", "eager")):
+                samples[side].append(eager_call() if side == "eager" else worker.call())
+        b_mask, b_boxes = worker.result()
     a = pipe(frame)
-    eager = Timing(before.samples + after.samples, warmup).to_dict()
-    ort = {**Timing(ort_t.samples, warmup).to_dict(), "first_calls_s": first}
-    u = (a.mask | b.mask).sum()
-    iou = 1.0 if u == 0 else float((a.mask & b.mask).sum() / u)
+    eager = Timing(samples["eager"], warmup).to_dict()
+    ort = {**Timing(samples["ort"], warmup).to_dict(), "first_calls_s": first}
+    u = (a.mask | b_mask).sum()
+    iou = 1.0 if u == 0 else float((a.mask & b_mask).sum() / u)
     probed = probe(path) if probe is not None else None
     if not keep_graph:
         os.unlink(path)
         os.rmdir(folder)
     return {"frame_hw": [h, w], "points": points, "tiles": "dynamic" if rep.dynamic_tiles else "static",
             "export_s": export_s, "graph_mb": rep.bytes / 1e6, "graph_nodes": rep.nodes,
-            "max_boxes": rep.max_boxes, "boxes_found_eager": len(a.boxes), "boxes_found_ort": len(b.boxes),
+            "max_boxes": rep.max_boxes, "boxes_found_eager": len(a.boxes), "boxes_found_ort": len(b_boxes),
             "mask_iou_ort_vs_eager": iou, "eager": eager, "ort": ort, "ratio": eager["median_s"] / ort["median_s"],
-            "ratio_of_minima": eager["min_s"] / ort["min_s"], **({"probe": probed} if probe is not None else {})}
+            "ratio_of_minima": eager["min_s"] / ort["min_s"], "protocol": "alternating, graph in its own process",
+            **({"probe": probed} if probe is not None else {})}
 
 
 def _ort_frames(cfg, data_root, frame) -> list[tuple[str, np.ndarray]]:

@@ -158,8 +158,9 @@ def test_speed_graph_rows_time_the_same_result_on_both_sides(tmp_path, data_dir,
                  str(out)]) == 0
     rep = _report(out)
     (o,) = rep["ort_over_eager_runs"]
-    # eager before the session and again after it: twice the samples of the graph side
-    assert o["eager"]["repeats"] == 2 * o["ort"]["repeats"] == 2 * rep["ort_repeats"]
+    # one call of each side a round, the graph in its own process
+    assert o["eager"]["repeats"] == o["ort"]["repeats"] == rep["ort_repeats"] == 2
+    assert o["protocol"].startswith("alternating")
     assert o["ratio"] == o["eager"]["median_s"] / o["ort"]["median_s"]
     assert o["ratio_of_minima"] == o["eager"]["min_s"] / o["ort"]["min_s"]
     assert o["mask_iou_ort_vs_eager"] >= 0.99 and o["boxes_found_eager"] == o["boxes_found_ort"]
@@ -284,3 +285,21 @@ def test_op_classes_of_profiler_keys():
     assert op_class_of("aten::addmm") == op_class_of("aten::bmm") == op_class_of("aten::mm") == "matmul"
     for key in ("aten::gelu", "aten::add", "aten::copy_", "aten::upsample_bilinear2d", "aten::mul"):
         assert op_class_of(key) == "other"
+
+
+def test_ort_worker_reports_why_it_stopped(tmp_path):
+    import numpy as np
+    import pytest
+
+    from benchmarks.harness.ort_session import OrtWorker
+
+    import tempfile
+    from pathlib import Path
+
+    def folders() -> set[Path]:
+        return set(Path(tempfile.gettempdir()).glob("crackess-ort-worker-*"))
+
+    before = folders()
+    with pytest.raises(RuntimeError, match="ORT worker stopped.*not found"):
+        OrtWorker(tmp_path / "missing.onnx", np.zeros((8, 8, 3), np.uint8), 1)
+    assert folders() == before                  # its frame and folder are gone too
