@@ -178,12 +178,12 @@ def main(argv=None) -> int:
                              f"**{j['ratio']:.2f}** | "
                              f"{j['jittered']['median_s']:.2f} s vs {j['one_box']['median_s']:.2f} s, "
                              f"{j['active_tiles']['jittered']} vs {j['active_tiles']['1']} tiles encoded |")
-        if "allocator" in sp:
-            al = sp["allocator"]
+        for al in (sp[k] for k in ("allocator", "allocator_stitched") if k in sp):
             for prec in ("fp32", "bf16"):
                 if prec in al:
                     r = al[prec]
-                    lines.append(f"| survey frame {al['frame_hw'][0]}x{al['frame_hw'][1]}, 0 points, {prec}: glibc's "
+                    lines.append(f"| {al.get('source', 'survey')} frame {al['frame_hw'][0]}x{al['frame_hw'][1]}, "
+                                 f"0 points, {prec}: glibc's "
                                  f"default malloc over `crackess.tune_allocator()` | **{r['untuned_over_tuned']:.2f}** | "
                                  f"{r['s_per_frame']['untuned']:.3f} vs {r['s_per_frame']['tuned']:.3f} s a frame, "
                                  f"{r['faults_per_frame']['untuned']:.0f} vs {r['faults_per_frame']['tuned']:.0f} page "

@@ -5,13 +5,15 @@ threshold (which it raises up to 32 MB as blocks are freed) with fresh pages fro
 and gives the top of its heap back once more than twice that threshold is free there. The
 pipeline's activations are a few MB to a few tens of MB (a batch of eight 256-pixel tiles), so in
 a steady stream of frames most of them land on pages the kernel has just handed back and must
-zero again: 13 000-47 000 page faults a 1920 x 1080 fp32 frame on the project's CPU. With the
-thresholds fixed above those sizes, the same memory is reused from frame to frame (a few
-faults a frame): fp32 frames ran 1.09-1.22x and bf16 ones 1.02-1.24x as fast in three runs of
-``crackess bench speed`` (its ``allocator`` rows; ``docs/benchmarks.md``).
+zero again: 13 000-47 000 page faults a 1920 x 1080 fp32 frame on the project's CPU. On a
+2000 x 3500 frame the sliced detector's batch makes blocks of 64-256 MiB, above any threshold
+glibc picks itself. With the thresholds fixed above those sizes (1 GiB by default), the same
+memory is reused from frame to frame (a few faults a frame). ``crackess bench speed`` measures
+it (its ``allocator`` rows; ``docs/benchmarks.md``).
 
 The cost is memory that stays with the process: up to ``trim_threshold_mib`` of freed heap is
-kept for the next frame instead of going back to the system. That is why the library does not
+kept for the next frame instead of going back to the system, which is never more than the
+largest frame needed (peak memory itself barely moves). That is why the library does not
 do it on import; the ``crackess`` command does it at start-up, and a program that runs a
 :class:`~crackess.Pipeline` over many frames can call :func:`tune_allocator` once itself.
 """
@@ -27,6 +29,7 @@ from .errors import InputError
 # mallopt() parameters (glibc's malloc.h)
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
+_MAX_MIB = (2**31 - 1) >> 20
 # Settings of the user's own that this module leaves alone
 _USER_SETTINGS = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
 _OTHER_ALLOCATORS = ("jemalloc", "tcmalloc", "mimalloc")
@@ -50,13 +53,17 @@ def _user_choice() -> str | None:
     return None
 
 
-def tune_allocator(mmap_threshold_mib: int = 64, trim_threshold_mib: int = 256) -> bool:
+def tune_allocator(mmap_threshold_mib: int = 1024, trim_threshold_mib: int = 1536) -> bool:
     """Fix glibc's ``malloc`` thresholds so that freed activations are reused, not refaulted.
 
     Args:
         mmap_threshold_mib: blocks at least this large come straight from the kernel (and go
-            back to it when freed); smaller ones are reused from the heap.
-        trim_threshold_mib: the most freed memory at the top of the heap kept for reuse.
+            back to it when freed); smaller ones are reused from the heap. The default is above
+            the largest activations of a 2000 x 3500 frame (the sliced detector's batch: blocks
+            of 64-256 MiB, which a 64 MiB threshold faulted in again on every call).
+        trim_threshold_mib: the most freed memory at the top of the heap kept for reuse. The
+            heap never holds more than the largest frame needed, so what stays with the process
+            is at most its peak working set.
 
     Returns ``True`` when the settings were applied; ``False`` (and nothing changes) on a C
     library other than glibc, or where the environment already chooses: ``MALLOC_*_`` variables,
@@ -64,8 +71,9 @@ def tune_allocator(mmap_threshold_mib: int = 64, trim_threshold_mib: int = 256) 
     ``LD_PRELOAD``. :func:`allocator_state` says which. Safe to call more than once.
     """
     for name, v in (("mmap_threshold_mib", mmap_threshold_mib), ("trim_threshold_mib", trim_threshold_mib)):
-        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 1 << 16:
-            raise InputError(f"{name} must be an integer number of MiB in [1, 65536], got {v!r}")
+        # mallopt() takes a C int of bytes: 2047 MiB is the most it can say
+        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= _MAX_MIB:
+            raise InputError(f"{name} must be an integer number of MiB in [1, {_MAX_MIB}], got {v!r}")
     why = _user_choice()
     if why is None and not sys.platform.startswith("linux"):
         why = f"glibc's malloc is Linux-only (this is {sys.platform})"

@@ -21,18 +21,21 @@ def _is_glibc_linux() -> bool:
 
 GLIBC_LINUX = _is_glibc_linux()
 
-# A stream of freed and re-made 8 MB blocks, the size of a tile batch's activations: the bytes the
-# kernel had to hand out afresh per round (a fresh process each, so the test process keeps its own
-# settings). Bytes, not page faults: a kernel with transparent huge pages set to "always" fills 2 MB
-# pages, 512 times fewer faults for the same fresh memory.
+# A stream of freed and re-made blocks: 8 MiB, the size of a tile batch's activations, and
+# 96 MiB, like the sliced detector's batch on a 2000 x 3500 frame (64-256 MiB blocks). The probe counts the bytes the
+# kernel had to hand out afresh per round (a fresh process each, so the test process keeps its
+# own settings). Bytes, not page faults: a kernel with transparent huge pages set to "always"
+# fills 2 MB pages, 512 times fewer faults for the same fresh memory.
 _PROBE = r"""
 import ctypes, json, os, sys
 import torch
 from crackess.runtime import tune_allocator, allocator_state
-mode = sys.argv[1]
+mode, mib, inner, rounds, live = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
 tuned = tune_allocator() if mode == "tuned" else False
 if mode == "mmap":                                     # every block from the kernel and back again
     ctypes.CDLL(None).mallopt(-3, 1 << 20)             # M_MMAP_THRESHOLD: 1 MiB
+if mode == "small":                                    # thresholds below the block size
+    tune_allocator(mmap_threshold_mib=64, trim_threshold_mib=256)
 page = os.sysconf("SC_PAGE_SIZE")
 def rss():
     with open("/proc/self/statm") as f:
@@ -41,47 +44,59 @@ fresh = 0
 def make():
     global fresh
     before = rss()
-    t = torch.ones(2 << 20)                           # written, so every page is resident
+    t = torch.ones(mib << 18)                         # written, so every page is resident
     fresh += max(0, rss() - before)
     return t
-keep = [make() for _ in range(4)]                     # live activations around the churn
-for _ in range(3):
-    for _ in range(8):
-        t = make(); del t
-        keep.append(make()); del keep[0]
+def churn(n):
+    global keep
+    for _ in range(n):
+        for _ in range(inner):
+            t = make(); del t
+            keep.append(make()); del keep[0]
+keep = [make() for _ in range(live)]                  # live activations around the churn
+churn(2)
 fresh = 0
-for _ in range(20):
-    for _ in range(8):
-        t = make(); del t
-        keep.append(make()); del keep[0]
-print(json.dumps({"mode": mode, "tuned": tuned, "fresh_mib": fresh / 20 / 2**20, "state": allocator_state()}))
+churn(rounds)
+print(json.dumps({"mode": mode, "tuned": tuned, "fresh_mib": fresh / rounds / 2**20, "state": allocator_state()}))
 """
 
+# (block MiB, blocks freed and made per round / 2, rounds, live blocks). Two warm-up rounds come
+# first: until the heap holds enough free neighbours to merge, glibc's aligned allocations (which
+# torch uses) can grow it by a block now and then (seen with two live blocks: a few rounds).
+_SMALL, _LARGE = (8, 8, 20, 4), (96, 8, 2, 4)
 
-def _probe(mode: str) -> dict:
+
+def _probe(mode: str, shape: tuple[int, int, int, int]) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
-    out = subprocess.run([sys.executable, "-c", _PROBE, mode], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", _PROBE, mode, *map(str, shape)], capture_output=True, text=True,
                          env=env, timeout=120, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 @pytest.mark.skipif(not GLIBC_LINUX, reason="the allocator settings are glibc's")
-def test_tuned_allocator_reuses_freed_blocks_instead_of_refaulting_them():
-    tuned, control = _probe("tuned"), _probe("mmap")
+@pytest.mark.parametrize("shape", [_SMALL, _LARGE], ids=["8MiB", "96MiB"])
+def test_tuned_allocator_reuses_freed_blocks_instead_of_refaulting_them(shape):
+    mib, inner = shape[0], shape[1]
+    tuned, control = _probe("tuned", shape), _probe("mmap", shape)
     assert tuned["tuned"] is True and tuned["state"]["tuned"] is True
-    assert "64 MiB" in tuned["state"]["reason"]
-    # the control hands each of the round's 16 blocks back to the kernel: the probe sees refaults
-    assert control["fresh_mib"] >= 64, control
+    assert "1024 MiB" in tuned["state"]["reason"]
+    # the control hands each of the round's blocks back to the kernel: the probe sees refaults
+    assert control["fresh_mib"] >= inner * mib, control
     # tuned, the freed blocks stay in the heap and are reused: nothing new from the kernel
     assert tuned["fresh_mib"] < 1, (tuned, control)
+    if mib > 64:
+        # the thresholds of the first version (64 / 256 MiB) sent these blocks to the kernel
+        small = _probe("small", shape)
+        assert small["fresh_mib"] >= inner * mib, small
     # The C library's own defaults sit in between, and where depends on the heap's layout (it varies
     # between runs with address randomisation) and on the kernel's huge pages: 0 to 21 MiB a round
-    # here, so only `crackess bench speed`'s allocator rows, which time real frames, compare them.
+    # for the 8 MiB blocks here, so only `crackess bench speed`'s allocator rows, which time real
+    # frames, compare them.
 
 
 @pytest.mark.parametrize("kwargs", [{"mmap_threshold_mib": 0}, {"trim_threshold_mib": -5},
                                     {"mmap_threshold_mib": 1.5}, {"trim_threshold_mib": True},
-                                    {"mmap_threshold_mib": 1 << 20}])
+                                    {"mmap_threshold_mib": 2048}])    # mallopt() takes a C int of bytes
 def test_bad_thresholds_are_typed_errors(kwargs):
     with pytest.raises(InputError, match="threshold_mib"):
         tune_allocator(**kwargs)

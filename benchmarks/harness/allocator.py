@@ -26,13 +26,16 @@ import json, resource, sys, time
 import torch
 tune, prec, n_frames, passes, threads, random_w = (sys.argv[1] == "1", sys.argv[2], int(sys.argv[3]),
                                                    int(sys.argv[4]), int(sys.argv[5]), sys.argv[6] == "1")
-h, w, data_root = int(sys.argv[7]), int(sys.argv[8]), (sys.argv[9] or None)
+h, w, data_root, source = int(sys.argv[7]), int(sys.argv[8]), (sys.argv[9] or None), sys.argv[10]
 torch.set_num_threads(threads)
 from crackess.runtime import allocator_state, tune_allocator
 if tune:
     tune_allocator()
-from benchmarks.harness.system import build_models, make_pipeline, survey_frames
-frames = survey_frames(n_frames, data_root, (h, w) if h > 0 else None)
+from benchmarks.harness.system import build_models, make_pipeline, stitched_frame, survey_frames
+if source == "stitched":
+    frames = [stitched_frame(data_root, (h, w), seed=i)[0] for i in range(n_frames)]
+else:
+    frames = survey_frames(n_frames, data_root, (h, w) if h > 0 else None)
 pipe = make_pipeline(build_models(random_w), 0, precision=prec, initial_mask=False)
 for f in frames:
     pipe(f)
@@ -49,27 +52,32 @@ print(json.dumps({"s_per_frame": best, "faults_per_frame": min(faults), "allocat
 
 
 def run(quick: bool, random_weights: bool, threads: int, data_root=None, pairs: int = 2, frames: int = 3,
-        passes: int = 3, hw: tuple[int, int] | None = None) -> dict[str, Any]:
-    """``{"fp32": {...}, "bf16": {...}}`` (bf16 where the CPU has it): per precision the fastest
-    seconds a frame of each side, ``untuned_over_tuned``, page faults a frame and what the tuned
-    side's allocator reported. 0 points, ``initial_mask=False``, the shipped defaults otherwise."""
+        passes: int = 3, hw: tuple[int, int] | None = None, source: str = "survey") -> dict[str, Any]:
+    """``{"fp32": {...}, "bf16": {...}}`` (bf16 where the CPU has it; fp32 only for the stitched
+    frames): per precision the fastest seconds a frame of each side, ``untuned_over_tuned``, page
+    faults a frame and what the tuned side's allocator reported. 0 points,
+    ``initial_mask=False``, the shipped defaults otherwise. ``source``: ``"survey"``
+    (``nha12d_dev`` frames, ``hw`` or 1920 x 1080) or ``"stitched"`` (inspection-sized frames
+    tiled from ``uav_crack_kaggle``, ``hw`` or 2000 x 3500)."""
+    if source not in ("survey", "stitched"):
+        raise ValueError(f"source must be 'survey' or 'stitched', got {source!r}")
     if quick:
-        pairs, frames, passes, hw = 1, 1, 1, hw or (135, 240)
-    h, w = hw or (0, 0)
+        pairs, frames, passes, hw = 1, 1, 1, hw or ((135, 240) if source == "survey" else (200, 350))
+    h, w = hw or ((0, 0) if source == "survey" else (2000, 3500))
     env = child_env()
-    precisions = ["fp32"] + (["bf16"] if cpu_has_bf16() else [])
+    precisions = ["fp32"] + (["bf16"] if cpu_has_bf16() and source == "survey" else [])
     rows: dict[str, dict[str, list[dict]]] = {p: {"untuned": [], "tuned": []} for p in precisions}
     for _ in range(pairs):
         for side in ("untuned", "tuned"):
             for prec in precisions:
                 args = [sys.executable, "-c", _CHILD, "1" if side == "tuned" else "0", prec, str(frames), str(passes),
                         str(threads), "1" if random_weights else "0", str(h), str(w),
-                        "" if data_root is None else os.fspath(data_root)]
+                        "" if data_root is None else os.fspath(data_root), source]
                 out = subprocess.run(args, capture_output=True, text=True, env=env)
                 if out.returncode != 0:
                     raise RuntimeError(f"allocator probe failed: {out.stderr.strip().splitlines()[-1:]}")
                 rows[prec][side].append(json.loads(out.stdout.strip().splitlines()[-1]))
-    rep: dict[str, Any] = {"pairs": pairs, "frames": frames, "passes": passes,
+    rep: dict[str, Any] = {"source": source, "pairs": pairs, "frames": frames, "passes": passes,
                            "frame_hw": [h, w] if h else [1080, 1920]}
     for prec, sides in rows.items():
         best = {s: min(r["s_per_frame"] for r in v) for s, v in sides.items()}
@@ -80,7 +88,8 @@ def run(quick: bool, random_weights: bool, threads: int, data_root=None, pairs: 
 
 
 def table_lines(rep: dict) -> list[str]:
-    lines = [f"  allocator, survey frame {rep['frame_hw'][0]}x{rep['frame_hw'][1]}, 0 points (fresh processes in "
+    lines = [f"  allocator, {rep.get('source', 'survey')} frame {rep['frame_hw'][0]}x{rep['frame_hw'][1]}, 0 points "
+             f"({rep['frames']} frames, fresh processes in "
              f"turns, {rep['pairs']} pairs): glibc defaults / tune_allocator()"]
     for prec in ("fp32", "bf16"):
         if prec in rep:

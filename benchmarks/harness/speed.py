@@ -385,6 +385,9 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
         rep["memory"] = m["variants"]["4"]
     if "allocator" not in skip:
         rep["allocator"] = allocator.run(quick, random_weights, threads, data_root)
+        # inspection-sized frames: the sliced detector's batch makes blocks of 64-256 MiB there
+        rep["allocator_stitched"] = allocator.run(quick, random_weights, threads, data_root, frames=2,
+                                                  source="stitched")
     rep["targets"] = targets(rep)
     rep["machine"] = describe_machine(dev)
     rep["machine"]["cpu_steal_fraction"] = steal.fraction()
@@ -500,8 +503,9 @@ def table(rep: dict) -> str:
                      f"{m['peak_mib']:.0f} MiB (models loaded: {m['after_load_mib']:.0f} MiB)")
     if "ort_session" in rep:
         lines.extend(ort_session.table_lines(rep["ort_session"]))
-    if "allocator" in rep:
-        lines.extend(allocator.table_lines(rep["allocator"]))
+    for key in ("allocator", "allocator_stitched"):
+        if key in rep:
+            lines.extend(allocator.table_lines(rep[key]))
     if rep.get("targets"):
         lines.append("  targets:")
         for t in rep["targets"]:

@@ -141,6 +141,9 @@ def test_speed_quick(tmp_path, data_dir, restore_threads):
             assert r["untuned_over_tuned"] == r["s_per_frame"]["untuned"] / r["s_per_frame"]["tuned"] > 0
             assert min(r["faults_per_frame"].values()) >= 0
             assert r["tuned_allocator"]["tuned"] is GLIBC_LINUX
+    st = rep["allocator_stitched"]         # inspection-sized frames, fp32 only
+    assert st["source"] == "stitched" and "fp32" in st and "bf16" not in st
+    assert st["fp32"]["tuned_allocator"]["tuned"] is GLIBC_LINUX
     assert isinstance(rep["machine"]["allocator"]["tuned"], bool)
     j = b["jittered"]
     assert j["boxes"] == 16 and j["ratio"] == j["jittered"]["median_s"] / j["one_box"]["median_s"]
