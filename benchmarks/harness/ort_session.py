@@ -1,11 +1,12 @@
 """The ``ort_session`` rows of ``crackess bench speed``: the exported graph's first calls with
 ONNX Runtime's memory pattern on (its default) and off (:class:`crackess.export.OrtPipeline`'s).
 
-The pattern is planned from one call's tensor sizes and replayed on the next. The graph's tile
-batch depends on where the boxes are, so on an inspection-sized frame the second call paid for
-a plan that did not fit. That shows in the first calls and in peak memory, which steady-state
-timings after warm-up never see, and peak memory only in a process of its own: each side runs
-in fresh subprocesses, taken in turns (on, off, on, ...), on the same saved frame.
+The pattern is planned from one call's tensor sizes and laid out on the next call with the same
+sizes (the graph's tile batch, and so its sizes, depends on where the boxes are). On an
+inspection-sized frame that second call was several times slower than the rest and raised peak
+memory. That shows in the first calls and in peak memory, which steady-state timings after
+warm-up never see, and peak memory only in a process of its own: each side runs in fresh
+subprocesses, taken in turns (on, off, on, ...), on the same saved frame.
 """
 
 from __future__ import annotations

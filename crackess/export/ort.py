@@ -38,12 +38,13 @@ class OrtPipeline:
             and the mask and coordinates are mapped back.
         min_crack_area, merge_gap: as in :class:`crackess.Pipeline`.
         mem_pattern: ONNX Runtime's memory pattern (off by default). The
-            pattern is planned from one call's tensor sizes and replayed on
-            the next, but the graph's tile batch depends on where the boxes
-            are, so a plan rarely fits the next frame. On a 2000 x 3500
-            frame, 0 points, leaving it on made the second call take 15-22 s
-            instead of 2-4 s and raised peak memory from 2.2 to 3.6 GB. It
-            made no difference to the calls after that (``docs/export.md``).
+            pattern is planned from one call's tensor sizes and laid out on
+            the next call with the same sizes, and the graph's sizes depend
+            on how many tiles the boxes touch. On a 2000 x 3500 frame, 0
+            points, called repeatedly, leaving it on made the second call
+            take 13-23 s instead of 2-4 s and raised peak memory from
+            2.0-2.9 to 3.3-3.6 GB; later calls were as fast either way
+            (``docs/export.md``, "Session settings").
     """
 
     def __init__(self, path: str | os.PathLike, providers: list[str] | None = None, threads: int | None = None,

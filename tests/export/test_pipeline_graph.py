@@ -191,7 +191,7 @@ def test_ort_pipeline_rejects_wrong_sizes_and_other_graphs(exported, images, tmp
 
 def test_ort_pipeline_leaves_the_memory_pattern_off_unless_asked(exported, images):
     # a pattern planned from one frame's tile batch is replayed on the next (bench speed's
-    # ort_session rows: a 15-22 s second call at 2000 x 3500 with it on)
+    # ort_session rows: a 13-23 s second call at 2000 x 3500 with it on)
     path = exported[0]
     off, on = OrtPipeline(path), OrtPipeline(path, mem_pattern=True)
     assert off.session.get_session_options().enable_mem_pattern is False
