@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -88,6 +89,29 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     return p
 
 
+# the names atomic_write_bytes gives its temporary files: mkstemp's 8 random characters
+_TEMP_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
+
+
+def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files that :func:`atomic_write_bytes` left in ``folder`` when its
+    process was killed mid-write (each as large as the file it was writing); return them.
+
+    Call it only where no other process is writing into ``folder`` at the same time (a run
+    folder at the start of a run), since their temporary files look the same.
+    """
+    p = _as_path(folder)
+    gone = []
+    for f in sorted(p.iterdir()) if p.is_dir() else []:
+        if _TEMP_NAME.match(f.name) and f.is_file() and not f.is_symlink():
+            try:
+                f.unlink()
+                gone.append(f)
+            except FileNotFoundError:
+                pass
+    return gone
+
+
 def ensure_writable_dir(path: str | os.PathLike, what: str = "output folder") -> Path:
     """Create ``path`` and prove it writable now, so a run fails before its work, not after."""
     p = _as_path(path)
@@ -107,4 +131,4 @@ def _umask() -> int:
     return mask
 
 
-__all__ = ["atomic_write_bytes", "ensure_writable_dir"]
+__all__ = ["atomic_write_bytes", "ensure_writable_dir", "remove_stale_temps"]

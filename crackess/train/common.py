@@ -9,13 +9,14 @@ import os
 import random
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
 import torch.distributed as dist
 
 from .._files import to_json
+from .._files import remove_stale_temps
 from ..checkpoints import atomic_save, atomic_write_bytes, ensure_writable_dir
 from ..errors import InputError
 
@@ -82,9 +83,15 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def prepare_run_dir(out: str | os.PathLike) -> Path:
-    """Create the run folder, failing early with a clear error if it is not writable."""
-    return ensure_writable_dir(out, "run folder")
+def prepare_run_dir(out: str | os.PathLike, log: Callable[[str], object] | None = None) -> Path:
+    """Create the run folder, failing early with a clear error if it is not writable, and delete
+    the temporary files of a write that a killed run left there (only the main process of a run
+    calls this, before it writes anything)."""
+    p = ensure_writable_dir(out, "run folder")
+    gone = remove_stale_temps(p)
+    if gone and log is not None:
+        log(f"removed {len(gone)} temporary file(s) left by an interrupted write in {p}")
+    return p
 
 
 class MetricsLog:

@@ -42,7 +42,7 @@ from ..detect.targets import crack_boxes, place, targets_from_boxes
 from ..errors import CheckpointError, DataError, InputError
 from ..metrics.detection import DetMetrics
 from ..checkpoints import atomic_save, make_checkpoint, read_checkpoint
-from .common import check_probabilities
+from .common import check_probabilities, prepare_run_dir
 
 ARCH = "yolov8"
 
@@ -326,7 +326,7 @@ def train_detector(cfg: DetectorTrainConfig, resume: str | os.PathLike | None = 
         raise InputError("batch and epochs must be >= 1")
     check_probabilities(cfg, "negatives", "markings")
     torch.manual_seed(cfg.seed)
-    out = Path(cfg.out)
+    out = prepare_run_dir(cfg.out, lambda msg: print(msg, flush=True))
     start_epoch, best_fit, step = 0, -1.0, 0
     model = YOLOv8(cfg.scale, 1, imgsz=cfg.imgsz)
     model.init_weights()

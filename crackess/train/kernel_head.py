@@ -214,7 +214,7 @@ def train_kernel_head(cfg: KernelHeadConfig) -> dict[str, Any]:
         raise InputError(f"mode must be huber, soft or both, got {cfg.mode!r}")
     check_cmrm_points(cfg.points)
     log = print
-    out = prepare_run_dir(cfg.out)
+    out = prepare_run_dir(cfg.out, log)
     seed_everything(cfg.seed)
     if cfg.segmenter:
         model = EdgeSAM.from_checkpoint(cfg.segmenter, img_size=cfg.img_size)

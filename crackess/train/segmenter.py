@@ -410,7 +410,7 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
     import torch.distributed as dist  # only under torchrun: a plain run never initialises it
 
     log = (lambda msg: print(msg, flush=True)) if dinfo.is_main else (lambda msg: None)
-    out = prepare_run_dir(cfg.out) if dinfo.is_main else Path(cfg.out)
+    out = prepare_run_dir(cfg.out, log) if dinfo.is_main else Path(cfg.out)
     seed_everything(cfg.seed)
     train_tf, val_tf = _transforms(cfg)
     train_ds = _dataset(cfg.data, cfg, train_tf)
