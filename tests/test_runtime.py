@@ -30,7 +30,7 @@ _PROBE = r"""
 import ctypes, json, os, sys
 import torch
 from crackess.runtime import tune_allocator, allocator_state
-mode, mib, inner, rounds, live = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+mode, (mib, inner, warm, rounds, live) = sys.argv[1], map(int, sys.argv[2:7])
 tuned = tune_allocator() if mode == "tuned" else False
 if mode == "mmap":                                     # every block from the kernel and back again
     ctypes.CDLL(None).mallopt(-3, 1 << 20)             # M_MMAP_THRESHOLD: 1 MiB
@@ -54,16 +54,19 @@ def churn(n):
             t = make(); del t
             keep.append(make()); del keep[0]
 keep = [make() for _ in range(live)]                  # live activations around the churn
-churn(2)
+churn(warm)
 fresh = 0
 churn(rounds)
 print(json.dumps({"mode": mode, "tuned": tuned, "fresh_mib": fresh / rounds / 2**20, "state": allocator_state()}))
 """
 
-# (block MiB, blocks freed and made per round / 2, rounds, live blocks). Two warm-up rounds come
-# first: until the heap holds enough free neighbours to merge, glibc's aligned allocations (which
-# torch uses) can grow it by a block now and then (seen with two live blocks: a few rounds).
-_SMALL, _LARGE = (8, 8, 20, 4), (96, 8, 2, 4)
+# (block MiB, blocks freed and made per round / 2, warm-up rounds, counted rounds, live blocks).
+# The warm-up rounds come first: until the heap holds enough free neighbours to merge, glibc's
+# aligned allocations (which torch uses) grow it by a block now and then, and an odd block can
+# still come later (seen here: one 96 MiB block in three rounds, in about one run of three, with
+# transparent huge pages "always" or "madvise"). So the tuned side is held to a tenth of what the
+# control refaults, not to zero.
+_SMALL, _LARGE = (8, 8, 3, 12, 4), (96, 4, 3, 3, 4)
 
 
 def _probe(mode: str, shape: tuple[int, int, int, int]) -> dict:
@@ -81,13 +84,13 @@ def test_tuned_allocator_reuses_freed_blocks_instead_of_refaulting_them(shape):
     assert tuned["tuned"] is True and tuned["state"]["tuned"] is True
     assert "1024 MiB" in tuned["state"]["reason"]
     # the control hands each of the round's blocks back to the kernel: the probe sees refaults
-    assert control["fresh_mib"] >= inner * mib, control
-    # tuned, the freed blocks stay in the heap and are reused: nothing new from the kernel
-    assert tuned["fresh_mib"] < 1, (tuned, control)
+    assert control["fresh_mib"] >= 2 * inner * mib * 0.99, control
+    # tuned, the freed blocks stay in the heap and are reused
+    assert tuned["fresh_mib"] < control["fresh_mib"] / 10, (tuned, control)
     if mib > 64:
         # the thresholds of the first version (64 / 256 MiB) sent these blocks to the kernel
         small = _probe("small", shape)
-        assert small["fresh_mib"] >= inner * mib, small
+        assert small["fresh_mib"] >= 2 * inner * mib * 0.99, small
     # The C library's own defaults sit in between, and where depends on the heap's layout (it varies
     # between runs with address randomisation) and on the kernel's huge pages: 0 to 21 MiB a round
     # for the 8 MiB blocks here, so only `crackess bench speed`'s allocator rows, which time real
