@@ -61,9 +61,12 @@ def to_json(obj: Any, *, indent: int | None = None, nonfinite: str = "error", de
         raise OutputError(f"refusing to write non-finite numbers (NaN or infinity) as JSON: {e}") from None
 
 
+_TEMP_SUFFIX = ".tmp"
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     p = _as_path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=_TEMP_SUFFIX, dir=p.parent)
     try:
         # mkstemp creates 0600; give the file the permissions a plain open() would.
         os.chmod(tmp, 0o666 & ~_umask())
@@ -89,8 +92,9 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     return p
 
 
-# the names atomic_write_bytes gives its temporary files: mkstemp's 8 random characters
-_TEMP_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
+# the names atomic_write_bytes gives its temporary files: ".<name>.", mkstemp's 8 random
+# characters, _TEMP_SUFFIX
+_TEMP_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}" + re.escape(_TEMP_SUFFIX) + "$")
 
 
 def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:

@@ -15,8 +15,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from .._files import to_json
-from .._files import remove_stale_temps
+from .._files import remove_stale_temps, to_json
 from ..checkpoints import atomic_save, atomic_write_bytes, ensure_writable_dir
 from ..errors import InputError
 
