@@ -30,6 +30,11 @@ def register(sub) -> None:
                    help="keep the tile pick but run CMRM's connected components as 24 unrolled rounds and "
                         "compare every erosion kernel row, instead of two Loops (for runtimes whose Loop support "
                         "you have not checked)")
+    o.add_argument("--tile-chunk", type=int, default=0, metavar="N",
+                   help="segment the picked tiles N at a time in an ONNX Loop (for ONNX Runtime: memory "
+                        "follows N, not the number of tiles; export_pipeline's default is 4). The tile loop then "
+                        "holds CMRM's loops, which the TensorRT op check refuses, so the default 0 runs the tiles "
+                        "as one batch")
     add_pipeline_args(o)
     o.set_defaults(func=run_onnx)
     c = kinds.add_parser("check", help="list what would stop TensorRT 8.6 / 10.x from building a graph")
@@ -61,9 +66,13 @@ def run_onnx(args) -> int:
           "(tracing takes a minute or two) ...", flush=True)
     rep = export_pipeline(pipe, args.out, args.height, args.width, points=args.points, max_boxes=args.max_boxes,
                           fp16=args.fp16, opset=args.opset, upsample=args.upsample, check=not args.no_check,
-                          dynamic_tiles=not args.static_tiles, cc_loop=False if args.unrolled_cc else None)
+                          dynamic_tiles=not args.static_tiles, cc_loop=False if args.unrolled_cc else None,
+                          tile_chunk=args.tile_chunk)
     print(rep.summary())
-    if not args.no_check:
+    if not args.no_check and rep.tile_chunk and rep.cc_loop:
+        print("onnx.checker (full): ok; TensorRT op check: skipped (the tile loop holds CMRM's loops; "
+              "for TensorRT export with --tile-chunk 0 or --unrolled-cc)")
+    elif not args.no_check:
         problems = check_trt_compatible(rep.path)
         if problems:
             print(f"TensorRT op check: {len(problems)} problem(s):")

@@ -58,7 +58,7 @@ class SegmenterDecoderGraph(nn.Module):
 
 
 def export_onnx(module: nn.Module, args: tuple, path: str | os.PathLike, input_names, output_names,
-                opset: int = 17, dynamic_axes: dict | None = None) -> str:
+                opset: int = 17, dynamic_axes: dict | None = None, custom_opsets: dict[str, int] | None = None) -> str:
     """Export with the TorchScript exporter (``dynamo=False``).
 
     The dynamo exporter was seen to store large folded constants (hundreds of
@@ -68,7 +68,7 @@ def export_onnx(module: nn.Module, args: tuple, path: str | os.PathLike, input_n
     with torch.no_grad():
         torch.onnx.export(module, args, os.fspath(path), dynamo=False, opset_version=opset,
                           input_names=list(input_names), output_names=list(output_names),
-                          dynamic_axes=dynamic_axes, do_constant_folding=True)
+                          dynamic_axes=dynamic_axes, do_constant_folding=True, custom_opsets=custom_opsets)
     return os.fspath(path)
 
 

@@ -50,11 +50,15 @@ from .._files import ensure_writable_dir
 from ..errors import ExportError, InputError
 from ..pipeline.chain import Pipeline
 from ..refine.rounds import unrolled_cc_rounds
+from ..layers.chunks import MARK_DOMAIN, chunked_region
+from .chunk_loop import chunk_region
 from .cmrm_graph import EXPORT_CC_MAX_ROUNDS, EXPORT_CC_ROUNDS
 from .graphs import export_onnx, graph_op_types
 from .ort import PIPELINE_INPUT, PIPELINE_OUTPUTS
 
 PIPELINE_IO = ([PIPELINE_INPUT], list(PIPELINE_OUTPUTS))
+# Tiles a turn in a dynamic-tile graph (export_pipeline(tile_chunk=...)); see docs/export.md.
+TILE_CHUNK = 4
 MAX_SIDE = 16384  # larger frames would need int64 pixel indices everywhere; split them instead
 
 
@@ -102,11 +106,12 @@ class ExportReport:
     op_counts: dict[str, int] = field(default_factory=dict)
     dynamic_tiles: bool = False
     cc_loop: bool = False
+    tile_chunk: int = 0
 
     def summary(self) -> str:
         return (f"{self.path}: {self.bytes / 1e6:.1f} MB, {self.nodes} nodes, {len(self.op_counts)} op types, "
                 f"{self.height}x{self.width}, points={self.points}, max_boxes={self.max_boxes}, "
-                f"tiles={'dynamic' if self.dynamic_tiles else 'static'}, "
+                f"tiles={'static' if not self.dynamic_tiles else f'dynamic, {self.tile_chunk} a turn' if self.tile_chunk else 'dynamic'}, "
                 f"components={'none' if not self.points else 'Loop' if self.cc_loop else 'unrolled'}, "
                 f"fp16 weights={self.fp16}, "
                 f"exported in {self.seconds:.1f} s")
@@ -134,12 +139,22 @@ def weights_to_fp16(path: str | os.PathLike, min_elements: int = 64) -> int:
 
     Halves the file; the arithmetic stays float32, so onnxruntime on a CPU runs
     it, and TensorRT (``--fp16``) chooses the precision of the engine itself.
-    Returns the number of converted initializers.
+    Weights a loop body holds itself get their Cast inside that body. Returns the number of
+    converted initializers.
     """
     model = onnx.load(os.fspath(path))
-    graph = model.graph
+    n = _graph_weights_to_fp16(model.graph, min_elements)
+    onnx.save(model, os.fspath(path))
+    return n
+
+
+def _graph_weights_to_fp16(graph: onnx.GraphProto, min_elements: int) -> int:
     casts, keep = [], []
     n = 0
+    for node in graph.node:
+        for attr in node.attribute:
+            if attr.type == onnx.AttributeProto.GRAPH:
+                n += _graph_weights_to_fp16(attr.g, min_elements)
     for init in graph.initializer:
         if init.data_type == onnx.TensorProto.FLOAT and int(np.prod(init.dims)) >= min_elements:
             arr = numpy_helper.to_array(init)
@@ -158,14 +173,13 @@ def weights_to_fp16(path: str | os.PathLike, min_elements: int = 64) -> int:
     nodes = list(graph.node)
     del graph.node[:]
     graph.node.extend(casts + nodes)
-    onnx.save(model, os.fspath(path))
     return n
 
 
 def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, *, points: int | None = None,
                     max_boxes: int | None = None, fp16: bool = False, opset: int = 16,
                     upsample: str = "bilinear", check: bool = True, dynamic_tiles: bool = True,
-                    cc_loop: bool | None = None) -> ExportReport:
+                    cc_loop: bool | None = None, tile_chunk: int | None = None) -> ExportReport:
     """Export ``pipeline`` as one ONNX graph for ``height x width`` images.
 
     Args:
@@ -192,6 +206,9 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
             as a ``Loop`` over the rows of the batch's largest kernel, or as 24 unrolled rounds and
             all 31 kernel rows (``False``), which every frame pays for. Default: a Loop in the dynamic
             native-scale graph, unrolled in static graphs and in the paper's layout.
+        tile_chunk: with dynamic tiles, run the picked tiles this many at a time in an ONNX ``Loop``
+            (:mod:`~crackess.export.chunk_loop`), so that the graph's memory follows the chunk, not
+            the number of tiles; 0 runs them as one batch. Default: :data:`TILE_CHUNK`.
 
     The file is written next to its final name and renamed into place, so a
     crash never leaves a half-written graph at ``path``.
@@ -215,6 +232,9 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
         raise InputError(f"upsample must be 'bilinear' or 'bicubic', got {upsample!r}")
     if cc_loop is not None and not isinstance(cc_loop, bool):
         raise InputError(f"cc_loop must be True, False or None, got {cc_loop!r}")
+    if tile_chunk is not None and (not isinstance(tile_chunk, int) or isinstance(tile_chunk, bool)
+                                   or not 0 <= tile_chunk <= 256):
+        raise InputError(f"tile_chunk must be an int in [0, 256] or None, got {tile_chunk!r}")
     if not isinstance(max_boxes, int) or not 1 <= max_boxes <= 256:
         raise InputError(f"max_boxes must be an int in [1, 256], got {max_boxes!r}")
     path = Path(path)
@@ -228,15 +248,25 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
                   cmrm_engine="tensor", initial_mask=False)
     pipe = Pipeline(pipeline.segmenter, pipeline.detector, pipeline.kernel_head, config=cfg, hr_head=pipeline.hr_head)
     pipe.core.dynamic_tiles = bool(dynamic_tiles)
+    dynamic = bool(dynamic_tiles and pipe.core.seg_tile > 0)
     if cc_loop is None:
-        cc_loop = bool(dynamic_tiles and pipe.core.seg_tile > 0)
+        cc_loop = dynamic
+    if tile_chunk and not dynamic:
+        raise InputError("tile_chunk needs a graph with dynamic tiles (native-scale tiles, dynamic_tiles=True)")
+    chunk = (TILE_CHUNK if tile_chunk is None else tile_chunk) if dynamic else 0
     graph = PipelineGraph(pipe, height, width).eval()
     example = torch.full((1, 3, height, width), 114.0)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     t0 = time.perf_counter()
     try:
-        with _export_mode(pipe, upsample, bool(cc_loop)), torch.no_grad():
-            export_onnx(graph, (example,), tmp, *PIPELINE_IO, opset=opset)
+        with _export_mode(pipe, upsample, bool(cc_loop)), chunked_region(chunk > 0), torch.no_grad():
+            export_onnx(graph, (example,), tmp, *PIPELINE_IO, opset=opset,
+                        custom_opsets={MARK_DOMAIN: 1} if chunk else None)
+        if chunk:
+            model = onnx.load(os.fspath(tmp))
+            chunk_region(model, chunk)
+            onnx.save(model, os.fspath(tmp))
+            del model
         if fp16:
             weights_to_fp16(tmp)
         if check:
@@ -256,8 +286,7 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
     ops = graph_op_types(path)
     return ExportReport(os.fspath(path), path.stat().st_size, seconds, height, width, points, max_boxes, fp16,
                         sum(ops.values()), dict(sorted(ops.items())),
-                        dynamic_tiles=bool(dynamic_tiles and pipe.core.seg_tile > 0),
-                        cc_loop=bool(cc_loop and points > 0))
+                        dynamic_tiles=dynamic, cc_loop=bool(cc_loop and points > 0), tile_chunk=chunk)
 
 
 __all__ = ["PipelineGraph", "export_pipeline", "weights_to_fp16", "ExportReport", "PIPELINE_IO"]

@@ -84,8 +84,19 @@ def check_trt_compatible(path: str | os.PathLike) -> list[str]:
     int_types = {onnx.TensorProto.INT32, onnx.TensorProto.INT64}
     value_types = {}
     inferred = onnx.shape_inference.infer_shapes(model)
-    for vi in list(inferred.graph.value_info) + list(inferred.graph.input) + list(inferred.graph.output):
-        value_types[vi.name] = vi.type.tensor_type.elem_type
+
+    def note_types(graph) -> None:
+        # loop bodies too: their names are unique across the model (crackess exports)
+        for vi in list(graph.value_info) + list(graph.input) + list(graph.output):
+            value_types[vi.name] = vi.type.tensor_type.elem_type
+        for init in graph.initializer:
+            value_types[init.name] = init.data_type
+        for node in graph.node:
+            for attr in node.attribute:
+                if attr.type == onnx.AttributeProto.GRAPH:
+                    note_types(attr.g)
+
+    note_types(inferred.graph)
     for init in g.initializer:
         value_types[init.name] = init.data_type
     problems: list[str] = []

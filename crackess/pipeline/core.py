@@ -27,6 +27,7 @@ from ..detect.box_ops import fuse_contained
 from ..detect.letterbox import PAD_VALUE, Letterbox, boxes_to_original, letterbox_params, letterbox_tensor
 from ..detect.postprocess import YOLOv8Postprocess
 from ..errors import InputError
+from ..layers.chunks import chunk_inputs, chunk_outputs
 from ..layers.rows import pick_rows, rows_back
 from ..refine.crops import (
     boxes_to_crop_frame,
@@ -337,8 +338,10 @@ class PipelineCore(nn.Module):
             pick, idx, slot = pick_rows(active)
             # (the graph cuts every tile of the grid, a cheap copy, and gathers the picked ones)
             grid_crops = crop_tile_grid(image, grid, s) if native else None
-            sub = self._tiles_forward(image, tiles[idx], prompts[idx], full_map, (nh, nw), (h, w),
-                                      None if grid_crops is None else grid_crops[idx])
+            # the markers let an exported graph run these tiles a few at a time (export.chunk_loop)
+            picked = chunk_inputs(tiles[idx], prompts[idx], *([] if grid_crops is None else [grid_crops[idx]]))
+            sub = chunk_outputs(*self._tiles_forward(image, picked[0], picked[1], full_map, (nh, nw), (h, w),
+                                                     picked[2] if len(picked) > 2 else None))
             fills = (FILL_LOGIT, FILL_LOGIT, FILL_LOGIT, FILL_LOGIT, 0.0, -1)
             low_full, final_low, initial, final, pts, labels = (rows_back(t, pick, slot, f)
                                                                  for t, f in zip(sub, fills))

@@ -37,9 +37,43 @@ def tiled(tmp_path_factory, data_dir):
         img = cv2.resize(read_image(data_dir / "uav_crack_kaggle" / "images" / f"{stem}.jpg"), (W, H),
                          interpolation=cv2.INTER_AREA)
         folder = tmp_path_factory.mktemp("tiled")
-        report = export_pipeline(pipe, folder / "tiled.onnx", H, W)
+        # three tiles a turn: the 2 x 2 grid's four tiles take two turns, the second filled with copies
+        report = export_pipeline(pipe, folder / "tiled.onnx", H, W, tile_chunk=3)
         static = export_pipeline(pipe, folder / "static.onnx", H, W, dynamic_tiles=False)
         yield pipe, img, report.path, report, static
+
+
+@pytest.fixture(scope="module")
+def other_chunks(tiled, tmp_path_factory):
+    """The same pipeline with its tiles in one batch (``tile_chunk=0``)."""
+    pipe = tiled[0]
+    folder = tmp_path_factory.mktemp("chunks")
+    with single_thread():
+        return {0: export_pipeline(pipe, folder / "c0.onnx", H, W, tile_chunk=0)}
+
+
+def _frames(img):
+    blank = np.full((H, W, 3), 128, np.uint8)
+    corner = blank.copy()
+    corner[20:60, 20:90] = img[20:60, 20:90]
+    return blank, corner, img
+
+
+def test_tiles_in_turns_give_the_one_batch_graph_results(tiled, other_chunks):
+    """Three tiles a turn against the one-batch graph, on frames that need no tile (one runs), some
+    tiles (one turn, filled with copies) and all four (two turns). Peak memory is measured by
+    ``crackess bench speed``, not here."""
+    pipe, img, path, report, _ = tiled
+    assert report.tile_chunk == 3 and other_chunks[0].tile_chunk == 0
+    one, turns = OrtPipeline(other_chunks[0].path), OrtPipeline(path)
+    needed = []
+    for frame in _frames(img):
+        want, got = one.run_raw(frame), turns.run_raw(frame)
+        for k in want:
+            assert got[k].shape == want[k].shape and got[k].dtype == want[k].dtype, k
+            np.testing.assert_allclose(got[k], want[k], rtol=0, atol=1e-5, err_msg=k)
+        needed.append(int((want["point_rows"] > 0).sum()))
+    assert needed[0] == 0 and max(needed) > 3, needed       # the real image took both turns
 
 
 def _eager_probability(pipe, img):
@@ -86,9 +120,7 @@ def test_dynamic_tiles_run_only_the_tiles_with_boxes(tiled):
     assert report.dynamic_tiles and not static.dynamic_tiles
     assert report.op_counts.get("NonZero", 0) >= 1 and "NonZero" not in static.op_counts
     ort = OrtPipeline(path)
-    blank = np.full((H, W, 3), 128, np.uint8)
-    corner = blank.copy()
-    corner[20:60, 20:90] = img[20:60, 20:90]
+    blank, corner, img = _frames(img)
     seen = set()
     for frame in (blank, corner, img):
         prob, boxes, segd = _eager_probability(pipe, frame)
@@ -104,31 +136,54 @@ def test_dynamic_tiles_run_only_the_tiles_with_boxes(tiled):
     assert len(seen) >= 2                      # the frames did need different numbers of tiles
 
 
-def test_the_tiled_graph_holds_the_head_and_no_frame_sized_constant(tiled):
+def _graphs(graph):
+    yield graph
+    for node in graph.node:
+        for attr in node.attribute:
+            if attr.type == attr.GRAPH:
+                yield from _graphs(attr.g)
+
+
+def test_the_tiled_graph_holds_the_head_and_no_frame_sized_constant(tiled, other_chunks):
     import onnx
 
     _, _, path, report, _ = tiled
     m = onnx.load(str(path))
-    for init in m.graph.initializer:
-        assert tuple(init.dims[-2:]) != (H, W), init.name
-    # every convolution's weight is a stored constant (ONNX Runtime runs only those in its blocked
-    # layout; the head's first fusion convolution once sliced its weight at run time)
-    inits = {i.name for i in m.graph.initializer}
-    for node in m.graph.node:
-        if node.op_type == "Conv":
-            assert node.input[1] in inits, node.name
+    convs = 0
+    for g in _graphs(m.graph):
+        for init in g.initializer:
+            assert tuple(init.dims[-2:]) != (H, W), init.name
+        # every convolution's weight is a constant of its own graph, the tile loop's body included:
+        # ONNX Runtime runs only those in its blocked layout (the head's first fusion convolution once
+        # sliced its weight at run time; a body reading its weights from outside ran 1.3-1.5x slower)
+        inits = {i.name for i in g.initializer}
+        for node in g.node:
+            if node.op_type == "Conv":
+                assert node.input[1] in inits, node.name
+                convs += 1
+    loop = next(n for n in m.graph.node if n.op_type == "Loop" and n.name == "chunk_loop/tiles")
+    assert sum(n.op_type == "Conv" for n in loop.attribute[0].g.node) > 50     # encoder, head: per tile
+    assert convs > 100
     assert report.op_counts.get("Exp", 0) >= 1            # the point maps' Gaussians
-    assert report.bytes < 60e6
+    one = other_chunks[0]
+    assert one.bytes < 60e6
+    # the encoder and decoder run on the whole frame too, so the loop body holds a second copy
+    assert one.bytes < report.bytes < 1.9 * one.bytes
     from crackess.export.graphs import FORBIDDEN_OPS, graph_op_types
     from crackess.export.trt_ops import TRT_ALLOWED_OPS, check_trt_compatible
 
-    ops = graph_op_types(path)
+    ops = graph_op_types(one.path)
     # NonZero picks the tiles to segment; one Loop runs the connected-component rounds until stable,
     # one the erosion's kernel rows up to the batch's largest kernel
     assert not set(ops) & (FORBIDDEN_OPS - {"NonZero", "Loop"})
-    assert ops["Loop"] == 2 and report.cc_loop
+    assert ops["Loop"] == 2 and one.cc_loop
     assert set(ops) <= TRT_ALLOWED_OPS, sorted(set(ops) - TRT_ALLOWED_OPS)
-    assert check_trt_compatible(path) == []
+    assert check_trt_compatible(one.path) == []
+    # tiles in turns: one more Loop around the tiles, holding the two; TensorRT's check refuses the nesting
+    chunked = graph_op_types(path)
+    assert chunked["Loop"] == 3 and set(chunked) == set(ops)
+    problems = check_trt_compatible(path)
+    assert problems and all("nested Loop" in p for p in problems)
     static = tiled[4]                      # --static-tiles: no data-dependent op, the rounds unrolled
     static_ops = graph_op_types(static.path)
     assert not set(static_ops) & FORBIDDEN_OPS and not static.cc_loop
