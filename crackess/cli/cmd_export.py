@@ -32,7 +32,7 @@ def register(sub) -> None:
                         "you have not checked)")
     o.add_argument("--tile-chunk", type=int, default=0, metavar="N",
                    help="segment the picked tiles N at a time in an ONNX Loop (for ONNX Runtime: memory "
-                        "follows N, not the number of tiles; export_pipeline's default is 4). The tile loop then "
+                        "follows N, not the number of tiles; export_pipeline's default is 16). The tile loop then "
                         "holds CMRM's loops, which the TensorRT op check refuses, so the default 0 runs the tiles "
                         "as one batch")
     add_pipeline_args(o)

@@ -4,8 +4,9 @@ The pipeline graph segments the tiles that hold a box as one batch of data-depen
 All ``N`` tiles' activations then live at once: at 2000 x 3500 the graph peaked at about 2 GB where
 eager code, which runs a few tiles at a time, peaks near 1 GB. :func:`chunk_region` moves the
 nodes between the :mod:`crackess.layers.chunks` markers into the body of a ``Loop`` that takes
-``chunk`` rows a turn. Every turn of a ``Loop`` must give its outputs the same shape, so the
-last turn is filled up with copies of the last row and their results are dropped. Each turn
+at most ``chunk`` rows a turn. Every turn of a ``Loop`` must give its outputs the same shape, so
+the rows are spread evenly over the turns and the last turn is filled up with copies of the last
+row, whose results are dropped. Each turn
 gathers its rows of the region's inputs; the body holds its own copies of the weights and
 constants it reads (see :func:`_localize`), reads the rest (frame-wide maps) from the enclosing
 graph, and its outputs are stacked and cut back to ``(N, ...)``.
@@ -111,16 +112,16 @@ def _const(name: str, values, dims=None) -> onnx.NodeProto:
                             value=helper.make_tensor(name + "/v", onnx.TensorProto.INT64, dims, values))
 
 
-def _body(chunk: int, order: str, cin: onnx.NodeProto, region: list[onnx.NodeProto],
+def _body(size: str, order: str, cin: onnx.NodeProto, region: list[onnx.NodeProto],
           outs: list[tuple[str, int, list[int]]]) -> onnx.GraphProto:
-    """The ``Loop`` body: turn ``i`` gathers rows ``order[i * chunk:(i + 1) * chunk]`` of the region's
-    inputs under the names the region reads, runs the region and gives its outputs."""
+    """The ``Loop`` body: turn ``i`` gathers rows ``order[i * size:(i + 1) * size]`` of the region's
+    inputs under the names the region reads, runs the region and gives its outputs (``size``: an
+    int64 scalar of the enclosing graph, the rows a turn)."""
     p = _P + "body/"
     nodes = [
-        _const(p + "chunk", [chunk], []),
         _const(p + "axes", [0]),
-        helper.make_node("Mul", [p + "iter", p + "chunk"], [p + "first"]),
-        helper.make_node("Add", [p + "first", p + "chunk"], [p + "end"]),
+        helper.make_node("Mul", [p + "iter", size], [p + "first"]),
+        helper.make_node("Add", [p + "first", size], [p + "end"]),
         helper.make_node("Unsqueeze", [p + "first", p + "axes"], [p + "starts"]),
         helper.make_node("Unsqueeze", [p + "end", p + "axes"], [p + "ends"]),
         helper.make_node("Slice", [order, p + "starts", p + "ends", p + "axes"], [p + "rows"]),
@@ -133,7 +134,7 @@ def _body(chunk: int, order: str, cin: onnx.NodeProto, region: list[onnx.NodePro
     for k, (src, dtype, rest) in enumerate(outs):
         # an Identity per output: the region may return one value twice, and a graph output is a name
         nodes.append(helper.make_node("Identity", [src], [f"{p}out{k}"]))
-        outputs.append(helper.make_tensor_value_info(f"{p}out{k}", dtype, [chunk, *rest]))
+        outputs.append(helper.make_tensor_value_info(f"{p}out{k}", dtype, ["turn_rows", *rest]))
     inputs = [helper.make_tensor_value_info(p + "iter", onnx.TensorProto.INT64, []),
               helper.make_tensor_value_info(p + "cond_in", onnx.TensorProto.BOOL, [])]
     return helper.make_graph(nodes, _P + "body", inputs, outputs)
@@ -221,10 +222,10 @@ def find_region(graph: onnx.GraphProto) -> tuple[onnx.NodeProto, onnx.NodeProto,
 def chunk_region(model: onnx.ModelProto, chunk: int) -> tuple[int, int, int]:
     """Rewrite ``model`` in place so that its marked region runs ``chunk`` rows a turn.
 
-    The ``N`` rows run in ``ceil(N / chunk)`` turns; the last turn is filled up with copies of
-    the last row, whose results are dropped (at most ``chunk - 1`` rows of extra work, and none
-    with ``chunk=1``). One loop body, so the weights the body holds are stored once more, not
-    twice. Returns the number of nodes moved into the loop. The markers' custom domain is removed.
+    The ``N`` rows run in ``T = ceil(N / chunk)`` turns of ``ceil(N / T)`` rows each (at most
+    ``chunk``); the last turn is filled up with copies of the last row, whose results are dropped:
+    fewer than ``T`` rows of extra work, none when ``T`` divides ``N``. One loop body, so the
+    weights the body holds are stored once more, not twice. Returns the number of nodes moved into the loop. The markers' custom domain is removed.
     """
     if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
         raise ExportError(f"chunk must be a positive int, got {chunk!r}")
@@ -246,10 +247,16 @@ def chunk_region(model: onnx.ModelProto, chunk: int) -> tuple[int, int, int]:
         _const(p + "chunk", [chunk], []),
         _const(p + "chunk_less_one", [chunk - 1], []),
         helper.make_node("Gather", [p + "shape", p + "zero"], [p + "rows"], axis=0),
-        # turns = ceil(rows / chunk); the padded rows repeat the last one
+        # turns = ceil(rows / chunk), and the rows spread evenly over them: size = ceil(rows / turns)
+        # rows a turn, at most chunk, and fewer than one padded row a turn (the padded rows repeat
+        # the last one; a fixed chunk-sized last turn wasted up to chunk - 1 tiles of work)
         helper.make_node("Add", [p + "rows", p + "chunk_less_one"], [p + "rows_up"]),
         helper.make_node("Div", [p + "rows_up", p + "chunk"], [p + "turns"]),
-        helper.make_node("Mul", [p + "turns", p + "chunk"], [p + "padded"]),
+        helper.make_node("Sub", [p + "turns", p + "one"], [p + "turns_less_one"]),
+        helper.make_node("Add", [p + "rows", p + "turns_less_one"], [p + "rows_up_turns"]),
+        helper.make_node("Max", [p + "turns", p + "one"], [p + "divisor"]),     # no row: no turn, no division by 0
+        helper.make_node("Div", [p + "rows_up_turns", p + "divisor"], [p + "size"]),
+        helper.make_node("Mul", [p + "turns", p + "size"], [p + "padded"]),
         helper.make_node("Sub", [p + "rows", p + "one"], [p + "last"]),
         helper.make_node("Range", [p + "zero", p + "padded", p + "one"], [p + "range"]),
         helper.make_node("Min", [p + "range", p + "last"], [p + "order"]),
@@ -259,7 +266,7 @@ def chunk_region(model: onnx.ModelProto, chunk: int) -> tuple[int, int, int]:
     ]
     stacked = [f"{p}stacked{k}" for k in range(len(looped))]
     loop = helper.make_node("Loop", [p + "turns", ""], stacked, name=p + "tiles",
-                            body=_body(chunk, p + "order", cin, region, looped))
+                            body=_body(p + "size", p + "order", cin, region, looped))
     new.append(loop)
     it = iter(range(len(looped)))
     for k, (out, (dt, shape)) in enumerate(zip(cout.output, meta)):

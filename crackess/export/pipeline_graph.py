@@ -58,7 +58,7 @@ from .ort import PIPELINE_INPUT, PIPELINE_OUTPUTS
 
 PIPELINE_IO = ([PIPELINE_INPUT], list(PIPELINE_OUTPUTS))
 # Tiles a turn in a dynamic-tile graph (export_pipeline(tile_chunk=...)); see docs/export.md.
-TILE_CHUNK = 4
+TILE_CHUNK = 16
 MAX_SIDE = 16384  # larger frames would need int64 pixel indices everywhere; split them instead
 
 

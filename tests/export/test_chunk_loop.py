@@ -93,8 +93,8 @@ def test_chunked_region_gives_the_one_batch_results(region_graph, chunk):
     assert not any(n.op_type == "Conv" for n in rewritten.graph.node)     # the convs run inside the loop
     rng = np.random.default_rng(chunk)
     shared = rng.normal(size=(1, 2, 1, 1)).astype(np.float32)
-    # row counts that leave no full turn, no remainder, and both
-    for n in (1, 2, 3, 4, 6, 9):
+    # row counts that fill no turn, every turn, and all but the last (none at all too)
+    for n in (0, 1, 2, 3, 4, 6, 9):
         x = rng.normal(size=(n, 3, 6, 7)).astype(np.float32)
         for need in (rng.random(n) < 0.6, np.zeros(n, bool), np.ones(n, bool)):
             want = _run(plain, x, need, shared)

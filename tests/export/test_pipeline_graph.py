@@ -72,6 +72,7 @@ def exported(tmp_path_factory, images):
 def test_report_and_io_names(exported):
     path, report, _, _ = exported
     assert report.path == str(path) and path.stat().st_size == report.bytes
+    assert report.tile_chunk == 0 and not report.dynamic_tiles     # no tiles here, so no tile loop
     m = onnx.load(str(path), load_external_data=False)
     assert [i.name for i in m.graph.input] == PIPELINE_IO[0]
     assert [o.name for o in m.graph.output] == PIPELINE_IO[1]
@@ -216,6 +217,12 @@ def test_export_argument_errors(exported, tmp_path):
         export_pipeline(Pipeline(pipe.segmenter, None), tmp_path / "a.onnx", H, W)
     with pytest.raises(InputError, match="cc_loop"):
         export_pipeline(pipe, tmp_path / "a.onnx", H, W, cc_loop="yes")
+    for bad in (-1, 257, 2.0, "4", True):
+        with pytest.raises(InputError, match="tile_chunk"):
+            export_pipeline(pipe, tmp_path / "a.onnx", H, W, tile_chunk=bad)
+    # this pipeline has no tiles (the paper's layout): nothing to run in turns, so asking is an error
+    with pytest.raises(InputError, match="tile_chunk needs a graph with dynamic tiles"):
+        export_pipeline(pipe, tmp_path / "a.onnx", H, W, tile_chunk=2)
     assert not list(tmp_path.iterdir())
 
 
@@ -225,6 +232,11 @@ def test_export_cli_knows_the_unrolled_rounds_flag():
     args = build_parser().parse_args(["export", "onnx", "--out", "g.onnx", "--height", "64", "--width", "64",
                                       "--unrolled-cc"])
     assert args.unrolled_cc and not args.static_tiles
+    # the CLI keeps the tiles in one batch unless asked: its TensorRT check refuses nested loops
+    assert args.tile_chunk == 0
+    args = build_parser().parse_args(["export", "onnx", "--out", "g.onnx", "--height", "64", "--width", "64",
+                                      "--tile-chunk", "4"])
+    assert args.tile_chunk == 4
 
 
 @pytest.mark.parametrize("flags,match", [(["--mm-per-px", "0.5"], "mm-per-px"), (["--device", "cuda"], "device")])
