@@ -93,125 +93,134 @@ def main(argv=None) -> int:
     orc = _load(folder, "oracle")
     if orc:
         lines += _oracle(orc)
-    sp = _load(folder, "speed")
-    if sp:
-        lines += ["## Speed ratios", "",
-                  "Each report below names the commit it was measured on: a speed, efficiency or memory report "
-                  "older than the variants tables above was taken with the earlier weights and the paper's "
-                  "layout.", "", f"Machine: {_machine(sp)}. Weights: {sp['weights']}, segmenter "
-                  f"{sp['img_size']} px; median of {sp['repeats']} after {sp['warmup']} warm-up"
-                  + _graph_protocol(sp) + ".", "",
-                  "| ratio | value | detail |", "|---|---|---|"]
-        if "cmrm4_over_none" in sp:
-            c = sp["cmrm4_over_none"]
-            lines.append(f"| CMRM-4 over no-CMRM throughput | **{c['ratio']:.3f}** (paper: 0.43) | "
-                         f"{c['fps_cmrm4']:.2f} vs {c['fps_no_cmrm']:.2f} images/s, {c['images']} val images, GT boxes |")
-            if "ratio_final_only" in c:
-                lines.append(f"| CMRM-4 over no-CMRM throughput, `initial_mask=False` (the CLI, the graph) | "
-                             f"**{c['ratio_final_only']:.3f}** | {c['fps_cmrm4_final_only']:.2f} images/s: no head "
-                             "pass for the mask before CMRM |")
-        for o in sp.get("ort_over_eager_runs", [sp["ort_over_eager"]] if "ort_over_eager" in sp else []):
-            lines.append(f"| onnxruntime single graph over PyTorch eager, {o['frame_hw'][0]}x{o['frame_hw'][1]}, "
-                         f"{o.get('points', 4)} points | **{o['ratio']:.3f}** | eager {o['eager']['median_s']:.2f} s, "
-                         f"ORT {o['ort']['median_s']:.2f} s; {o['boxes_found_eager']} boxes found, "
-                         f"{o.get('tiles', 'static')} tiles; mask IoU ORT vs eager {o['mask_iou_ort_vs_eager']:.4f}; "
-                         f"export {o['export_s']:.0f} s, {o['graph_mb']:.1f} MB, {o['graph_nodes']} nodes |")
-        if "tensor_cmrm_over_reference" in sp:
-            t = sp["tensor_cmrm_over_reference"]
-            lines.append(f"| tensor CMRM over reference CMRM (CPU) | **{t['ratio']:.4f}** | point extraction only, "
-                         f"batch {t['batch']}, agreement {t['agreement_rate']:.3f} (`crackess bench cmrm`) |")
-        if "cmrm_engine_over_reference" in sp:
-            t = sp["cmrm_engine_over_reference"]
-            lines.append(f"| pipeline CMRM engine (`auto` = {t['engine']}) over reference CMRM | **{t['ratio']:.3f}** | "
-                         f"point extraction only, batch {t['batch']}, agreement {t['agreement_rate']:.3f} |")
-        if "segmenter_over_sam_vit_b" in sp:
-            s = sp["segmenter_over_sam_vit_b"]
-            lines.append(f"| EdgeSAM over SAM ViT-B (encoder + decoder, {s['img_size']} px) | **{s['ratio']:.2f}** "
-                         f"(paper: 4.3 on a GPU) | ViT-B {s['sam_vit_b']['median_s']:.2f} s, EdgeSAM "
-                         f"{s['edgesam']['median_s']:.3f} s, same 2 box prompts, random weights; ViT-B from "
-                         f"{s['vit_b_source']} ({s['params_vit_b_encoder'] / 1e6:.1f} M parameters) |")
-        if "survey" in sp:
-            sv = sp["survey"]
-            spf = sv["s_per_frame"]
-            hw = f"{sv['frame_hw'][0]}x{sv['frame_hw'][1]}"
-            for prec in ("fp32", "bf16"):
-                if f"unet_vgg16_{prec}" not in spf:
-                    continue
-                r0, r4 = (sv[f"speed_over_unet_vgg16_{prec}_{p}pt"] for p in (0, 4))
-                lines.append(f"| survey frame {hw}, self-prompted, {prec}: crackess over UNet-VGG16 at 0 / 4 points | "
-                             f"**{r0:.1f} / {r4:.1f}** | UNet-VGG16 {spf[f'unet_vgg16_{prec}']:.2f} s, crackess "
-                             f"{spf[f'crackess_{prec}_0pt']:.3f} / {spf[f'crackess_{prec}_4pt']:.3f} s a frame; the "
-                             f"minimum of {sv['rounds']} alternating rounds over {sv['frames']} `nha12d_dev` frames |")
-            if "bf16_over_fp32_0pt" in sv:
-                lines.append(f"| survey frame {hw}: bf16 over fp32 end to end at 0 / 4 points | "
-                             f"**{sv['bf16_over_fp32_0pt']:.2f} / {sv['bf16_over_fp32_4pt']:.2f}** | the same rounds |")
-            g = sv.get("bf16_gain_by_op")
-            if g:
-                names = {"convolution": "convolutions", "matmul": "matrix products", "other": "other ops"}
-                cells = ", ".join(f"{names.get(k, k)} **{g['gain'][k]:.2f}x** ({100 * g['fp32_share'][k]:.0f} % of fp32)"
-                                  for k in g["gain"])
-                lines.append(f"| survey frame {hw}, {g['points']} points: bf16 gain by op class | {cells} | one "
-                             f"profiled pass (`torch.profiler` self times; the profiled frame gained "
-                             f"{g['profiled_gain']:.2f}x): the end-to-end gain is their fp32-share-weighted "
-                             "harmonic mean |")
-            st = sv.get("stage_s_per_frame", {})
-            for npts in (0, 4):
-                by_prec = [(prec, st[f"crackess_{prec}_{npts}pt"]) for prec in ("fp32", "bf16")
-                           if st.get(f"crackess_{prec}_{npts}pt")]
-                if by_prec:
-                    cells = ", ".join(f"{n} " + " / ".join(f"{r[n]:.3f}" for _, r in by_prec) for n in by_prec[0][1])
-                    lines.append(f"| survey frame {hw}, {npts} points: seconds a frame by stage, "
-                                 f"{' / '.join(prec for prec, _ in by_prec)} | {cells} | each stage's minimum over "
-                                 "the same rounds |")
-        if "boxes" in sp:
-            b = sp["boxes"]
-            tiles = b.get("active_tiles", {})
-            parts = ", ".join(f"{k}: {v['median_s']:.2f} s" + (f" ({tiles[k]} tiles)" if k in tiles else "")
-                              for k, v in b["times"].items())
-            extra = (f"; {b['ratio']:.1f}x the time for {b['tile_ratio']:.1f}x the tiles encoded, about "
-                     f"{b['per_tile_s']:.3f} s per extra tile" if "per_tile_s" in b else "")
-            lines.append(f"| pipeline time by box count | {parts} | {b['frame_hw'][0]}x{b['frame_hw'][1]} frame, "
-                         f"4 points, about {b['per_box_s']:.2f} s per extra box{extra} |")
-            if "jittered" in b:
-                j = b["jittered"]
-                lines.append(f"| {j['boxes']} boxes jittered around one crack over its box alone | "
-                             f"**{j['ratio']:.2f}** | "
-                             f"{j['jittered']['median_s']:.2f} s vs {j['one_box']['median_s']:.2f} s, "
-                             f"{j['active_tiles']['jittered']} vs {j['active_tiles']['1']} tiles encoded |")
-        for al in (sp[k] for k in ("allocator", "allocator_stitched") if k in sp):
-            for prec in ("fp32", "bf16"):
-                if prec in al:
-                    r = al[prec]
-                    lines.append(f"| {al.get('source', 'survey')} frame {al['frame_hw'][0]}x{al['frame_hw'][1]}, "
-                                 f"0 points, {prec}: glibc's "
-                                 f"default malloc over `crackess.tune_allocator()` | **{r['untuned_over_tuned']:.2f}** | "
-                                 f"{r['s_per_frame']['untuned']:.3f} vs {r['s_per_frame']['tuned']:.3f} s a frame, "
-                                 f"{r['faults_per_frame']['untuned']:.0f} vs {r['faults_per_frame']['tuned']:.0f} page "
-                                 f"faults a frame; fresh processes in turns, {al['pairs']} pairs |")
-        if "ort_session" in sp and "second_call_on_over_off" in sp["ort_session"]:
-            o = sp["ort_session"]
-            on, off = o["on"], o["off"]
-            lines.append(f"| graph {o['frame_hw'][0]}x{o['frame_hw'][1]}, {o['points']} points, second call: ONNX "
-                         f"Runtime's memory pattern on over off (`OrtPipeline`'s) | "
-                         f"**{o['second_call_on_over_off']:.2f}** | first {o['calls']} calls "
-                         + " / ".join(f"{t:.2f}" for t in on["calls_s"]) + " s against "
-                         + " / ".join(f"{t:.2f}" for t in off["calls_s"])
-                         + f" s; peak {on['peak_mib']:.0f} vs {off['peak_mib']:.0f} MiB; fresh processes |")
-        if "memory" in sp:
-            m = sp["memory"]
-            lines.append(f"| peak RSS, {m['frame_hw'][0]}x{m['frame_hw'][1]}, {m['points']} points | "
-                         f"**{m['peak_mib']:.0f} MiB** | fresh process; {m['after_load_mib']:.0f} MiB with the models "
-                         "loaded |")
-        lines.append("")
-        if sp.get("targets"):
-            steal = sp.get("machine", {}).get("cpu_steal_fraction")
-            lines += ["Frame-rate targets, from the same run"
-                      + (f" (the hypervisor took {100 * steal:.0f} % of the CPU time meanwhile)" if steal is not None
-                         else "") + ":", "", "| target | measured | met |", "|---|---|---|"]
-            for t in sp["targets"]:
-                lines.append(f"| {t['name']} {'<=' if t['at_most'] else '>='} {t['target']:g} | {t['measured']:.3f} | "
-                             f"{'yes' if t['met'] else '**no**'} |")
+    # the full run, and (when recorded) a run of the graph rows alone, e.g. on a second machine
+    for name, title in (("speed", "Speed ratios"), ("speed_graph", "Speed ratios: the exported graph rows alone")):
+        sp = _load(folder, name)
+        if sp:
+            lines += [f"## {title}", "",
+                      "Each report below names the commit it was measured on: a speed, efficiency or memory report "
+                      "older than the variants tables above was taken with the earlier weights and the paper's "
+                      "layout.", "", f"Machine: {_machine(sp)}. Weights: {sp['weights']}, segmenter "
+                      f"{sp['img_size']} px; median of {sp['repeats']} after {sp['warmup']} warm-up"
+                      + _graph_protocol(sp) + ".", "",
+                      "| ratio | value | detail |", "|---|---|---|"]
+            if "cmrm4_over_none" in sp:
+                c = sp["cmrm4_over_none"]
+                lines.append(f"| CMRM-4 over no-CMRM throughput | **{c['ratio']:.3f}** (paper: 0.43) | "
+                             f"{c['fps_cmrm4']:.2f} vs {c['fps_no_cmrm']:.2f} images/s, {c['images']} val images, GT boxes |")
+                if "ratio_final_only" in c:
+                    lines.append(f"| CMRM-4 over no-CMRM throughput, `initial_mask=False` (the CLI, the graph) | "
+                                 f"**{c['ratio_final_only']:.3f}** | {c['fps_cmrm4_final_only']:.2f} images/s: no head "
+                                 "pass for the mask before CMRM |")
+            for o in sp.get("ort_over_eager_runs", [sp["ort_over_eager"]] if "ort_over_eager" in sp else []):
+                lines.append(f"| onnxruntime single graph over PyTorch eager, {o['frame_hw'][0]}x{o['frame_hw'][1]}, "
+                             f"{o.get('points', 4)} points | **{o['ratio']:.3f}** | eager {o['eager']['median_s']:.2f} s, "
+                             f"ORT {o['ort']['median_s']:.2f} s; {o['boxes_found_eager']} boxes found, "
+                             f"{o.get('tiles', 'static')} tiles; mask IoU ORT vs eager {o['mask_iou_ort_vs_eager']:.4f}; "
+                             f"export {o['export_s']:.0f} s, {o['graph_mb']:.1f} MB, {o['graph_nodes']} nodes |")
+            if "tensor_cmrm_over_reference" in sp:
+                t = sp["tensor_cmrm_over_reference"]
+                lines.append(f"| tensor CMRM over reference CMRM (CPU) | **{t['ratio']:.4f}** | point extraction only, "
+                             f"batch {t['batch']}, agreement {t['agreement_rate']:.3f} (`crackess bench cmrm`) |")
+            if "cmrm_engine_over_reference" in sp:
+                t = sp["cmrm_engine_over_reference"]
+                lines.append(f"| pipeline CMRM engine (`auto` = {t['engine']}) over reference CMRM | **{t['ratio']:.3f}** | "
+                             f"point extraction only, batch {t['batch']}, agreement {t['agreement_rate']:.3f} |")
+            if "segmenter_over_sam_vit_b" in sp:
+                s = sp["segmenter_over_sam_vit_b"]
+                lines.append(f"| EdgeSAM over SAM ViT-B (encoder + decoder, {s['img_size']} px) | **{s['ratio']:.2f}** "
+                             f"(paper: 4.3 on a GPU) | ViT-B {s['sam_vit_b']['median_s']:.2f} s, EdgeSAM "
+                             f"{s['edgesam']['median_s']:.3f} s, same 2 box prompts, random weights; ViT-B from "
+                             f"{s['vit_b_source']} ({s['params_vit_b_encoder'] / 1e6:.1f} M parameters) |")
+            if "survey" in sp:
+                sv = sp["survey"]
+                spf = sv["s_per_frame"]
+                hw = f"{sv['frame_hw'][0]}x{sv['frame_hw'][1]}"
+                for prec in ("fp32", "bf16"):
+                    if f"unet_vgg16_{prec}" not in spf:
+                        continue
+                    r0, r4 = (sv[f"speed_over_unet_vgg16_{prec}_{p}pt"] for p in (0, 4))
+                    lines.append(f"| survey frame {hw}, self-prompted, {prec}: crackess over UNet-VGG16 at 0 / 4 points | "
+                                 f"**{r0:.1f} / {r4:.1f}** | UNet-VGG16 {spf[f'unet_vgg16_{prec}']:.2f} s, crackess "
+                                 f"{spf[f'crackess_{prec}_0pt']:.3f} / {spf[f'crackess_{prec}_4pt']:.3f} s a frame; the "
+                                 f"minimum of {sv['rounds']} alternating rounds over {sv['frames']} `nha12d_dev` frames |")
+                if "bf16_over_fp32_0pt" in sv:
+                    lines.append(f"| survey frame {hw}: bf16 over fp32 end to end at 0 / 4 points | "
+                                 f"**{sv['bf16_over_fp32_0pt']:.2f} / {sv['bf16_over_fp32_4pt']:.2f}** | the same rounds |")
+                g = sv.get("bf16_gain_by_op")
+                if g:
+                    names = {"convolution": "convolutions", "matmul": "matrix products", "other": "other ops"}
+                    cells = ", ".join(f"{names.get(k, k)} **{g['gain'][k]:.2f}x** ({100 * g['fp32_share'][k]:.0f} % of fp32)"
+                                      for k in g["gain"])
+                    lines.append(f"| survey frame {hw}, {g['points']} points: bf16 gain by op class | {cells} | one "
+                                 f"profiled pass (`torch.profiler` self times; the profiled frame gained "
+                                 f"{g['profiled_gain']:.2f}x): the end-to-end gain is their fp32-share-weighted "
+                                 "harmonic mean |")
+                st = sv.get("stage_s_per_frame", {})
+                for npts in (0, 4):
+                    by_prec = [(prec, st[f"crackess_{prec}_{npts}pt"]) for prec in ("fp32", "bf16")
+                               if st.get(f"crackess_{prec}_{npts}pt")]
+                    if by_prec:
+                        cells = ", ".join(f"{n} " + " / ".join(f"{r[n]:.3f}" for _, r in by_prec) for n in by_prec[0][1])
+                        lines.append(f"| survey frame {hw}, {npts} points: seconds a frame by stage, "
+                                     f"{' / '.join(prec for prec, _ in by_prec)} | {cells} | each stage's minimum over "
+                                     "the same rounds |")
+            if "boxes" in sp:
+                b = sp["boxes"]
+                tiles = b.get("active_tiles", {})
+                parts = ", ".join(f"{k}: {v['median_s']:.2f} s" + (f" ({tiles[k]} tiles)" if k in tiles else "")
+                                  for k, v in b["times"].items())
+                extra = (f"; {b['ratio']:.1f}x the time for {b['tile_ratio']:.1f}x the tiles encoded, about "
+                         f"{b['per_tile_s']:.3f} s per extra tile" if "per_tile_s" in b else "")
+                lines.append(f"| pipeline time by box count | {parts} | {b['frame_hw'][0]}x{b['frame_hw'][1]} frame, "
+                             f"4 points, about {b['per_box_s']:.2f} s per extra box{extra} |")
+                if "jittered" in b:
+                    j = b["jittered"]
+                    lines.append(f"| {j['boxes']} boxes jittered around one crack over its box alone | "
+                                 f"**{j['ratio']:.2f}** | "
+                                 f"{j['jittered']['median_s']:.2f} s vs {j['one_box']['median_s']:.2f} s, "
+                                 f"{j['active_tiles']['jittered']} vs {j['active_tiles']['1']} tiles encoded |")
+            for al in (sp[k] for k in ("allocator", "allocator_stitched") if k in sp):
+                for prec in ("fp32", "bf16"):
+                    if prec in al:
+                        r = al[prec]
+                        lines.append(f"| {al.get('source', 'survey')} frame {al['frame_hw'][0]}x{al['frame_hw'][1]}, "
+                                     f"0 points, {prec}: glibc's "
+                                     f"default malloc over `crackess.tune_allocator()` | **{r['untuned_over_tuned']:.2f}** | "
+                                     f"{r['s_per_frame']['untuned']:.3f} vs {r['s_per_frame']['tuned']:.3f} s a frame, "
+                                     f"{r['faults_per_frame']['untuned']:.0f} vs {r['faults_per_frame']['tuned']:.0f} page "
+                                     f"faults a frame; fresh processes in turns, {al['pairs']} pairs |")
+            for g in sp.get("graph_chunks", []):
+                o, c = g["one_batch"], g["chunked"]
+                lines.append(f"| graph {g['frame_hw'][0]}x{g['frame_hw'][1]}, {g['points']} points: tiles {g['tile_chunk']} a "
+                             f"turn (Loop) over one batch, time / peak memory | **{g['chunked_over_one_batch_time']:.2f}** / "
+                             f"**{g['chunked_over_one_batch_peak']:.2f}** | {c['median_s']:.2f} vs {o['median_s']:.2f} s, "
+                             f"{c['peak_mib']:.0f} vs {o['peak_mib']:.0f} MiB, {c['graph_mb']:.0f} vs {o['graph_mb']:.0f} MB "
+                             f"file; masks {'identical' if g['masks_equal'] else 'different'}; workers in turns |")
+            if "ort_session" in sp and "second_call_on_over_off" in sp["ort_session"]:
+                o = sp["ort_session"]
+                on, off = o["on"], o["off"]
+                lines.append(f"| graph {o['frame_hw'][0]}x{o['frame_hw'][1]}, {o['points']} points, second call: ONNX "
+                             f"Runtime's memory pattern on over off (`OrtPipeline`'s) | "
+                             f"**{o['second_call_on_over_off']:.2f}** | first {o['calls']} calls "
+                             + " / ".join(f"{t:.2f}" for t in on["calls_s"]) + " s against "
+                             + " / ".join(f"{t:.2f}" for t in off["calls_s"])
+                             + f" s; peak {on['peak_mib']:.0f} vs {off['peak_mib']:.0f} MiB; fresh processes |")
+            if "memory" in sp:
+                m = sp["memory"]
+                lines.append(f"| peak RSS, {m['frame_hw'][0]}x{m['frame_hw'][1]}, {m['points']} points | "
+                             f"**{m['peak_mib']:.0f} MiB** | fresh process; {m['after_load_mib']:.0f} MiB with the models "
+                             "loaded |")
             lines.append("")
+            if sp.get("targets"):
+                steal = sp.get("machine", {}).get("cpu_steal_fraction")
+                lines += ["Frame-rate targets, from the same run"
+                          + (f" (the hypervisor took {100 * steal:.0f} % of the CPU time meanwhile)" if steal is not None
+                             else "") + ":", "", "| target | measured | met |", "|---|---|---|"]
+                for t in sp["targets"]:
+                    lines.append(f"| {t['name']} {'<=' if t['at_most'] else '>='} {t['target']:g} | {t['measured']:.3f} | "
+                                 f"{'yes' if t['met'] else '**no**'} |")
+                lines.append("")
     cm = _load(folder, "cmrm")
     if cm:
         lines += ["## CMRM point extraction", "", f"Machine: {_machine(cm)}. Batch {cm['batch']} real crack crops of "

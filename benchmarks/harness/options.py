@@ -127,7 +127,7 @@ def add_speed_arguments(p: argparse.ArgumentParser) -> None:
                    help="time crackess' own ViT-B even if the segment-anything package is installed")
     p.add_argument("--keep-graph", metavar="FILE", help="keep the exported graph here")
     p.add_argument("--skip", nargs="+", choices=["cmrm", "ort", "reference", "sam", "boxes", "survey", "memory",
-                                                "allocator", "ort_session"])
+                                                "allocator", "ort_session", "graph_chunks"])
 
 
 def add_efficiency_arguments(p: argparse.ArgumentParser) -> None:

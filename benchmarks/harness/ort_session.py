@@ -22,14 +22,29 @@ import numpy as np
 
 from .common import child_env
 
-_CHILD = r"""
-import json, resource, sys, time
+# The peak resident set of the process itself (VmHWM): ru_maxrss survives exec on Linux, so a child
+# started from the large bench process would report the bench's peak whenever its own is lower.
+_PEAK = r"""
+import resource
+def peak_mib():
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+"""
+
+_CHILD = _PEAK + r"""
+import json, sys, time
 import numpy as np
 from crackess.export.ort import OrtPipeline
 path, frame_path, pattern, threads, calls = (sys.argv[1], sys.argv[2], sys.argv[3] == "1", int(sys.argv[4]),
                                              int(sys.argv[5]))
 frame = np.load(frame_path)
-rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+rss0 = peak_mib()
 t = time.perf_counter()
 pipe = OrtPipeline(path, threads=threads, mem_pattern=pattern)
 session_s = time.perf_counter() - t
@@ -38,13 +53,12 @@ for _ in range(calls):
     t = time.perf_counter()
     pipe.run_raw(frame)
     times.append(time.perf_counter() - t)
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(json.dumps({"session_s": session_s, "calls_s": times, "peak_mib": peak / 1024,
-                  "peak_over_start_mib": (peak - rss0) / 1024}))
+peak = peak_mib()
+print(json.dumps({"session_s": session_s, "calls_s": times, "peak_mib": peak, "peak_over_start_mib": peak - rss0}))
 """
 
 
-_WORKER = r"""
+_WORKER = _PEAK + r"""
 import sys, time
 import numpy as np
 from crackess.export.ort import OrtPipeline
@@ -58,6 +72,8 @@ for line in sys.stdin:
         t = time.perf_counter()
         pipe(frame)
         print(time.perf_counter() - t, flush=True)
+    elif cmd == "peak":
+        print(peak_mib(), flush=True)
     elif cmd == "keep":
         r = pipe(frame)
         np.savez(out_path, mask=r.mask, boxes=r.boxes)
@@ -117,6 +133,11 @@ class OrtWorker:
     def call(self) -> float:
         """One call on the frame; its seconds, timed in the worker (no pipe time)."""
         self._send("run")
+        return float(self._line())
+
+    def peak_mib(self) -> float:
+        """The worker's peak resident memory so far (MiB): the session and its calls, nothing else."""
+        self._send("peak")
         return float(self._line())
 
     def result(self) -> tuple[np.ndarray, np.ndarray]:

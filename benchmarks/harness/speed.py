@@ -21,6 +21,10 @@
   calls);
 * ``memory``: peak resident memory of one stitched 2000 x 3500 frame end to end, 4 points,
   in a fresh process (:mod:`.memory`);
+* ``graph_chunks``: the same frames' graphs at the most points timed, with the picked tiles in one
+  batch (``tile_chunk=0``) against a few a turn in a Loop (the export default): time and each
+  graph's peak memory, both graphs in worker processes taking turns (:mod:`.graph_chunks`);
+  skipped with ``ort``;
 * ``ort_session``: the stitched frame's 0-point graph, its first calls and peak memory with
   ONNX Runtime's memory pattern on (its default) and off (what :class:`~crackess.export.ort.OrtPipeline` runs), in
   fresh subprocesses in turns (:mod:`.ort_session`); skipped with ``ort``;
@@ -66,7 +70,7 @@ from crackess.segment import EdgeSAM
 from crackess.pipeline.precision import cpu_has_bf16
 
 from .cmrm import run as cmrm_run
-from . import allocator, memory, ort_session
+from . import allocator, graph_chunks, memory, ort_session
 from .common import (StealMeter, Timing, check_json_path, describe_machine, fmt_ms, set_threads, synchronize,
                      time_alternating, time_call)
 from .peers import unet_vgg16_runner
@@ -142,10 +146,11 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
         for r in range(repeats):
             for side in (("eager", "ort") if r % 2 == 0 else ("ort", "eager")):
                 samples[side].append(eager_call() if side == "eager" else worker.call())
+        peak = worker.peak_mib()
         b_mask, b_boxes = worker.result()
     a = pipe(frame)
     eager = Timing(samples["eager"], warmup).to_dict()
-    ort = {**Timing(samples["ort"], warmup).to_dict(), "first_calls_s": first}
+    ort = {**Timing(samples["ort"], warmup).to_dict(), "first_calls_s": first, "peak_mib": peak}
     u = (a.mask | b_mask).sum()
     iou = 1.0 if u == 0 else float((a.mask & b_mask).sum() / u)
     probed = probe(path) if probe is not None else None
@@ -153,6 +158,7 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
         os.unlink(path)
         os.rmdir(folder)
     return {"frame_hw": [h, w], "points": points, "tiles": "dynamic" if rep.dynamic_tiles else "static",
+            "tile_chunk": rep.tile_chunk,
             "export_s": export_s, "graph_mb": rep.bytes / 1e6, "graph_nodes": rep.nodes,
             "max_boxes": rep.max_boxes, "boxes_found_eager": len(a.boxes), "boxes_found_ort": len(b_boxes),
             "mask_iou_ort_vs_eager": iou, "eager": eager, "ort": ort, "ratio": eager["median_s"] / ort["median_s"],
@@ -367,6 +373,11 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
         rep["ort_over_eager_runs"] = runs
         # the headline row: the inspection-sized frame with the most points timed
         rep["ort_over_eager"] = [r for r in runs if r["frame"] == "stitched"][-1]
+        if "graph_chunks" not in skip:
+            p = cfg["ort_points"][-1]
+            rows = [(name, graph_chunks.run(models, f, p, cfg["ort_repeats"], cfg["ort_warmup"], threads))
+                    for name, f in _ort_frames(cfg, data_root, frame)]
+            rep["graph_chunks"] = [{"frame": name, **r} for name, r in rows if r is not None]
     if "reference" not in skip:
         c = cmrm_run(quick=True, threads=threads, data_root=data_root, progress=False)
         rep["tensor_cmrm_over_reference"] = {"ratio": c["tensor_speedup_vs_reference"], "batch": c["batch"],
@@ -501,6 +512,8 @@ def table(rep: dict) -> str:
         m = rep["memory"]
         lines.append(f"  peak RSS, {m['frame_hw'][0]}x{m['frame_hw'][1]}, {m['points']} points, fresh process: "
                      f"{m['peak_mib']:.0f} MiB (models loaded: {m['after_load_mib']:.0f} MiB)")
+    if "graph_chunks" in rep:
+        lines.extend(graph_chunks.table_lines(rep["graph_chunks"]))
     if "ort_session" in rep:
         lines.extend(ort_session.table_lines(rep["ort_session"]))
     for key in ("allocator", "allocator_stitched"):

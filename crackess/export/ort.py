@@ -42,9 +42,8 @@ class OrtPipeline:
             the next call with the same sizes, and the graph's sizes depend
             on how many tiles the boxes touch. On a 2000 x 3500 frame, 0
             points, called repeatedly, leaving it on made the second call
-            take 13-23 s instead of 2-4 s and raised peak memory from
-            2.0-2.9 to 3.3-3.6 GB; later calls were as fast either way
-            (``docs/export.md``, "Session settings").
+            1.3-5x slower and raised peak memory by about half; later calls
+            were as fast either way (``docs/export.md``, "Session settings").
     """
 
     def __init__(self, path: str | os.PathLike, providers: list[str] | None = None, threads: int | None = None,

@@ -178,6 +178,16 @@ def test_speed_graph_rows_time_the_same_result_on_both_sides(tmp_path, data_dir,
     assert s["peak_on_over_off"] == s["on"]["peak_mib"] / s["off"]["peak_mib"]
     rows = {t["name"] for t in rep["targets"]}
     assert {f"192x256 graph / eager, {o['points']} points", f"192x256 graph mask IoU, {o['points']} points"} <= rows
+    from crackess.export.pipeline_graph import TILE_CHUNK
+
+    assert o["ort"]["peak_mib"] > 0 and o["tile_chunk"] == TILE_CHUNK      # export_pipeline's default
+    # the picked tiles a few a turn against one batch: same masks, both timed in turns, each its own peak
+    for g in rep["graph_chunks"]:
+        assert g["frame_hw"] == o["frame_hw"] and g["masks_equal"] and g["tile_chunk"] > 0
+        assert g["one_batch"]["repeats"] == g["chunked"]["repeats"] == rep["ort_repeats"]
+        assert g["chunked_over_one_batch_time"] == g["chunked"]["median_s"] / g["one_batch"]["median_s"]
+        assert g["chunked_over_one_batch_peak"] == g["chunked"]["peak_mib"] / g["one_batch"]["peak_mib"]
+        assert min(g["chunked"]["peak_mib"], g["one_batch"]["peak_mib"]) > 50
 
 
 def test_speed_targets_say_which_are_met():
@@ -244,6 +254,25 @@ def test_the_memory_probe_reports_its_own_peak_not_its_parents(restore_threads):
     (v,) = memory.run(quick=True, random_weights=True, threads=1)["variants"].values()
     # a quick probe (random weights, 400 x 700, about 0.5 GiB) stays below a parent that held 1 GiB more
     assert v["peak_mib"] < parent - 256, (v["peak_mib"], parent)
+
+
+def test_graph_workers_report_their_own_peak_not_their_parents():
+    """The ORT probes and workers read VmHWM: ru_maxrss survives exec, so a child of the large bench
+    process would report the bench's peak whenever its own is lower."""
+    import resource
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from benchmarks.harness.ort_session import _PEAK
+
+    big = np.ones(2 ** 30, np.uint8)
+    parent = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out = subprocess.run([sys.executable, "-c", _PEAK + "print(peak_mib())"], capture_output=True, text=True,
+                         check=True)
+    del big
+    assert 0 < float(out.stdout) < parent - 512, (out.stdout, parent)
 
 
 def test_bad_json_folder_is_refused_before_work(tmp_path, capsys):
