@@ -22,7 +22,9 @@ def _load(folder: Path, name: str):
 
 def _machine(rep) -> str:
     m = rep.get("machine", {})
-    return (f"{m.get('cpu_model', '?')}, {m.get('cpu_cores_usable', '?')} usable cores, torch {m.get('torch', '?')}, "
+    isa = m.get("cpu_vector_isa")
+    cpu = m.get("cpu_model", "?") + (f" ({' '.join(isa) if isa else 'no AVX2'})" if isa is not None else "")
+    return (f"{cpu}, {m.get('cpu_cores_usable', '?')} usable cores, torch {m.get('torch', '?')}, "
             f"{rep.get('threads', m.get('torch_num_threads', '?'))} threads, load average "
             f"{m.get('load_average_1_5_15', ['?'])[0]}, commit {m.get('git_commit', '?')}, {m.get('date_utc', '?')}")
 

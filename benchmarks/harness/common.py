@@ -158,6 +158,22 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+# The CPU features the timings depend on most: two "AMD EPYC" hosts of this project differed in
+# AVX-512 and bf16, and so in every ratio that involves oneDNN or bf16.
+_VECTOR_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+
+
+def _cpu_vector_isa() -> list[str] | None:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                return [f for f in _VECTOR_FLAGS if f in flags]
+    except OSError:
+        pass
+    return None
+
+
 def _git(*args: str) -> subprocess.CompletedProcess | None:
     root = Path(__file__).resolve().parents[2]
     if not (root / ".git").exists():
@@ -185,6 +201,7 @@ def describe_machine(device: torch.device) -> dict:
     meta = {
         "date_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "cpu_model": _cpu_model(),
+        "cpu_vector_isa": _cpu_vector_isa(),
         "cpu_cores_logical": os.cpu_count(),
         "cpu_cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "load_average_1_5_15": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
