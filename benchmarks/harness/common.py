@@ -233,6 +233,23 @@ def describe_machine(device: torch.device) -> dict:
     return meta
 
 
+# Source for ``python -c`` probes: ``peak_mib()``, the peak resident set of the probe's own process
+# (VmHWM). ru_maxrss survives exec on Linux, so a probe started from the large bench process would
+# report the bench's peak whenever its own is lower; ru_maxrss is the fallback off Linux.
+PEAK_SOURCE = r"""
+import resource
+def peak_mib():
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+"""
+
+
 def child_env(**extra: str) -> dict[str, str]:
     """This process's environment for a probe run with ``python -c``: the checkout that holds
     ``crackess`` and ``benchmarks`` first on ``PYTHONPATH`` (the child imports this harness from

@@ -19,13 +19,13 @@ import torch
 
 from crackess.runtime import allocator_state
 
-from .common import check_json_path, child_env, describe_machine
+from .common import PEAK_SOURCE, check_json_path, child_env, describe_machine
 from .system import bar_chart_png, finish
 
 FULL = {"hw": (2000, 3500), "points": (0, 4)}
 QUICK = {"hw": (400, 700), "points": (4,)}
 
-_CHILD = r"""
+_CHILD = PEAK_SOURCE + r"""
 import json, resource, sys, time
 import torch
 torch.set_num_threads(int(sys.argv[4]))
@@ -34,24 +34,13 @@ if sys.argv[6] == "1":       # the allocator settings of the process that starte
     tune_allocator()
 from benchmarks.harness.system import build_models, make_pipeline, stitched_frame
 h, w, points, random_w = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[5] == "1"
-def rss():
-    # VmHWM belongs to this process's own address space; ru_maxrss survives exec on Linux, so a
-    # probe started from a large process would report that process's peak instead
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 models = build_models(random_w)
 pipe = make_pipeline(models, points)
 frame, gt = stitched_frame(None, (h, w))
-after_load = rss()
+after_load = peak_mib()
 t = time.perf_counter()
 r = pipe(frame)
-print(json.dumps({"after_load_mib": after_load, "peak_mib": rss(), "seconds": time.perf_counter() - t,
+print(json.dumps({"after_load_mib": after_load, "peak_mib": peak_mib(), "seconds": time.perf_counter() - t,
                   "boxes": int(len(r.boxes)), "frame_hw": [h, w], "points": points}))
 """
 

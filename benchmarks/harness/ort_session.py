@@ -20,24 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from .common import child_env
+from .common import PEAK_SOURCE, child_env
 
-# The peak resident set of the process itself (VmHWM): ru_maxrss survives exec on Linux, so a child
-# started from the large bench process would report the bench's peak whenever its own is lower.
-_PEAK = r"""
-import resource
-def peak_mib():
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-"""
-
-_CHILD = _PEAK + r"""
+_CHILD = PEAK_SOURCE + r"""
 import json, sys, time
 import numpy as np
 from crackess.export.ort import OrtPipeline
@@ -58,7 +43,7 @@ print(json.dumps({"session_s": session_s, "calls_s": times, "peak_mib": peak, "p
 """
 
 
-_WORKER = _PEAK + r"""
+_WORKER = PEAK_SOURCE + r"""
 import sys, time
 import numpy as np
 from crackess.export.ort import OrtPipeline

@@ -265,11 +265,11 @@ def test_graph_workers_report_their_own_peak_not_their_parents():
 
     import numpy as np
 
-    from benchmarks.harness.ort_session import _PEAK
+    from benchmarks.harness.common import PEAK_SOURCE
 
     big = np.ones(2 ** 30, np.uint8)
     parent = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    out = subprocess.run([sys.executable, "-c", _PEAK + "print(peak_mib())"], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", PEAK_SOURCE + "print(peak_mib())"], capture_output=True, text=True,
                          check=True)
     del big
     assert 0 < float(out.stdout) < parent - 512, (out.stdout, parent)
