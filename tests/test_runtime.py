@@ -63,10 +63,12 @@ print(json.dumps({"mode": mode, "tuned": tuned, "fresh_mib": fresh / rounds / 2*
 # (block MiB, blocks freed and made per round / 2, warm-up rounds, counted rounds, live blocks).
 # The warm-up rounds come first: until the heap holds enough free neighbours to merge, glibc's
 # aligned allocations (which torch uses) grow it by a block now and then, and an odd block can
-# still come later (seen here: one 96 MiB block in three rounds, in about one run of three, with
-# transparent huge pages "always" or "madvise"). So the tuned side is held to a tenth of what the
-# control refaults, not to zero.
-_SMALL, _LARGE = (8, 8, 3, 12, 4), (96, 4, 3, 3, 4)
+# still come later (seen: one 96 MiB block in three rounds, in about one run of three, with
+# transparent huge pages "always" or "madvise"; and on another host one 96 MiB block in each of
+# three rounds after three warm-up rounds). So the tuned side is held to a tenth of what the
+# control refaults or one block a round, whichever is more, not to zero: the control refaults
+# 2 * inner blocks a round (16 and 8).
+_SMALL, _LARGE = (8, 8, 3, 12, 4), (96, 4, 6, 3, 4)
 
 
 def _probe(mode: str, shape: tuple[int, int, int, int]) -> dict:
@@ -86,7 +88,7 @@ def test_tuned_allocator_reuses_freed_blocks_instead_of_refaulting_them(shape):
     # the control hands each of the round's blocks back to the kernel: the probe sees refaults
     assert control["fresh_mib"] >= 2 * inner * mib * 0.99, control
     # tuned, the freed blocks stay in the heap and are reused
-    assert tuned["fresh_mib"] < control["fresh_mib"] / 10, (tuned, control)
+    assert tuned["fresh_mib"] <= max(control["fresh_mib"] / 10, 1.01 * mib), (tuned, control)
     if mib > 64:
         # the thresholds of the first version (64 / 256 MiB) sent these blocks to the kernel
         small = _probe("small", shape)
