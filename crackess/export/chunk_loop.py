@@ -18,24 +18,15 @@ Results equal the unchunked graph's as long as the region treats its rows indepe
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-
 import onnx
 from onnx import helper
 
 from ..errors import ExportError
 from ..layers.chunks import CHUNK_IN, CHUNK_OUT, MARK_DOMAIN, parse_meta
+from .onnx_walk import subgraphs
 
 
 _P = "chunk_loop/"
-
-
-def _subgraphs(node: onnx.NodeProto) -> Iterable[onnx.GraphProto]:
-    for attr in node.attribute:
-        if attr.type == onnx.AttributeProto.GRAPH:
-            yield attr.g
-        elif attr.type == onnx.AttributeProto.GRAPHS:
-            yield from attr.graphs
 
 
 def _outer_reads(graph: onnx.GraphProto) -> set[str]:
@@ -45,7 +36,7 @@ def _outer_reads(graph: onnx.GraphProto) -> set[str]:
     for node in graph.node:
         defined.update(node.output)
         used.update(node.input)
-        for sub in _subgraphs(node):
+        for sub in subgraphs(node):
             used |= _outer_reads(sub)
     return used - defined - {""}
 
@@ -53,7 +44,7 @@ def _outer_reads(graph: onnx.GraphProto) -> set[str]:
 def _reads(node: onnx.NodeProto) -> set[str]:
     """Every value a node reads: its inputs and what its subgraphs take from outside."""
     names = set(node.input) - {""}
-    for sub in _subgraphs(node):
+    for sub in subgraphs(node):
         names |= _outer_reads(sub)
     return names
 
@@ -86,7 +77,7 @@ def _rename_reads(graph: onnx.GraphProto, names: dict[str, str]) -> None:
         for i, x in enumerate(node.input):
             if x in names:
                 node.input[i] = names[x]
-        for sub in _subgraphs(node):
+        for sub in subgraphs(node):
             _rename_reads(sub, names)
 
 
@@ -153,7 +144,7 @@ def _localize(graph: onnx.GraphProto, body: onnx.GraphProto) -> tuple[int, int]:
     weights = {t.name: t for t in graph.initializer}
     consts = {n.output[0]: n for n in graph.node if n.op_type == "Constant"}
     # what the enclosing graph reads besides the loop (whose reads are the body's)
-    still_read = set().union(*(_reads(n) for n in graph.node if n.op_type != "Loop" or n.name != _P + "tiles"),
+    still_read = set().union(*(_reads(n) for n in graph.node if n.name != _P + "tiles"),
                              {v.name for v in graph.output})
     rename: dict[str, str] = {}
     local_consts = []
@@ -202,12 +193,15 @@ def find_region(graph: onnx.GraphProto) -> tuple[onnx.NodeProto, onnx.NodeProto,
         raise ExportError(f"a chunked graph needs exactly one {CHUNK_IN} and one {CHUNK_OUT} marker, found "
                           f"{len(marks[CHUNK_IN])} and {len(marks[CHUNK_OUT])}")
     cin, cout = marks[CHUNK_IN][0], marks[CHUNK_OUT][0]
-    tainted = set(cin.output)
+    tainted, results = set(cin.output), set(cout.output)
     region = []
     for i, node in enumerate(nodes):
-        if node is cin or node is cout or not (_reads(node) & tainted):
+        if node is cin or node is cout:
             continue
-        if _reads(node) & set(cout.output):
+        reads = _reads(node)
+        if not reads & tainted:
+            continue
+        if reads & results:
             raise ExportError(f"node {node.name or node.op_type} reads both the region's rows and its outputs")
         region.append(i)
         tainted.update(node.output)
@@ -225,7 +219,10 @@ def chunk_region(model: onnx.ModelProto, chunk: int) -> tuple[int, int, int]:
     The ``N`` rows run in ``T = ceil(N / chunk)`` turns of ``ceil(N / T)`` rows each (at most
     ``chunk``); the last turn is filled up with copies of the last row, whose results are dropped:
     fewer than ``T`` rows of extra work, none when ``T`` divides ``N``. One loop body, so the
-    weights the body holds are stored once more, not twice. Returns the number of nodes moved into the loop. The markers' custom domain is removed.
+    weights the body holds are stored once more, not twice.
+
+    Returns ``(nodes, weights moved, weights copied)`` into the loop body. The markers' custom
+    domain is removed.
     """
     if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
         raise ExportError(f"chunk must be a positive int, got {chunk!r}")
@@ -280,7 +277,7 @@ def chunk_region(model: onnx.ModelProto, chunk: int) -> tuple[int, int, int]:
         j = next(it)
         new.append(_const(f"{p}rest{j}", shape))
         new.append(helper.make_node("Concat", [p + "padded1", f"{p}rest{j}"], [f"{p}target{j}"], axis=0))
-        # (turns, chunk, ...) -> (turns * chunk, ...) -> the first ``rows``
+        # (turns, size, ...) -> (turns * size, ...) -> the first ``rows``
         new.append(helper.make_node("Reshape", [stacked[j], f"{p}target{j}"], [f"{p}flat{j}"]))
         new.append(helper.make_node("Slice", [f"{p}flat{j}", p + "zero1", p + "rows1", p + "axes"], [out]))
 

@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from ..segment.edge_sam import EdgeSAM
+from .onnx_walk import subgraphs
 
 ENCODER_IO = (["image"], ["image_embeddings"])
 DECODER_IO = (["image_embeddings", "point_coords", "point_labels"], ["low_res_masks", "iou_predictions"])
@@ -80,11 +81,8 @@ def graph_op_types(path: str | os.PathLike) -> collections.Counter:
     def walk(graph):
         for node in graph.node:
             counts[node.op_type] += 1
-            for attr in node.attribute:
-                if attr.g is not None and attr.g.node:
-                    walk(attr.g)
-                for g in attr.graphs:
-                    walk(g)
+            for sub in subgraphs(node):
+                walk(sub)
 
     walk(model.graph)
     return counts

@@ -49,6 +49,8 @@ import os
 
 import onnx
 
+from .onnx_walk import subgraphs
+
 # Supported (Y) in both the 8.5 and the 10.x matrices, minus control flow other than Loop and the
 # data-dependent ops other than NonZero.
 TRT_ALLOWED_OPS = frozenset("""
@@ -92,13 +94,10 @@ def check_trt_compatible(path: str | os.PathLike) -> list[str]:
         for init in graph.initializer:
             value_types[init.name] = init.data_type
         for node in graph.node:
-            for attr in node.attribute:
-                if attr.type == onnx.AttributeProto.GRAPH:
-                    note_types(attr.g)
+            for sub in subgraphs(node):
+                note_types(sub)
 
     note_types(inferred.graph)
-    for init in g.initializer:
-        value_types[init.name] = init.data_type
     problems: list[str] = []
 
     def nodes(graph, outer: set[str], depth: int):
@@ -107,9 +106,8 @@ def check_trt_compatible(path: str | os.PathLike) -> list[str]:
         scope |= {o for n in graph.node if n.op_type == "Constant" for o in n.output}
         for node in graph.node:
             yield node, scope, depth
-            for attr in node.attribute:
-                if attr.type == onnx.AttributeProto.GRAPH:
-                    yield from nodes(attr.g, scope, depth + 1)
+            for sub in subgraphs(node):
+                yield from nodes(sub, scope, depth + 1)
 
     for node, consts, depth in nodes(g, set(), 0):
         op = node.op_type
