@@ -54,11 +54,13 @@ from ..layers.chunks import MARK_DOMAIN, chunked_region
 from .chunk_loop import chunk_region
 from .cmrm_graph import EXPORT_CC_MAX_ROUNDS, EXPORT_CC_ROUNDS
 from .graphs import export_onnx, graph_op_types
+from .onnx_walk import subgraphs
 from .ort import PIPELINE_INPUT, PIPELINE_OUTPUTS
 
 PIPELINE_IO = ([PIPELINE_INPUT], list(PIPELINE_OUTPUTS))
 # Tiles a turn in a dynamic-tile graph (export_pipeline(tile_chunk=...)); see docs/export.md.
 TILE_CHUNK = 16
+FP16_MIN_ELEMENTS = 64  # smaller float32 tensors stay float32 under fp16=True (scalars, shapes)
 MAX_SIDE = 16384  # larger frames would need int64 pixel indices everywhere; split them instead
 
 
@@ -108,10 +110,15 @@ class ExportReport:
     cc_loop: bool = False
     tile_chunk: int = 0
 
+    def _tiles(self) -> str:
+        if not self.dynamic_tiles:
+            return "static"
+        return f"dynamic, {self.tile_chunk} a turn" if self.tile_chunk else "dynamic"
+
     def summary(self) -> str:
         return (f"{self.path}: {self.bytes / 1e6:.1f} MB, {self.nodes} nodes, {len(self.op_counts)} op types, "
                 f"{self.height}x{self.width}, points={self.points}, max_boxes={self.max_boxes}, "
-                f"tiles={'static' if not self.dynamic_tiles else f'dynamic, {self.tile_chunk} a turn' if self.tile_chunk else 'dynamic'}, "
+                f"tiles={self._tiles()}, "
                 f"components={'none' if not self.points else 'Loop' if self.cc_loop else 'unrolled'}, "
                 f"fp16 weights={self.fp16}, "
                 f"exported in {self.seconds:.1f} s")
@@ -134,7 +141,7 @@ def _export_mode(pipeline, upsample: str, cc_loop: bool):
         enc.upsample_mode = old_up
 
 
-def weights_to_fp16(path: str | os.PathLike, min_elements: int = 64) -> int:
+def weights_to_fp16(path: str | os.PathLike, min_elements: int = FP16_MIN_ELEMENTS) -> int:
     """Store the float32 weights of an ONNX file as float16 with a Cast back to float32.
 
     Halves the file; the arithmetic stays float32, so onnxruntime on a CPU runs
@@ -152,9 +159,8 @@ def _graph_weights_to_fp16(graph: onnx.GraphProto, min_elements: int) -> int:
     casts, keep = [], []
     n = 0
     for node in graph.node:
-        for attr in node.attribute:
-            if attr.type == onnx.AttributeProto.GRAPH:
-                n += _graph_weights_to_fp16(attr.g, min_elements)
+        for sub in subgraphs(node):
+            n += _graph_weights_to_fp16(sub, min_elements)
     for init in graph.initializer:
         if init.data_type == onnx.TensorProto.FLOAT and int(np.prod(init.dims)) >= min_elements:
             arr = numpy_helper.to_array(init)
@@ -262,13 +268,15 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
         with _export_mode(pipe, upsample, bool(cc_loop)), chunked_region(chunk > 0), torch.no_grad():
             export_onnx(graph, (example,), tmp, *PIPELINE_IO, opset=opset,
                         custom_opsets={MARK_DOMAIN: 1} if chunk else None)
-        if chunk:
+        if chunk or fp16:
+            # one load and one save for both rewrites (a 2000 x 3500 4-point graph is 92 MB)
             model = onnx.load(os.fspath(tmp))
-            chunk_region(model, chunk)
+            if chunk:
+                chunk_region(model, chunk)
+            if fp16:
+                _graph_weights_to_fp16(model.graph, FP16_MIN_ELEMENTS)
             onnx.save(model, os.fspath(tmp))
             del model
-        if fp16:
-            weights_to_fp16(tmp)
         if check:
             try:
                 onnx.checker.check_model(os.fspath(tmp), full_check=True)

@@ -188,3 +188,26 @@ def test_the_tiled_graph_holds_the_head_and_no_frame_sized_constant(tiled, other
     static_ops = graph_op_types(static.path)
     assert not set(static_ops) & FORBIDDEN_OPS and not static.cc_loop
     assert check_trt_compatible(static.path) == []
+
+
+def test_fp16_weights_reach_the_tile_loop_body(tiled, tmp_path):
+    """The loop body's own weights become float16 with their Cast inside the body, and the graph still
+    runs and agrees with the float32 one."""
+    import shutil
+
+    import onnx
+
+    from crackess.export.pipeline_graph import weights_to_fp16
+
+    _, img, path, _, _ = tiled
+    p16 = tmp_path / "tiled16.onnx"
+    shutil.copy(path, p16)
+    assert weights_to_fp16(p16) > 100
+    m = onnx.load(str(p16))
+    body = next(n for n in m.graph.node if n.name == "chunk_loop/tiles").attribute[0].g
+    halves = [t for t in body.initializer if t.data_type == onnx.TensorProto.FLOAT16]
+    casts = {n.input[0] for n in body.node if n.op_type == "Cast"}
+    assert len(halves) > 50 and {t.name for t in halves} <= casts
+    a = OrtPipeline(p16).run_raw(img)["mask"][0, 0] > 0.5
+    b = OrtPipeline(path).run_raw(img)["mask"][0, 0] > 0.5
+    assert b.sum() > 0 and (a & b).sum() / (a | b).sum() >= 0.9
