@@ -128,6 +128,12 @@ def add_speed_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-graph", metavar="FILE", help="keep the exported graph here")
     p.add_argument("--skip", nargs="+", choices=["cmrm", "ort", "reference", "sam", "boxes", "survey", "memory",
                                                 "allocator", "ort_session", "graph_chunks"])
+    p.add_argument("--device", default="cpu",
+                   help="cpu, cuda or cuda:N: where the eager pipelines, the peers and the segmenters run; on a GPU "
+                        "the CPU-memory rows are left out (default cpu)")
+    p.add_argument("--ort-provider", choices=["cpu", "cuda"],
+                   help="ONNX Runtime provider of the graph rows (default: the device's type; cuda needs "
+                        "onnxruntime-gpu)")
 
 
 def add_efficiency_arguments(p: argparse.ArgumentParser) -> None:

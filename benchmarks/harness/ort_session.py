@@ -48,8 +48,9 @@ import sys, time
 import numpy as np
 from crackess.export.ort import OrtPipeline
 path, frame_path, threads, out_path = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+providers = sys.argv[5].split(",") if len(sys.argv) > 5 else None
 frame = np.load(frame_path)
-pipe = OrtPipeline(path, threads=threads)
+pipe = OrtPipeline(path, threads=threads, providers=providers)
 print("ready", flush=True)
 for line in sys.stdin:
     cmd = line.strip()
@@ -78,7 +79,7 @@ class OrtWorker:
     side's memory out of the session's. The worker waits on a pipe between calls.
     """
 
-    def __init__(self, graph: str | os.PathLike, frame: np.ndarray, threads: int):
+    def __init__(self, graph: str | os.PathLike, frame: np.ndarray, threads: int, providers: list[str] | None = None):
         self.folder = tempfile.mkdtemp(prefix="crackess-ort-worker-")
         self.frame_path = os.path.join(self.folder, "frame.npy")
         self.out_path = os.path.join(self.folder, "result.npz")
@@ -87,7 +88,8 @@ class OrtWorker:
         # stderr to a file: a pipe nobody reads would stall the worker once onnxruntime's warnings fill it
         with open(self.err_path, "w") as err:
             self.proc = subprocess.Popen([sys.executable, "-c", _WORKER, os.fspath(graph), self.frame_path,
-                                          str(threads), self.out_path], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                          str(threads), self.out_path, *([",".join(providers)] if providers else [])],
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                          stderr=err, text=True, env=child_env())
         try:
             self._expect("ready")

@@ -73,14 +73,15 @@ class UNetVGG16(nn.Module):
         return self.out(self.last(torch.cat([x, feats[0]], 1)))
 
 
-def unet_vgg16_runner(hw: tuple[int, int], precision: str = "fp32"):
-    """A callable that segments one ``hw`` frame with a random-weight UNet-VGG16: channels-last, no
-    gradients, weights stored in ``precision`` (the fairest CPU setting for the peer)."""
+def unet_vgg16_runner(hw: tuple[int, int], precision: str = "fp32", device: torch.device | str = "cpu"):
+    """A callable that segments one ``hw`` frame with a random-weight UNet-VGG16 on ``device``:
+    channels-last, no gradients, weights stored in ``precision`` (the fairest CPU setting for the
+    peer, and cuDNN's preferred layout for its tensor cores)."""
     torch.manual_seed(0)
     h, w = (-(-hw[0] // 32) * 32, -(-hw[1] // 32) * 32)        # padded to the network's stride
     dtype = torch.bfloat16 if precision == "bf16" else torch.float32
-    net = UNetVGG16().eval().to(dtype).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-    x = torch.rand(1, 3, h, w).to(dtype).contiguous(memory_format=torch.channels_last)
+    net = UNetVGG16().eval().to(device=device, dtype=dtype).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    x = torch.rand(1, 3, h, w).to(device=device, dtype=dtype).contiguous(memory_format=torch.channels_last)
 
     def run() -> torch.Tensor:
         with torch.inference_mode():

@@ -67,7 +67,9 @@ from crackess.export.pipeline_graph import export_pipeline
 from crackess.pipeline.tiles import tile_prompts
 from crackess.segment import EdgeSAM
 
-from crackess.pipeline.precision import cpu_has_bf16
+from crackess._checks import check_device
+from crackess.errors import InputError
+from crackess.pipeline.precision import bf16_support
 
 from .cmrm import run as cmrm_run
 from . import allocator, graph_chunks, memory, ort_session
@@ -100,7 +102,7 @@ def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
     out = {}
     boxes = [gt_box_prompts(s.mask) for s in samples]
     for key, p, kw in (("none", 0, {}), ("cmrm4", 4, {}), ("cmrm4_final", 4, {"initial_mask": False})):
-        pipe = make_pipeline(models, p, **kw)
+        pipe = make_pipeline(models, p, device=dev, **kw)
 
         def go(pipe=pipe):
             for s, b in zip(samples, boxes):
@@ -116,13 +118,17 @@ def _cmrm_ratio(models, samples, repeats, warmup, dev) -> dict:
 
 
 def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | None, points: int = 4,
-               dynamic_tiles: bool = True, probe=None) -> dict:
+               dynamic_tiles: bool = True, probe=None, providers: list[str] | None = None) -> dict:
     """ONNX Runtime on the exported single graph over the eager pipeline, same frame, detector boxes,
     the same outputs on both sides, in ``repeats`` rounds of one call each (the order flips every
     round); the graph runs in an :class:`~.ort_session.OrtWorker` process. The session's warm-up
     calls are timed too (``ort.first_calls_s``). ``probe(path)``, when given, runs on the graph
-    file before it is deleted; its result is the row's ``probe``."""
+    file before it is deleted; its result is the row's ``probe``. The graph is exported from the
+    CPU models (``providers``: the session's, default ONNX Runtime's CPU one); the eager side runs
+    on ``dev``."""
+    # the export traces on the CPU; the eager side is timed on the benchmark's device
     pipe = make_pipeline(models, points, initial_mask=False)
+    eager_pipe = pipe if dev.type == "cpu" else make_pipeline(models, points, initial_mask=False, device=dev)
     h, w = frame.shape[:2]
     folder = tempfile.mkdtemp(prefix="crackess-bench-")
     path = keep_graph or os.path.join(folder, "pipeline.onnx")
@@ -134,21 +140,21 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
     def eager_call() -> float:
         synchronize(dev)
         t = time.perf_counter()
-        pipe(frame)
+        eager_pipe(frame)
         synchronize(dev)
         return time.perf_counter() - t
 
-    with ort_session.OrtWorker(path, frame, threads) as worker:
+    with ort_session.OrtWorker(path, frame, threads, providers=providers) as worker:
         first = [worker.call() for _ in range(warmup)]
         for _ in range(warmup):
-            pipe(frame)
+            eager_pipe(frame)
         samples: dict[str, list[float]] = {"eager": [], "ort": []}
         for r in range(repeats):
             for side in (("eager", "ort") if r % 2 == 0 else ("ort", "eager")):
                 samples[side].append(eager_call() if side == "eager" else worker.call())
         peak = worker.peak_mib()
         b_mask, b_boxes = worker.result()
-    a = pipe(frame)
+    a = eager_pipe(frame)
     eager = Timing(samples["eager"], warmup).to_dict()
     ort = {**Timing(samples["ort"], warmup).to_dict(), "first_calls_s": first, "peak_mib": peak}
     u = (a.mask | b_mask).sum()
@@ -163,6 +169,7 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
             "max_boxes": rep.max_boxes, "boxes_found_eager": len(a.boxes), "boxes_found_ort": len(b_boxes),
             "mask_iou_ort_vs_eager": iou, "eager": eager, "ort": ort, "ratio": eager["median_s"] / ort["median_s"],
             "ratio_of_minima": eager["min_s"] / ort["min_s"], "protocol": "alternating, graph in its own process",
+            "eager_device": str(dev), "ort_providers": list(providers or ["CPUExecutionProvider"]),
             **({"probe": probed} if probe is not None else {})}
 
 
@@ -185,8 +192,9 @@ def _sam_ratio(repeats, warmup, dev, use_package: bool, size: int = 1024) -> dic
     vit = sam_package_encoder() if use_package and size == 1024 else None
     source = "segment-anything package" if vit is not None else "benchmarks.harness.vit_b"
     vit = (vit or SamViTB(img_size=size)).eval()
-    x = torch.randn(1, 3, size, size)
-    boxes = torch.tensor([[100.0, 120.0, 600.0, 500.0], [300.0, 50.0, 900.0, 400.0]]) * (size / 1024)
+    ours, vit = ours.to(dev), vit.to(dev)
+    x = torch.randn(1, 3, size, size, device=dev)
+    boxes = torch.tensor([[100.0, 120.0, 600.0, 500.0], [300.0, 50.0, 900.0, 400.0]], device=dev) * (size / 1024)
 
     def seg_ours():
         ours.decode(ours.image_encoder(x), boxes=boxes)
@@ -204,7 +212,7 @@ def _sam_ratio(repeats, warmup, dev, use_package: bool, size: int = 1024) -> dic
 
 
 def _box_counts(models, frame, gt, counts, repeats, warmup, dev) -> dict:
-    pipe = make_pipeline(models, 4, max_boxes=max(*counts, JITTER_BOXES))
+    pipe = make_pipeline(models, 4, max_boxes=max(*counts, JITTER_BOXES), device=dev)
     boxes = gt_box_prompts(gt)
     rng = np.random.default_rng(0)
     h, w = frame.shape[:2]
@@ -283,13 +291,14 @@ def _bf16_gain_by_op(runners: dict[str, Any]) -> dict:
             "profiled_gain": total / sum(bf16_s.values()) if sum(bf16_s.values()) > 0 else float("nan")}
 
 
-def _survey_ratio(models, frames: list[np.ndarray], rounds: int) -> dict:
+def _survey_ratio(models, frames: list[np.ndarray], rounds: int, dev: torch.device | None = None) -> dict:
     """Seconds per frame, self-prompted, for crackess (0 and 4 points) and UNet-VGG16, per precision.
 
     Every runner is warmed up once, then all of them run once per round, in turn, so a slow
     spell of a shared machine hits each about equally; the minimum over rounds is kept.
     """
-    precisions = ["fp32"] + (["bf16"] if cpu_has_bf16() else [])
+    dev = dev or torch.device("cpu")
+    precisions = ["fp32"] + (["bf16"] if bf16_support(dev)[0] else [])
     runners: dict[str, Any] = {}
     calls: dict[str, list[dict[str, float]]] = {}      # per call: each stage's seconds a frame
 
@@ -304,10 +313,10 @@ def _survey_ratio(models, frames: list[np.ndarray], rounds: int) -> dict:
     for prec in precisions:
         for p in (0, 4):
             key = f"crackess_{prec}_{p}pt"
-            runners[key] = (crackess_runner(make_pipeline(models, p, precision=prec), key), len(frames))
+            runners[key] = (crackess_runner(make_pipeline(models, p, precision=prec, device=dev), key), len(frames))
         # one frame: the peer's cost depends only on the frame size, and it is by far the slowest runner
-        runners[f"unet_vgg16_{prec}"] = (unet_vgg16_runner(frames[0].shape[:2], prec), 1)
-    times = time_alternating({k: fn for k, (fn, _) in runners.items()}, torch.device("cpu"), rounds, warmup=1)
+        runners[f"unet_vgg16_{prec}"] = (unet_vgg16_runner(frames[0].shape[:2], prec, dev), 1)
+    times = time_alternating({k: fn for k, (fn, _) in runners.items()}, dev, rounds, warmup=1)
     best = {k: min(times[k].samples) / n for k, (_, n) in runners.items()}
     # each stage's minimum over the timed rounds (the first call is the warm-up): where the time
     # goes, and which stages bf16 speeds up
@@ -320,7 +329,8 @@ def _survey_ratio(models, frames: list[np.ndarray], rounds: int) -> dict:
     if "bf16" in precisions:
         for p in (0, 4):
             out[f"bf16_over_fp32_{p}pt"] = best[f"crackess_fp32_{p}pt"] / best[f"crackess_bf16_{p}pt"]
-        out["bf16_gain_by_op"] = _bf16_gain_by_op(runners)
+        if dev.type == "cpu":   # the op split reads CPU self times; on a GPU they are launch costs
+            out["bf16_gain_by_op"] = _bf16_gain_by_op(runners)
     return out
 
 
@@ -335,11 +345,61 @@ def _active_tiles(pipe, boxes, hw) -> int:
     return int(active.sum())
 
 
+#: Rows that measure this process's CPU memory or allocator, or a CPU-only graph setting: on a GPU
+#: run they would time the host, not the device, so ``device="cuda"`` leaves them out (``skipped``).
+CPU_ONLY_ROWS: dict[str, str] = {
+    "memory": "peak resident memory of the CPU process",
+    "allocator": "glibc malloc thresholds of the CPU process",
+    "ort_session": "ONNX Runtime's CPU memory pattern",
+    "graph_chunks": "CPU peak memory of the graph's tile loop",
+}
+#: ``ort_provider`` names and the ONNX Runtime execution providers they ask for, fastest first
+#: (ONNX Runtime runs a node its first provider cannot on the next one).
+ORT_PROVIDERS: dict[str, list[str]] = {"cpu": ["CPUExecutionProvider"],
+                                       "cuda": ["CUDAExecutionProvider", "CPUExecutionProvider"]}
+
+
+def ort_providers(name: str | None, dev: torch.device) -> list[str]:
+    """The ONNX Runtime providers for ``name`` (default: the benchmark device's type), refused
+    with :class:`InputError` when this ONNX Runtime build lacks the first one."""
+    name = dev.type if name is None else name
+    if name not in ORT_PROVIDERS:
+        raise InputError(f"ort_provider must be one of {sorted(ORT_PROVIDERS)}, got {name!r}")
+    wanted = ORT_PROVIDERS[name]
+    import onnxruntime as ort
+    have = ort.get_available_providers()
+    if wanted[0] not in have:
+        raise InputError(f"ort_provider {name!r} needs {wanted[0]}, which this onnxruntime build lacks "
+                         f"(it has {', '.join(have)}); install onnxruntime-gpu, pass ort_provider='cpu' "
+                         f"(--ort-provider cpu), or skip the graph rows (--skip ort)")
+    return wanted
+
+
+def device_skips(dev: torch.device, skip=()) -> dict[str, str]:
+    """``{row: why}``: the :data:`CPU_ONLY_ROWS` a run on ``dev`` leaves out (none on the CPU), less
+    those ``skip`` already names."""
+    if dev.type == "cpu":
+        return {}
+    return {k: f"{why}: not a {dev.type} measurement" for k, why in CPU_ONLY_ROWS.items() if k not in skip}
+
+
 def run(quick: bool = False, random_weights: bool = False, threads: int = 2, data: str = "uav_crack_kaggle:val",
-        data_root=None, sam_package: bool = True, keep_graph: str | None = None, skip=()) -> dict:
+        data_root=None, sam_package: bool = True, keep_graph: str | None = None, skip=(), device: str = "cpu",
+        ort_provider: str | None = None) -> dict:
+    """Every row of the report (module docstring) not in ``skip``.
+
+    ``device``: where the eager pipelines, the peers and the segmenters run (``cpu``, ``cuda``,
+    ``cuda:N``); on a GPU the CPU-process rows (:data:`CPU_ONLY_ROWS`) are left out and the
+    frame-rate targets (set for two CPU threads) are not judged. ``ort_provider``: the graph's
+    ONNX Runtime provider, ``cpu`` or ``cuda`` (default: the device's type). Both are checked
+    before any work starts.
+    """
     cfg = dict(QUICK if quick else FULL)
+    dev = check_device(device)
+    providers = ort_providers(ort_provider, dev) if "ort" not in skip else None
+    skipped = device_skips(dev, skip)
+    skip = tuple(skip) + tuple(skipped)
     set_threads(threads)
-    dev = torch.device("cpu")
     t_start = time.perf_counter()
     steal = StealMeter()
     models = build_models(random_weights)
@@ -352,7 +412,8 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
         gt = cv2.resize(gt.astype(np.uint8), (hw[1], hw[0]), interpolation=cv2.INTER_NEAREST) > 0
     rep: dict = {"benchmark": "speed", "quick": bool(quick), "weights": models[4], "img_size": models[0].img_size,
                  "threads": threads, "repeats": cfg["repeats"], "warmup": cfg["warmup"],
-                 "ort_repeats": cfg["ort_repeats"], "ort_warmup": cfg["ort_warmup"]}
+                 "ort_repeats": cfg["ort_repeats"], "ort_warmup": cfg["ort_warmup"], "device": str(dev),
+                 "ort_providers": providers, "skipped": skipped}
     if "cmrm" not in skip:
         rep["cmrm4_over_none"] = _cmrm_ratio(models, samples, cfg["repeats"], cfg["warmup"], dev)
     if "ort" not in skip:
@@ -366,7 +427,7 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
                     def probe(path: str, f: np.ndarray = f) -> dict:
                         return ort_session.run(path, f, threads, calls=cfg["ort_session_calls"])
                 r = _ort_ratio(models, f, cfg["ort_repeats"], cfg["ort_warmup"], dev, threads, keep_graph, p,
-                               probe=probe)
+                               probe=probe, providers=providers)
                 if "probe" in r:
                     rep["ort_session"] = {"points": p, **r.pop("probe")}
                 runs.append({"frame": name, **r})
@@ -379,7 +440,7 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
                     for name, f in _ort_frames(cfg, data_root, frame)]
             rep["graph_chunks"] = [{"frame": name, **r} for name, r in rows if r is not None]
     if "reference" not in skip:
-        c = cmrm_run(quick=True, threads=threads, data_root=data_root, progress=False)
+        c = cmrm_run(quick=True, device=str(dev), threads=threads, data_root=data_root, progress=False)
         rep["tensor_cmrm_over_reference"] = {"ratio": c["tensor_speedup_vs_reference"], "batch": c["batch"],
                                              "agreement_rate": c["tensor_agreement_rate"]}
         rep["cmrm_engine_over_reference"] = {"engine": c["engine"], "ratio": c["speedup_vs_reference"],
@@ -388,7 +449,7 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
         rep["segmenter_over_sam_vit_b"] = _sam_ratio(cfg["sam_repeats"], 1, dev, sam_package, cfg["sam_size"])
     if "survey" not in skip:
         rep["survey"] = _survey_ratio(models, survey_frames(cfg["survey_frames"], data_root, cfg["survey_hw"]),
-                                      cfg["survey_rounds"])
+                                      cfg["survey_rounds"], dev)
     if "boxes" not in skip:
         rep["boxes"] = _box_counts(models, frame, gt, cfg["box_counts"], cfg["repeats"], cfg["warmup"], dev)
     if "memory" not in skip:
@@ -399,7 +460,8 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
         # inspection-sized frames: the sliced detector's batch makes blocks of 64-256 MiB there
         rep["allocator_stitched"] = allocator.run(quick, random_weights, threads, data_root, frames=2,
                                                   source="stitched")
-    rep["targets"] = targets(rep)
+    # the targets are set for two CPU threads: a GPU run reports its figures without judging them
+    rep["targets"] = targets(rep) if dev.type == "cpu" else []
     rep["machine"] = describe_machine(dev)
     rep["machine"]["cpu_steal_fraction"] = steal.fraction()
     rep["wall_s"] = time.perf_counter() - t_start
@@ -441,8 +503,12 @@ def targets(rep: dict) -> list[dict]:
 
 
 def table(rep: dict) -> str:
+    dev = rep.get("device", "cpu")
     lines = [f"speed ({rep['weights']} weights, segmenter {rep['img_size']} px, {rep['threads']} threads, "
-             f"median of {rep['repeats']})"]
+             f"median of {rep['repeats']}" + (f", eager on {dev}" if dev != "cpu" else "")
+             + (f", graph on {rep['ort_providers'][0]}" if rep.get("ort_providers") and dev != "cpu" else "") + ")"]
+    for row, why in (rep.get("skipped") or {}).items():
+        lines.append(f"  {row}: left out ({why})")
     if "cmrm4_over_none" in rep:
         c = rep["cmrm4_over_none"]
         lines.append(f"  CMRM-4 / no CMRM throughput: {c['ratio']:.3f}  ({c['fps_cmrm4']:.3f} vs "
@@ -543,9 +609,9 @@ def plot(rep: dict, path: str) -> str:
 def run_from_args(args) -> int:
     check_json_path(args.json)
     rep = run(args.quick, args.random_weights, args.threads, args.data, args.data_root, not args.no_sam_package,
-              args.keep_graph, tuple(args.skip or ()))
+              args.keep_graph, tuple(args.skip or ()), device=args.device, ort_provider=args.ort_provider)
     return finish(args, rep, table, plot)
 
 
 
-__all__ = ["run", "table", "plot", "run_from_args"]
+__all__ = ["run", "table", "plot", "run_from_args", "ort_providers", "device_skips", "CPU_ONLY_ROWS"]

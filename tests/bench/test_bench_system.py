@@ -150,6 +150,7 @@ def test_speed_quick(tmp_path, data_dir, restore_threads):
     assert 1 <= j["active_tiles"]["1"] <= j["active_tiles"]["jittered"]
     names = [t["name"] for t in rep["targets"]]
     assert "16 jittered boxes / 1 box" in names and sum("speed over UNet-VGG16" in n for n in names) >= 2
+    assert rep["device"] == "cpu" and rep["skipped"] == {} and rep["ort_providers"] is None   # --skip ort
     steal = rep["machine"]["cpu_steal_fraction"]
     assert steal is None or 0.0 <= steal <= 1.0
 
@@ -168,6 +169,7 @@ def test_speed_graph_rows_time_the_same_result_on_both_sides(tmp_path, data_dir,
     assert o["ratio_of_minima"] == o["eager"]["min_s"] / o["ort"]["min_s"]
     assert o["mask_iou_ort_vs_eager"] >= 0.99 and o["boxes_found_eager"] == o["boxes_found_ort"]
     assert len(o["ort"]["first_calls_s"]) == rep["ort_warmup"] and min(o["ort"]["first_calls_s"]) > 0
+    assert o["eager_device"] == "cpu" and o["ort_providers"] == rep["ort_providers"] == ["CPUExecutionProvider"]
     # the memory pattern on and off, each in processes of its own, on the same graph and frame
     s = rep["ort_session"]
     assert s["frame_hw"] == o["frame_hw"] and s["points"] == o["points"]
@@ -335,3 +337,46 @@ def test_ort_worker_reports_why_it_stopped(tmp_path):
     with pytest.raises(RuntimeError, match="ORT worker stopped.*not found"):
         OrtWorker(tmp_path / "missing.onnx", np.zeros((8, 8, 3), np.uint8), 1)
     assert folders() == before                  # its frame and folder are gone too
+
+
+def test_speed_device_and_provider_are_refused_before_any_work(monkeypatch, capsys):
+    import onnxruntime as ort
+    import torch
+
+    from benchmarks.harness import speed
+
+    def no_work(*a, **k):
+        raise AssertionError("the models were built before the arguments were checked")
+
+    monkeypatch.setattr(speed, "build_models", no_work)
+    base = ["bench", "speed", "--quick", "--random-weights", "--threads", "1"]
+    assert main(base + ["--device", "tpu"]) == 1
+    assert "device must be cpu, cuda or cuda:N, got 'tpu'" in capsys.readouterr().err
+    if not torch.cuda.is_available():
+        assert main(base + ["--device", "cuda"]) == 1
+        assert "sees no CUDA device" in capsys.readouterr().err
+    if "CUDAExecutionProvider" not in ort.get_available_providers():
+        assert main(base + ["--ort-provider", "cuda"]) == 1
+        err = capsys.readouterr().err
+        assert "needs CUDAExecutionProvider" in err and "--skip ort" in err
+        # without graph rows the provider does not matter
+        assert speed.ort_providers("cpu", torch.device("cpu")) == ["CPUExecutionProvider"]
+
+
+def test_speed_on_a_gpu_leaves_out_the_cpu_process_rows_and_says_so():
+    import pytest
+    import torch
+
+    from benchmarks.harness.speed import CPU_ONLY_ROWS, device_skips, ort_providers, table
+    from crackess.errors import InputError
+
+    assert device_skips(torch.device("cpu")) == {}
+    gpu = device_skips(torch.device("cuda"), skip=("memory",))
+    assert set(gpu) == set(CPU_ONLY_ROWS) - {"memory"} and all("not a cuda measurement" in v for v in gpu.values())
+    with pytest.raises(InputError, match="ort_provider must be one of"):
+        ort_providers("tensorrt", torch.device("cpu"))
+    assert ort_providers(None, torch.device("cpu")) == ["CPUExecutionProvider"]
+    text = table({"weights": "random", "img_size": 64, "threads": 1, "repeats": 1, "device": "cuda:0",
+                  "ort_providers": ["CUDAExecutionProvider", "CPUExecutionProvider"], "skipped": gpu})
+    assert "eager on cuda:0, graph on CUDAExecutionProvider" in text.splitlines()[0]
+    assert sum("left out" in line for line in text.splitlines()) == len(gpu)
