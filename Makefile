@@ -30,7 +30,7 @@ $(LATEST_STAMP): pyproject.toml
 	    -e '.[dev,bench]'
 	touch $(LATEST_STAMP)
 
-.PHONY: install test demo docs-images test-latest lock clean
+.PHONY: install test demo docs-images test-latest lock clean device-pack device-clean
 install: $(STAMP)
 
 test: $(STAMP)
@@ -46,6 +46,13 @@ docs-images: demo
 	$(PY) docs/img/report_images.py --inspection out/demo_inspection --out docs/img
 	$(PY) docs/img/cmrm_maps.py
 	$(PY) docs/img/detector_boxes.py
+
+# the frames benchmarks/device_check.sh reads, into .device/ (git-ignored; copy it along to the GPU machine)
+device-pack: $(STAMP)
+	$(PY) -m benchmarks.device_pack --out .device
+
+device-clean:
+	rm -rf .device
 
 # the same suite on the newest releases of every dependency (torch stays the CPU build)
 test-latest:
