@@ -140,14 +140,15 @@ def paste_tiles_windowed(maps: torch.Tensor, tiles: torch.Tensor, size: int, ima
         win = out[y0:y1, x0:x1]
         torch.maximum(win, m[: y1 - y0, : x1 - x0], out=win)
     inside = torch.zeros(h, w, dtype=torch.bool, device=maps.device)
-    ys = torch.arange(h, device=maps.device, dtype=rois.dtype) + 0.5
-    xs = torch.arange(w, device=maps.device, dtype=rois.dtype) + 0.5
-    for bx0, by0, bx1, by1 in rois.tolist():
+    # the window bounds are found on the host (pixel centres in the ROIs' dtype), whatever the
+    # device: a handful of searches, and no device round trip per ROI
+    ys = torch.arange(h, dtype=rois.dtype) + 0.5
+    xs = torch.arange(w, dtype=rois.dtype) + 0.5
+    host = rois.detach().cpu()
+    r0s, r1s = torch.searchsorted(ys, host[:, 1].contiguous()).tolist(), torch.searchsorted(ys, host[:, 3].contiguous()).tolist()
+    c0s, c1s = torch.searchsorted(xs, host[:, 0].contiguous()).tolist(), torch.searchsorted(xs, host[:, 2].contiguous()).tolist()
+    for r0, r1, c0, c1 in zip(r0s, r1s, c0s, c1s):
         # the pixels whose centres lie in the box: the same rule as inside_any_box
-        r0, r1 = int(torch.searchsorted(ys, torch.tensor(by0, dtype=ys.dtype))), \
-            int(torch.searchsorted(ys, torch.tensor(by1, dtype=ys.dtype)))
-        c0, c1 = int(torch.searchsorted(xs, torch.tensor(bx0, dtype=xs.dtype))), \
-            int(torch.searchsorted(xs, torch.tensor(bx1, dtype=xs.dtype)))
         inside[r0:r1, c0:c1] = True
     return torch.where(inside, out, out.new_tensor(FILL_LOGIT))
 

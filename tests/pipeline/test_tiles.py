@@ -179,14 +179,18 @@ def test_windowed_tile_paste_equals_the_general_paste(hw, tile, res):
     g = torch.Generator().manual_seed(0)
     tiles = torch.tensor(frame_tiles(hw, tile, tile // 8), dtype=torch.float32)
     maps = torch.randn(len(tiles), 1, res, res, generator=g) * 5
-    rois = torch.tensor([[3.2, 4.7, 50.1, 80.0], [hw[1] * 0.5, 0.0, hw[1] - 0.4, hw[0] * 0.9]])
+    # edges on pixel centres (x.5), past the frame and empty: the centre rule at its boundaries
+    rois = torch.tensor([[3.2, 4.7, 50.1, 80.0], [hw[1] * 0.5, 0.0, hw[1] - 0.4, hw[0] * 0.9],
+                         [10.5, 0.5, 20.5, 30.5], [-5.0, -5.0, hw[1] + 5.0, 2.0], [7.0, 7.0, 7.0, 9.0]])
     got = paste_tiles_windowed(maps, tiles, tile, hw, rois)
     general = paste_crops_max(maps, tiles, tile, hw, fill=FILL_LOGIT)
     want = torch.where(inside_any_box(rois, hw), general, torch.tensor(FILL_LOGIT))
     assert got.shape == hw and torch.allclose(got, want, atol=1e-5)
 
 
-@pytest.mark.parametrize("hw", [(1080, 1920), (300, 700), (256, 600), (257, 257), (2000, 3500)])
+# (700, 1300): a 3 x 6 grid whose last row and column overlap the others more, as 2000 x 3500's 9 x 16 one
+# does, at a sixtieth of the general paste's cost (tiles x frame pixels)
+@pytest.mark.parametrize("hw", [(1080, 1920), (300, 700), (256, 600), (257, 257), (700, 1300)])
 def test_static_grid_paste_equals_the_general_paste(hw):
     """The graph pastes a native-scale grid from static slices; it must equal the gather-based
     paste exactly, with tiles left out and logits below the fill value."""
