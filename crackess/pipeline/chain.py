@@ -16,6 +16,7 @@ The chain for one image (paper Section III-A):
 
 from __future__ import annotations
 
+import copy
 import os
 import time
 import warnings
@@ -47,6 +48,14 @@ from .result import Crack, CrackResult, measure_mask
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 SHIPPED = {"detector": "detector.pt", "segmenter": "segmenter.pt", "kernel_head": "kernel_head.pt",
            "hr_head": "hr_head.pt"}
+
+
+def _clock(device: torch.device) -> float:
+    """``time.perf_counter()`` once ``device`` has finished its queued work: CUDA kernels run after
+    the call that queued them returns, and belong to the stage that queued them."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter()
 
 
 class Pipeline:
@@ -119,20 +128,20 @@ class Pipeline:
         self.device = check_device(cfg.device)
         check_precision(cfg.precision, self.device)
         # The caller's modules stay as they are (training mode, adapters, device, layout); the
-        # pipeline runs inference copies: LoRA merged and conv+BN folded (`EdgeSAM.inference_copy`,
-        # `YOLOv8.inference_copy`),
-        # the head's BatchNorm folded (`HRMaskHead.fused`; at full crop resolution it was a
-        # seventh of the time of a 16-box frame).
-        self.segmenter, self.hr_head = segmenter, hr_head
+        # pipeline runs inference copies on its device: LoRA merged and conv+BN folded
+        # (`EdgeSAM.inference_copy`, `YOLOv8.inference_copy`), the head's BatchNorm folded
+        # (`HRMaskHead.fused`; at full crop resolution it was a seventh of the time of a 16-box
+        # frame). `with_` and the exporter rebuild pipelines from the caller's modules, on other
+        # devices too: moving those in place would pull them from under every other pipeline.
+        self.segmenter, self.hr_head, self.detector, self.kernel_head = segmenter, hr_head, detector, kernel_head
         infer = segmenter.inference_copy().to(self.device)
         hr_infer = to_channels_last(hr_head.fused().to(self.device)) if hr_head is not None else None
-        self.detector = detector.to(self.device).eval() if detector is not None else None
+        head_infer = copy.deepcopy(kernel_head).to(self.device).eval() if kernel_head is not None else None
         names = dict(getattr(detector, "names", None) or {})
         if names and not any("crack" in str(n).lower() for n in names.values()):
             shown = ", ".join(str(n) for n in list(names.values())[:6]) + (", ..." if len(names) > 6 else "")
             warnings.warn(f"the detector's {len(names)} class(es) ({shown}) do not look like cracks; every box it "
                           "finds is segmented as a crack", UserWarning, stacklevel=2)
-        self.kernel_head = kernel_head.to(self.device).eval() if kernel_head is not None else None
         # the choices left open ("from the layout", "from the detector") are made once, here
         fallback = cfg.fallback if cfg.fallback is not None else ("initial" if cfg.max_downscale is None else "recrop")
         cfg = replace(cfg, fallback=fallback)
@@ -141,7 +150,7 @@ class Pipeline:
             tile = int(getattr(self.detector, "tile", 0) or imgsz) if self.detector is not None else 0
             cfg = replace(cfg, det_tile=tile)
         self._config = cfg
-        self.refiner = CrackMaskRefiner(infer, points=cfg.points, kernel_head=self.kernel_head,
+        self.refiner = CrackMaskRefiner(infer, points=cfg.points, kernel_head=head_infer,
                                         fixed_kernel=cfg.fixed_kernel, fallback=fallback,
                                         neg_clearance=cfg.neg_clearance,
                                         engine=cfg.cmrm_engine)
@@ -151,7 +160,7 @@ class Pipeline:
         md = cfg.max_downscale
         seg_tile = 0 if md is None else max(32, int(round(segmenter.img_size * md)))
         # BatchNorm folded and channels-last weights: the sliced detector runs about twice as fast
-        det_infer = self.detector.inference_copy() if self.detector is not None else None
+        det_infer = self.detector.inference_copy().to(self.device) if self.detector is not None else None
         if cfg.precision == "bf16":
             # weights stored in bf16, not cast on every call under autocast alone: where the CPU
             # computes bf16 natively, the convolutions and matmuls then run at its bf16 rate
@@ -328,7 +337,7 @@ class Pipeline:
         timings: dict[str, float] = {}
         dev = self.device
         image = torch.from_numpy(np.array(img, dtype=np.float32)).permute(2, 0, 1)[None].to(dev)
-        t = time.perf_counter()
+        t = _clock(dev)
         if boxes is None:
             if self.detector is None:
                 raise InputError("this pipeline has no detector: pass boxes=(K, 4) or build it with one")
@@ -349,7 +358,7 @@ class Pipeline:
                 raise InputError(f"{len(b)} boxes given, but this pipeline segments at most max_boxes="
                                  f"{self.config.max_boxes} per image; build it with a larger max_boxes "
                                  f"(Pipeline(..., max_boxes={len(b)})) or pass fewer boxes")
-        timings["detect"] = time.perf_counter() - t
+        timings["detect"] = _clock(dev) - t
         k = len(b)
         p = max(self.config.points, 0)
         if k == 0:
@@ -357,10 +366,10 @@ class Pipeline:
             return CrackResult(empty, empty.copy(), np.zeros((0, 4), np.float32), np.zeros(0, np.float32),
                                np.zeros((0, p, 2), np.float32), np.zeros((0, p), np.int64), [], timings, mm_per_px)
 
-        t = time.perf_counter()
+        t = _clock(dev)
         segd = self.core.segment(image, b)
-        timings["segment"] = time.perf_counter() - t
-        t = time.perf_counter()
+        timings["segment"] = _clock(dev) - t
+        t = _clock(dev)
         thr = self.config.mask_threshold
         refined = (self.core.paste(segd, (h, w)) > thr).cpu().numpy() if self.config.points else None
         if refined is not None and not self.core.keep_initial:
@@ -368,13 +377,13 @@ class Pipeline:
         else:
             initial = (self.core.paste(segd, (h, w), refined=False, chunk=self.config.paste_chunk) > thr).cpu().numpy()
         mask = initial.copy() if refined is None else refined
-        timings["paste"] = time.perf_counter() - t
+        timings["paste"] = _clock(dev) - t
         pts = segd.points.cpu().numpy().astype(np.float32)
         labs = segd.labels.cpu().numpy().astype(np.int64)
 
-        t = time.perf_counter()
+        t = _clock(dev)
         cracks = self._measure(mask, mm_per_px)
-        timings["measure"] = time.perf_counter() - t
+        timings["measure"] = _clock(dev) - t
         return CrackResult(mask, initial, b.cpu().numpy().astype(np.float32), scores.cpu().numpy().astype(np.float32),
                            pts, labs, cracks, timings, mm_per_px)
 

@@ -160,3 +160,25 @@ def test_more_caller_boxes_than_the_cap_are_refused_not_cut(models, sample):
 def test_from_pretrained_without_shipped_weights_says_so(tmp_path):
     with pytest.raises(crackess.CheckpointError, match="shipped weights not found"):
         Pipeline.from_pretrained(weights_dir=tmp_path)
+
+
+def test_a_pipeline_leaves_the_callers_modules_where_and_as_they_are(models):
+    """Pipelines run their own copies: one built from the same modules for another device (``with_``,
+    the exporter, a second pipeline) must not move or switch the modules under the first."""
+    from crackess.refine.kernel_head import KernelHead
+
+    seg, det = models
+    torch.manual_seed(0)
+    head = KernelHead().train()
+    det.train()
+    try:
+        before = {k: v.clone() for k, v in det.state_dict().items()}
+        pipe = Pipeline(seg, det, head, points=4, max_downscale=None, device="cpu")
+        assert det.training and head.training                   # not switched to eval in place
+        assert pipe.detector is det and pipe.kernel_head is head  # kept for rebuilding
+        assert pipe.refiner.kernel_head is not head and not pipe.refiner.kernel_head.training
+        assert pipe.core.detector is not det and not pipe.core.detector.training
+        for k, v in det.state_dict().items():
+            assert torch.equal(v, before[k]), k
+    finally:
+        det.eval()
