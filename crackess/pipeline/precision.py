@@ -58,8 +58,15 @@ def bf16_support(device: torch.device | str) -> tuple[bool, str]:
     """``(supported, reason)`` for bf16 on ``device``; ``reason`` says what was found."""
     dev = torch.device(device)
     if dev.type == "cuda":
-        ok = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-        return ok, "this GPU reports bf16 support" if ok else "this GPU does not support bf16"
+        if not torch.cuda.is_available():
+            return False, "this torch build sees no CUDA device"
+        # native bf16 from compute capability 8.0 (Ampere) on; `is_bf16_supported()` also says
+        # yes where it is emulated, and reads the current device rather than this one
+        major, minor = torch.cuda.get_device_capability(dev)
+        if major >= 8:
+            return True, f"this GPU has compute capability {major}.{minor}, with native bf16"
+        return False, (f"this GPU has compute capability {major}.{minor}: bf16 needs 8.0 or newer to run "
+                       "natively, and would be emulated and slower than fp32")
     if dev.type != "cpu":
         return False, f"bf16 is supported on CPUs and CUDA GPUs, not on {dev.type!r}"
     flags = _cpu_flags()

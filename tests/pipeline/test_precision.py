@@ -101,3 +101,22 @@ def test_bf16_stores_the_inference_weights_in_bf16_and_leaves_the_callers_module
     res = pipe(img)                                   # detector and segmenter both run on bf16 weights
     assert res.mask.dtype == bool and res.mask.shape == (96, 128)
     assert pipe.with_config(precision="fp32").core.detector.model[0].conv.weight.dtype == torch.float32
+
+
+def test_bf16_on_a_gpu_follows_its_compute_capability(monkeypatch):
+    # read from the asked-for device; emulated bf16 (before compute capability 8.0) is refused
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    seen = []
+
+    def capability(dev):
+        seen.append(torch.device(dev))
+        return {0: (7, 5), 1: (9, 0)}[torch.device(dev).index or 0]
+
+    monkeypatch.setattr(torch.cuda, "get_device_capability", capability)
+    ok, why = prec.bf16_support("cuda:0")
+    assert not ok and "compute capability 7.5" in why and "emulated" in why
+    ok, why = prec.bf16_support("cuda:1")
+    assert ok and "9.0" in why
+    assert seen == [torch.device("cuda:0"), torch.device("cuda:1")]
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert prec.bf16_support("cuda") == (False, "this torch build sees no CUDA device")
