@@ -52,6 +52,14 @@ class OrtPipeline:
 
         if not isinstance(mem_pattern, bool):
             raise InputError(f"mem_pattern must be True or False, got {mem_pattern!r}")
+        if providers is not None:
+            # ONNX Runtime only warns about a provider it lacks and runs on the CPU instead
+            if isinstance(providers, str) or not providers or not all(isinstance(x, str) for x in providers):
+                raise InputError(f"providers must be a non-empty list of provider names, got {providers!r}")
+            missing = [x for x in providers if x not in ort.get_available_providers()]
+            if missing:
+                raise InputError(f"this onnxruntime build has no {', '.join(missing)} (it has "
+                                 f"{', '.join(ort.get_available_providers())}); for CUDA install onnxruntime-gpu")
         p = Path(path)
         if not p.is_file():
             raise CheckpointError(f"ONNX graph not found: {p}")

@@ -205,6 +205,23 @@ def test_ort_pipeline_leaves_the_memory_pattern_off_unless_asked(exported, image
         OrtPipeline(path, mem_pattern="no")
 
 
+def test_ort_pipeline_refuses_providers_this_build_lacks(exported):
+    # onnxruntime itself only warns and runs on the CPU: a CUDA timing would silently be a CPU one
+    import onnxruntime as ort
+
+    path = exported[0]
+    with pytest.raises(InputError, match="no NoSuchExecutionProvider.*CPUExecutionProvider"):
+        OrtPipeline(path, providers=["NoSuchExecutionProvider", "CPUExecutionProvider"])
+    for bad in ("CPUExecutionProvider", [], [None]):
+        with pytest.raises(InputError, match="providers must be a non-empty list"):
+            OrtPipeline(path, providers=bad)
+    if "CUDAExecutionProvider" not in ort.get_available_providers():
+        with pytest.raises(InputError, match="install onnxruntime-gpu"):
+            OrtPipeline(path, providers=["CUDAExecutionProvider", "CPUExecutionProvider"])
+    got = OrtPipeline(path, providers=["CPUExecutionProvider"]).session.get_providers()
+    assert got == ["CPUExecutionProvider"]
+
+
 def test_export_argument_errors(exported, tmp_path):
     pipe = exported[3]
     with pytest.raises(InputError, match="height"):
