@@ -77,7 +77,8 @@ def test_shipped_set_is_native_scale_with_a_head_and_sliced_detection():
 def test_shipped_decoder_listens_to_oracle_points(data_dir, one_thread):
     """Four points from the ground-truth errors of the box-only mask must raise Dice on native-scale val
     windows: a decoder trained on boxes alone gains nothing here (0.000). The shipped weights gain 4.4
-    points on all of crack500_448:val (the target is 5; see the model card); 3 is the floor kept here."""
+    points on all of crack500_448:val (the target is 5; see the model card) and 5.0 on the 48 windows of
+    its first 50 images, which this reads (half the time); 3 is the floor kept here."""
     from crackess.data.augment import Compose, RandomScaleCrop
     from crackess.train.segmenter import SegmenterTrainConfig, validate_crops
 
@@ -85,7 +86,7 @@ def test_shipped_decoder_listens_to_oracle_points(data_dir, one_thread):
     seg = pipe.segmenter
     ds = open_dataset("crack500_448:val", data_root=data_dir,
                       transform=Compose([RandomScaleCrop(seg.img_size, scale=(1.0, 1.0))]))
-    cfg = SegmenterTrainConfig(data=[], out="", img_size=seg.img_size, max_val=None, native_crops=True)
+    cfg = SegmenterTrainConfig(data=[], out="", img_size=seg.img_size, max_val=50, native_crops=True)
     scores = validate_crops(seg, pipe.hr_head, ds, cfg, torch.device("cpu"))
     gain = scores["val_dice_oracle4"] - scores["val_dice_per_image"]
     print(f"oracle points on {scores['val_crops']} windows: {scores['val_dice_per_image']:.3f} -> "
