@@ -27,7 +27,8 @@ def _machine(rep) -> str:
     gpu = f", GPU {m['cuda_device']} (CUDA {m.get('cuda_runtime', '?')})" if m.get("cuda_device") else ""
     return (f"{cpu}{gpu}, {m.get('cpu_cores_usable', '?')} usable cores, torch {m.get('torch', '?')}, "
             f"{rep.get('threads', m.get('torch_num_threads', '?'))} threads, load average "
-            f"{m.get('load_average_1_5_15', ['?'])[0]}, commit {m.get('git_commit', '?')}, {m.get('date_utc', '?')}")
+            f"{m.get('load_average_1_5_15', ['?'])[0]}, commit {m.get('git_commit', '?')}"
+            + (" with local changes" if m.get("code_modified_since_commit") else "") + f", {m.get('date_utc', '?')}")
 
 
 def _variants(rep, title) -> list[str]:

@@ -189,10 +189,10 @@ def _git_commit() -> str | None:
     return (out.stdout.strip() or None) if out is not None else None
 
 
-def _measured_code_modified() -> bool | None:
-    """Whether the measured code (``crackess/refine``) differs from the commit: such numbers are not reproducible
-    from the commit alone."""
-    out = _git("status", "--porcelain", "--untracked-files=no", "--", "crackess/refine")
+def code_modified(*paths: str) -> bool | None:
+    """Whether tracked files under ``paths`` (relative to the checkout) differ from the commit, so
+    numbers measured now are not reproducible from the commit alone; ``None`` outside a git checkout."""
+    out = _git("status", "--porcelain", "--untracked-files=no", "--", *paths)
     return bool(out.stdout.strip()) if out is not None and out.returncode == 0 else None
 
 
@@ -212,7 +212,9 @@ def describe_machine(device: torch.device) -> dict:
         "opencv": cv2.__version__,
         "crackess": __version__,
         "git_commit": _git_commit(),
-        "refine_code_modified_since_commit": _measured_code_modified(),
+        # the package and the harness: a change anywhere in them can move a figure
+        "code_modified_since_commit": code_modified("crackess", "benchmarks/harness"),
+        "refine_code_modified_since_commit": code_modified("crackess/refine"),
         "torch_num_threads": torch.get_num_threads(),
         "torch_num_interop_threads": torch.get_num_interop_threads(),
         "opencv_num_threads": cv2.getNumThreads(),

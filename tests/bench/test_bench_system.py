@@ -380,3 +380,30 @@ def test_speed_on_a_gpu_leaves_out_the_cpu_process_rows_and_says_so():
                   "ort_providers": ["CUDAExecutionProvider", "CPUExecutionProvider"], "skipped": gpu})
     assert "eager on cuda:0, graph on CUDAExecutionProvider" in text.splitlines()[0]
     assert sum("left out" in line for line in text.splitlines()) == len(gpu)
+
+
+def test_reports_say_when_the_measured_code_differs_from_its_commit(monkeypatch):
+    import subprocess
+
+    import torch
+
+    from benchmarks.harness import common
+
+    calls = []
+
+    def fake_git(*args):
+        calls.append(args)
+        return subprocess.CompletedProcess(args, 0, stdout=fake_git.out, stderr="")
+
+    monkeypatch.setattr(common, "_git", fake_git)
+    fake_git.out = " M crackess/pipeline/chain.py\n"
+    assert common.code_modified("crackess", "benchmarks/harness") is True
+    assert calls[-1][-3:] == ("--", "crackess", "benchmarks/harness")
+    fake_git.out = ""
+    assert common.code_modified("crackess") is False
+    m = common.describe_machine(torch.device("cpu"))
+    assert m["code_modified_since_commit"] is False and m["refine_code_modified_since_commit"] is False
+    monkeypatch.setattr(common, "_git", lambda *a: None)            # not a git checkout
+    assert common.code_modified("crackess") is None
+    monkeypatch.setattr(common, "_git", lambda *a: subprocess.CompletedProcess(a, 128, "", "fatal"))
+    assert common.code_modified("crackess") is None
