@@ -145,9 +145,9 @@ def paste_tiles_windowed(maps: torch.Tensor, tiles: torch.Tensor, size: int, ima
     ys = torch.arange(h, dtype=rois.dtype) + 0.5
     xs = torch.arange(w, dtype=rois.dtype) + 0.5
     host = rois.detach().cpu()
-    r0s, r1s = torch.searchsorted(ys, host[:, 1].contiguous()).tolist(), torch.searchsorted(ys, host[:, 3].contiguous()).tolist()
-    c0s, c1s = torch.searchsorted(xs, host[:, 0].contiguous()).tolist(), torch.searchsorted(xs, host[:, 2].contiguous()).tolist()
-    for r0, r1, c0, c1 in zip(r0s, r1s, c0s, c1s):
+    rows = torch.searchsorted(ys, host[:, [1, 3]].contiguous()).tolist()
+    cols = torch.searchsorted(xs, host[:, [0, 2]].contiguous()).tolist()
+    for (r0, r1), (c0, c1) in zip(rows, cols):
         # the pixels whose centres lie in the box: the same rule as inside_any_box
         inside[r0:r1, c0:c1] = True
     return torch.where(inside, out, out.new_tensor(FILL_LOGIT))
