@@ -63,6 +63,7 @@ import torch
 from crackess.data.boxes import gt_box_prompts, jitter_boxes
 from crackess.data.datasets import open_dataset
 from crackess.errors import DataError
+from crackess.export.ort import check_providers
 from crackess.export.pipeline_graph import export_pipeline
 from crackess.pipeline.tiles import tile_prompts
 from crackess.segment import EdgeSAM
@@ -366,13 +367,11 @@ def ort_providers(name: str | None, dev: torch.device) -> list[str]:
     if name not in ORT_PROVIDERS:
         raise InputError(f"ort_provider must be one of {sorted(ORT_PROVIDERS)}, got {name!r}")
     wanted = ORT_PROVIDERS[name]
-    import onnxruntime as ort
-    have = ort.get_available_providers()
-    if wanted[0] not in have:
-        raise InputError(f"ort_provider {name!r} needs {wanted[0]}, which this onnxruntime build lacks "
-                         f"(it has {', '.join(have)}); install onnxruntime-gpu, pass ort_provider='cpu' "
-                         f"(--ort-provider cpu), or skip the graph rows (--skip ort)")
-    return wanted
+    try:
+        return check_providers(wanted)
+    except InputError as exc:
+        raise InputError(f"ort_provider {name!r} needs {wanted[0]}: {exc}; or pass ort_provider='cpu' "
+                         "(--ort-provider cpu), or skip the graph rows (--skip ort)") from None
 
 
 def device_skips(dev: torch.device, skip=()) -> dict[str, str]:

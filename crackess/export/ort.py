@@ -25,6 +25,22 @@ PIPELINE_INPUT = "image"
 PIPELINE_OUTPUTS = ("mask", "boxes", "scores", "num_boxes", "points", "point_labels", "point_rows")
 
 
+def check_providers(providers) -> list[str]:
+    """``providers`` as a list, if it is a non-empty list of execution providers this onnxruntime
+    build has; :class:`InputError` naming the missing ones otherwise. ONNX Runtime itself only
+    warns about a provider it lacks and runs on the CPU instead."""
+    import onnxruntime as ort
+
+    if isinstance(providers, str) or not providers or not all(isinstance(x, str) for x in providers):
+        raise InputError(f"providers must be a non-empty list of provider names, got {providers!r}")
+    have = ort.get_available_providers()
+    missing = [x for x in providers if x not in have]
+    if missing:
+        raise InputError(f"this onnxruntime build has no {', '.join(missing)} (it has {', '.join(have)}); "
+                         "for CUDA install onnxruntime-gpu")
+    return list(providers)
+
+
 class OrtPipeline:
     """A graph written by ``crackess export onnx`` (or :func:`~crackess.export.export_pipeline`).
 
@@ -53,13 +69,7 @@ class OrtPipeline:
         if not isinstance(mem_pattern, bool):
             raise InputError(f"mem_pattern must be True or False, got {mem_pattern!r}")
         if providers is not None:
-            # ONNX Runtime only warns about a provider it lacks and runs on the CPU instead
-            if isinstance(providers, str) or not providers or not all(isinstance(x, str) for x in providers):
-                raise InputError(f"providers must be a non-empty list of provider names, got {providers!r}")
-            missing = [x for x in providers if x not in ort.get_available_providers()]
-            if missing:
-                raise InputError(f"this onnxruntime build has no {', '.join(missing)} (it has "
-                                 f"{', '.join(ort.get_available_providers())}); for CUDA install onnxruntime-gpu")
+            check_providers(providers)
         p = Path(path)
         if not p.is_file():
             raise CheckpointError(f"ONNX graph not found: {p}")
@@ -140,4 +150,4 @@ class OrtPipeline:
                            timings, mm_per_px)
 
 
-__all__ = ["OrtPipeline", "PIPELINE_INPUT", "PIPELINE_OUTPUTS"]
+__all__ = ["OrtPipeline", "PIPELINE_INPUT", "PIPELINE_OUTPUTS", "check_providers"]
