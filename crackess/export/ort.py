@@ -29,7 +29,7 @@ def check_providers(providers) -> list[str]:
     """``providers`` as a list, if it is a non-empty list of execution providers this onnxruntime
     build has; :class:`InputError` naming the missing ones otherwise. ONNX Runtime itself only
     warns about a provider it lacks and runs on the CPU instead."""
-    import onnxruntime as ort
+    import onnxruntime as ort  # loaded on use, as in OrtPipeline: importing the runner stays cheap
 
     if isinstance(providers, str) or not providers or not all(isinstance(x, str) for x in providers):
         raise InputError(f"providers must be a non-empty list of provider names, got {providers!r}")
