@@ -336,7 +336,9 @@ class Pipeline:
         h, w = img.shape[:2]
         timings: dict[str, float] = {}
         dev = self.device
-        image = torch.from_numpy(np.array(img, dtype=np.float32)).permute(2, 0, 1)[None].to(dev)
+        # uint8 crosses to the device and becomes float there: a quarter of the bytes to a GPU,
+        # the same floats, and the same channels-last strides as a float HWC array
+        image = torch.from_numpy(np.ascontiguousarray(img)).to(dev).permute(2, 0, 1)[None].float()
         t = _clock(dev)
         if boxes is None:
             if self.detector is None:
