@@ -208,6 +208,13 @@ def main(argv=None) -> int:
                              f"**{g['chunked_over_one_batch_peak']:.2f}** | {c['median_s']:.2f} vs {o['median_s']:.2f} s, "
                              f"{c['peak_mib']:.0f} vs {o['peak_mib']:.0f} MiB, {c['graph_mb']:.0f} vs {o['graph_mb']:.0f} MB "
                              f"file; masks {'identical' if g['masks_equal'] else 'different'}; workers in turns |")
+            if "graph_parts" in sp:
+                gp = sp["graph_parts"]
+                parts = ", ".join(f"{k} {v['eager_over_ort']:.2f}x ({v['eager']['median_s']:.3f} vs "
+                                  f"{v['ort']['median_s']:.3f} s)" for k, v in gp["parts"].items())
+                lines.append(f"| the graph's parts alone, {gp['frame_hw'][0]}x{gp['frame_hw'][1]} batches: eager over "
+                             f"ONNX Runtime | **{gp['eager_over_ort']:.2f}** | {parts}; {gp['tiles']} tiles, "
+                             f"{gp['slices']} detector slices, random inputs; ONNX Runtime in a worker, turns |")
             if "ort_session" in sp and "second_call_on_over_off" in sp["ort_session"]:
                 o = sp["ort_session"]
                 on, off = o["on"], o["off"]

@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -69,28 +70,57 @@ for line in sys.stdin:
 """
 
 
-class OrtWorker:
-    """An :class:`~crackess.export.ort.OrtPipeline` on one frame in a process of its own, called
-    one frame at a time, so its calls can take turns with eager PyTorch calls in this process.
+_PART_WORKER = r"""
+import sys, time
+import numpy as np
+import onnxruntime as ort
+path, inputs_path, threads, turn, out_path = (sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]),
+                                              sys.argv[5])
+providers = sys.argv[6].split(",") if len(sys.argv) > 6 else ["CPUExecutionProvider"]
+opts = ort.SessionOptions()
+opts.intra_op_num_threads = threads
+opts.enable_mem_pattern = False
+opts.log_severity_level = 3
+session = ort.InferenceSession(path, opts, providers=providers)
+with np.load(inputs_path) as z:
+    arrays = [z[f"in{i}"] for i in range(len(z.files))]
+names = [i.name for i in session.get_inputs()]
+n = len(arrays[0])
+def call():
+    return [session.run(None, dict(zip(names, (a[i:i + turn] for a in arrays))))[0] for i in range(0, n, turn)]
+print("ready", flush=True)
+for line in sys.stdin:
+    cmd = line.strip()
+    if cmd == "run":
+        t = time.perf_counter()
+        call()
+        print(time.perf_counter() - t, flush=True)
+    elif cmd == "keep":
+        np.save(out_path, np.concatenate(call(), 0))
+        print("kept", flush=True)
+    else:
+        break
+"""
 
-    Turns make a slow spell of a shared host hit both sides alike (the same eager call read
-    2.3-4.2 s within minutes here); a separate process keeps the session from slowing the eager
-    calls (a live session in the same process once made them up to 2x slower) and the eager
-    side's memory out of the session's. The worker waits on a pipe between calls.
-    """
 
-    def __init__(self, graph: str | os.PathLike, frame: np.ndarray, threads: int, providers: list[str] | None = None):
+_W = TypeVar("_W", bound="_Worker")
+
+
+class _Worker:
+    """A script in a process of its own that answers one line per command on a pipe; the files it
+    reads and writes live in a temporary folder that :meth:`close` removes. Subclasses make the
+    folder (:meth:`_folder`), write their inputs there, then :meth:`_start` the script."""
+
+    def _folder(self) -> str:
         self.folder = tempfile.mkdtemp(prefix="crackess-ort-worker-")
-        self.frame_path = os.path.join(self.folder, "frame.npy")
-        self.out_path = os.path.join(self.folder, "result.npz")
         self.err_path = os.path.join(self.folder, "stderr.txt")
-        np.save(self.frame_path, np.ascontiguousarray(frame))
+        return self.folder
+
+    def _start(self, script: str, args: list[str]) -> None:
         # stderr to a file: a pipe nobody reads would stall the worker once onnxruntime's warnings fill it
         with open(self.err_path, "w") as err:
-            self.proc = subprocess.Popen([sys.executable, "-c", _WORKER, os.fspath(graph), self.frame_path,
-                                          str(threads), self.out_path, *([",".join(providers)] if providers else [])],
-                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                         stderr=err, text=True, env=child_env())
+            self.proc = subprocess.Popen([sys.executable, "-c", script, *args], stdin=subprocess.PIPE,
+                                         stdout=subprocess.PIPE, stderr=err, text=True, env=child_env())
         try:
             self._expect("ready")
         except RuntimeError:
@@ -118,9 +148,43 @@ class OrtWorker:
         self.proc.stdin.flush()
 
     def call(self) -> float:
-        """One call on the frame; its seconds, timed in the worker (no pipe time)."""
+        """One call; its seconds, timed in the worker (no pipe time)."""
         self._send("run")
         return float(self._line())
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self._send("quit")
+                self.proc.wait(timeout=30)
+            except (OSError, subprocess.TimeoutExpired):
+                self.proc.kill()
+                self.proc.wait()
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+    def __enter__(self: _W) -> _W:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class OrtWorker(_Worker):
+    """An :class:`~crackess.export.ort.OrtPipeline` on one frame in a process of its own, called
+    one frame at a time, so its calls can take turns with eager PyTorch calls in this process.
+
+    Turns make a slow spell of a shared host hit both sides alike (the same eager call read
+    2.3-4.2 s within minutes here); a separate process keeps the session from slowing the eager
+    calls (a live session in the same process once made them up to 2x slower) and the eager
+    side's memory out of the session's. The worker waits on a pipe between calls.
+    """
+
+    def __init__(self, graph: str | os.PathLike, frame: np.ndarray, threads: int, providers: list[str] | None = None):
+        folder = self._folder()
+        frame_path, self.out_path = os.path.join(folder, "frame.npy"), os.path.join(folder, "result.npz")
+        np.save(frame_path, np.ascontiguousarray(frame))
+        self._start(_WORKER, [os.fspath(graph), frame_path, str(threads), self.out_path,
+                              *([",".join(providers)] if providers else [])])
 
     def peak_mib(self) -> float:
         """The worker's peak resident memory so far (MiB): the session and its calls, nothing else."""
@@ -134,24 +198,28 @@ class OrtWorker:
         with np.load(self.out_path) as z:
             return z["mask"], z["boxes"]
 
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                self._send("quit")
-                self.proc.wait(timeout=30)
-            except (OSError, subprocess.TimeoutExpired):
-                self.proc.kill()
-                self.proc.wait()
-        for f in (self.frame_path, self.out_path, self.err_path):
-            if os.path.exists(f):
-                os.unlink(f)
-        os.rmdir(self.folder)
 
-    def __enter__(self) -> "OrtWorker":
-        return self
+class PartWorker(_Worker):
+    """One exported part (a plain ONNX graph with batched inputs ``in0``, ``in1``, ...) in a process
+    of its own: each call runs the saved inputs ``turn`` rows a session run, as the pipeline
+    graph's tile ``Loop`` does, and :meth:`result` returns the first output of every row."""
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __init__(self, graph: str | os.PathLike, inputs: list[np.ndarray], threads: int, turn: int,
+                 providers: list[str] | None = None):
+        if not inputs or turn < 1:
+            raise ValueError(f"a part needs inputs and turn >= 1, got {len(inputs)} inputs, turn {turn}")
+        folder = self._folder()
+        inputs_path, self.out_path = os.path.join(folder, "inputs.npz"), os.path.join(folder, "result.npy")
+        arrays: dict[str, Any] = {f"in{i}": np.ascontiguousarray(a) for i, a in enumerate(inputs)}
+        np.savez(inputs_path, **arrays)
+        self._start(_PART_WORKER, [os.fspath(graph), inputs_path, str(threads), str(turn), self.out_path,
+                                   *([",".join(providers)] if providers else [])])
+
+    def result(self) -> np.ndarray:
+        """The first output of one more call, all rows."""
+        self._send("keep")
+        self._expect("kept")
+        return np.load(self.out_path)
 
 
 def run(graph: str | os.PathLike, frame: np.ndarray, threads: int, pairs: int = 1, calls: int = 5) -> dict[str, Any]:
@@ -197,4 +265,4 @@ def table_lines(rep: dict) -> list[str]:
     return lines
 
 
-__all__ = ["OrtWorker", "run", "table_lines"]
+__all__ = ["OrtWorker", "PartWorker", "run", "table_lines"]

@@ -25,6 +25,10 @@
   batch (``tile_chunk=0``) against a few a turn in a Loop (the export default): time and each
   graph's peak memory, both graphs in worker processes taking turns (:mod:`.graph_chunks`);
   skipped with ``ort``;
+* ``graph_parts``: the detector, encoder, decoder and high-resolution head of the first of those
+  frames, each exported alone and run by ONNX Runtime against the same module eager, on the
+  batches that frame gives (:mod:`.graph_parts`): how the two runtimes' kernels compare on this
+  machine, without the rest of the graph; skipped with ``ort``;
 * ``ort_session``: the stitched frame's 0-point graph, its first calls and peak memory with
   ONNX Runtime's memory pattern on (its default) and off (what :class:`~crackess.export.ort.OrtPipeline` runs), in
   fresh subprocesses in turns (:mod:`.ort_session`); skipped with ``ort``;
@@ -73,7 +77,7 @@ from crackess.errors import InputError
 from crackess.pipeline.precision import bf16_support
 
 from .cmrm import run as cmrm_run
-from . import allocator, graph_chunks, memory, ort_session
+from . import allocator, graph_chunks, graph_parts, memory, ort_session
 from .common import (StealMeter, Timing, check_json_path, describe_machine, fmt_ms, set_threads, synchronize,
                      time_alternating, time_call)
 from .peers import unet_vgg16_runner
@@ -346,6 +350,17 @@ def _active_tiles(pipe, boxes, hw) -> int:
     return int(active.sum())
 
 
+def _graph_parts(models, frame: np.ndarray, cfg: dict, threads: int, dev: torch.device,
+                 providers: list[str] | None) -> dict:
+    """:mod:`.graph_parts` on the batches ``frame`` gives: its detector slices and the tiles its
+    boxes (found by the eager pipeline at 0 points) touch."""
+    pipe = make_pipeline(models, 0, initial_mask=False)
+    hw = frame.shape[:2]
+    tiles = max(1, _active_tiles(pipe, pipe(frame).boxes, hw))
+    slices = len(pipe.core.det_tile_grid(hw)) if pipe.core.det_tile > 0 else 1
+    return graph_parts.run(models, tiles, slices, cfg["ort_repeats"], cfg["ort_warmup"], threads, dev, providers)
+
+
 #: Rows that measure this process's CPU memory or allocator, or a CPU-only graph setting: on a GPU
 #: run they would time the host, not the device, so ``device="cuda"`` leaves them out (``skipped``).
 CPU_ONLY_ROWS: dict[str, str] = {
@@ -438,6 +453,10 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
             rows = [(name, graph_chunks.run(models, f, p, cfg["ort_repeats"], cfg["ort_warmup"], threads))
                     for name, f in _ort_frames(cfg, data_root, frame)]
             rep["graph_chunks"] = [{"frame": name, **r} for name, r in rows if r is not None]
+        if "graph_parts" not in skip:
+            name, f = _ort_frames(cfg, data_root, frame)[0]
+            rep["graph_parts"] = {"frame": name, "frame_hw": list(f.shape[:2]),
+                                  **_graph_parts(models, f, cfg, threads, dev, providers)}
     if "reference" not in skip:
         c = cmrm_run(quick=True, device=str(dev), threads=threads, data_root=data_root, progress=False)
         rep["tensor_cmrm_over_reference"] = {"ratio": c["tensor_speedup_vs_reference"], "batch": c["batch"],
@@ -579,6 +598,8 @@ def table(rep: dict) -> str:
                      f"{m['peak_mib']:.0f} MiB (models loaded: {m['after_load_mib']:.0f} MiB)")
     if "graph_chunks" in rep:
         lines.extend(graph_chunks.table_lines(rep["graph_chunks"]))
+    if "graph_parts" in rep:
+        lines.extend(graph_parts.table_lines(rep["graph_parts"]))
     if "ort_session" in rep:
         lines.extend(ort_session.table_lines(rep["ort_session"]))
     for key in ("allocator", "allocator_stitched"):

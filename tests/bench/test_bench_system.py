@@ -158,7 +158,7 @@ def test_speed_quick(tmp_path, data_dir, restore_threads):
 def test_speed_graph_rows_time_the_same_result_on_both_sides(tmp_path, data_dir, restore_threads):
     out = tmp_path / "ort.json"
     assert main(["bench", "speed", "--quick", "--random-weights", "--threads", "1", "--skip", "cmrm", "reference",
-                 "sam", "survey", "boxes", "memory", "allocator", "--data-root", str(data_dir), "--json",
+                 "sam", "survey", "boxes", "memory", "allocator", "graph_parts", "--data-root", str(data_dir), "--json",
                  str(out)]) == 0
     rep = _report(out)
     (o,) = rep["ort_over_eager_runs"]
@@ -190,6 +190,45 @@ def test_speed_graph_rows_time_the_same_result_on_both_sides(tmp_path, data_dir,
         assert g["chunked_over_one_batch_time"] == g["chunked"]["median_s"] / g["one_batch"]["median_s"]
         assert g["chunked_over_one_batch_peak"] == g["chunked"]["peak_mib"] / g["one_batch"]["peak_mib"]
         assert min(g["chunked"]["peak_mib"], g["one_batch"]["peak_mib"]) > 50
+
+
+def test_graph_parts_time_each_runtime_on_the_same_part(restore_threads):
+    """The graph_parts protocol on a small part: exported, run in a worker a few rows a turn, taking
+    turns with the eager calls, the outputs compared (the real parts' exports are tests/export's)."""
+    import torch
+
+    from benchmarks.harness import graph_parts
+
+    conv = torch.nn.Sequential(torch.nn.Conv2d(3, 8, 3, padding=1), torch.nn.ReLU()).eval()
+    x = torch.randn(5, 3, 24, 24)
+    (part,) = graph_parts.compare({"conv": conv}, {"conv": conv}, {"conv": (x,)}, {"conv": 2}, repeats=3, warmup=1,
+                                  threads=1, dev=torch.device("cpu")).values()
+    assert part["batch"] == 5 and part["ort_turn"] == 2          # three turns, the last one row
+    assert part["eager"]["repeats"] == part["ort"]["repeats"] == 3 and min(part["ort"]["samples_s"]) > 0
+    assert part["eager_over_ort"] == part["eager"]["median_s"] / part["ort"]["median_s"]
+    assert part["max_abs_diff"] < 1e-5 < part["max_abs_output"]
+    lines = graph_parts.table_lines({"tiles": 5, "slices": 1, "parts": {"conv": part}, "eager_s": 1.0, "ort_s": 0.5,
+                                     "eager_over_ort": 2.0})
+    assert "conv" in lines[1] and "2.00x" in lines[-1]
+
+
+def test_graph_parts_inputs_fit_the_pipelines_modules():
+    """Each part's random inputs have the shapes its module takes, the head's included, and the
+    eager side runs the head a few tiles a call as the pipeline does on a CPU."""
+    import torch
+
+    from benchmarks.harness import graph_parts
+    from benchmarks.harness.system import build_models, make_pipeline
+    from crackess.segment import HRMaskHead
+
+    pipe = make_pipeline(build_models(random_weights=True), 0, initial_mask=False, hr_head=HRMaskHead())
+    inputs, mods = graph_parts.part_inputs(pipe, 2, 3), graph_parts.part_modules(pipe)
+    assert set(inputs) == set(mods) == {"detector", "encoder", "decoder", "head"}
+    s = pipe.core.segmenter.img_size
+    for name, args in inputs.items():
+        out = graph_parts._eager_call(name, mods[name], args, torch.device("cpu"))()
+        assert out.shape[0] == (2 if name == "detector" else 3), name
+    assert out.shape == (3, 1, s, s)                              # the head: full-resolution logits
 
 
 def test_speed_targets_say_which_are_met():
