@@ -39,7 +39,7 @@ from crackess.segment.image_encoder import RepViTImageEncoder
 
 from .common import Timing, synchronize
 from .ort_session import PartWorker
-from .system import make_pipeline
+from .system import active_tiles, make_pipeline
 
 
 class _Encoder(nn.Module):
@@ -142,15 +142,18 @@ def compare(cpu_modules: dict[str, nn.Module], modules: dict[str, nn.Module], in
     return parts
 
 
-def run(models, tiles: int, slices: int, repeats: int, warmup: int, threads: int, dev: torch.device | None = None,
+def run(models, frame: np.ndarray, repeats: int, warmup: int, threads: int, dev: torch.device | None = None,
         providers: list[str] | None = None, chunk: int = TILE_CHUNK) -> dict:
-    """``{"parts": {name: {...}}, ...}``: per part the batch, both sides' :class:`Timing`, their ratio
-    (eager seconds over ONNX Runtime seconds: above 1, ONNX Runtime runs the part faster) and the
-    largest difference between their outputs; ``eager_over_ort`` of the parts together."""
+    """``{"parts": {name: {...}}, ...}`` on the batches ``frame`` gives: its detector slices and the
+    tiles its boxes (found by the eager pipeline at 0 points) touch. Per part the batch, both sides'
+    :class:`Timing`, their ratio (eager seconds over ONNX Runtime seconds: above 1, ONNX Runtime runs
+    the part faster) and the largest difference between their outputs; ``eager_over_ort`` of the
+    parts together."""
     dev = torch.device("cpu") if dev is None else dev
-    if tiles < 1 or slices < 1:
-        raise ValueError(f"tiles and slices must be >= 1, got {tiles}, {slices}")
     cpu_pipe = make_pipeline(models, 0, initial_mask=False)
+    hw = frame.shape[:2]
+    tiles = max(1, active_tiles(cpu_pipe, cpu_pipe(frame).boxes, hw))
+    slices = len(cpu_pipe.core.det_tile_grid(hw)) if cpu_pipe.core.det_tile > 0 else 1
     pipe = cpu_pipe if dev.type == "cpu" else make_pipeline(models, 0, initial_mask=False, device=dev)
     inputs = part_inputs(cpu_pipe, slices, tiles)
     # the detector's batch is outside the graph's tile loop: one call
@@ -158,8 +161,9 @@ def run(models, tiles: int, slices: int, repeats: int, warmup: int, threads: int
     parts = compare(part_modules(cpu_pipe), part_modules(pipe), inputs, turns, repeats, warmup, threads, dev, providers)
     total_e = sum(p["eager"]["median_s"] for p in parts.values())
     total_o = sum(p["ort"]["median_s"] for p in parts.values())
-    return {"tiles": tiles, "slices": slices, "tile_chunk": chunk, "eager_device": str(dev),
-            "ort_providers": providers or ["CPUExecutionProvider"], "head_chunk_eager": PipelineCore.HEAD_CHUNK_CPU,
+    return {"frame_hw": [int(hw[0]), int(hw[1])], "tiles": tiles, "slices": slices, "tile_chunk": chunk,
+            "eager_device": str(dev), "ort_providers": providers or ["CPUExecutionProvider"],
+            "head_chunk_eager": PipelineCore.HEAD_CHUNK_CPU,
             "protocol": "alternating, ONNX Runtime in a worker process, random inputs of a real frame's batch",
             "parts": parts, "eager_s": total_e, "ort_s": total_o, "eager_over_ort": total_e / total_o}
 

@@ -69,7 +69,6 @@ from crackess.data.datasets import open_dataset
 from crackess.errors import DataError
 from crackess.export.ort import check_providers
 from crackess.export.pipeline_graph import export_pipeline
-from crackess.pipeline.tiles import tile_prompts
 from crackess.segment import EdgeSAM
 
 from crackess._checks import check_device
@@ -81,7 +80,8 @@ from . import allocator, graph_chunks, graph_parts, memory, ort_session
 from .common import (StealMeter, Timing, check_json_path, describe_machine, fmt_ms, set_threads, synchronize,
                      time_alternating, time_call)
 from .peers import unet_vgg16_runner
-from .system import bar_chart_png, build_models, finish, make_pipeline, stitched_frame, survey_frames
+from .system import (active_tiles, bar_chart_png, build_models, finish, make_pipeline, stitched_frame,
+                     survey_frames)
 from .vit_b import SamViTB, sam_package_encoder
 
 FULL: dict[str, Any] = {"images": 8, "repeats": 3, "warmup": 1, "graph_hw": (2000, 3500), "box_counts": (1, 4, 16),
@@ -232,7 +232,7 @@ def _box_counts(models, frame, gt, counts, repeats, warmup, dev) -> dict:
             return pipe(frame, boxes=boxes[:k])
 
         out[str(k)] = time_call(call, dev, repeats, warmup).to_dict()
-        tiles[str(k)] = _active_tiles(pipe, boxes[:k], (h, w))
+        tiles[str(k)] = active_tiles(pipe, boxes[:k], (h, w))
     first, last = str(counts[0]), str(counts[-1])
     dt = out[last]["median_s"] - out[first]["median_s"]
     # one crack, many overlapping prompts (a detector's duplicates): the cost should follow the
@@ -243,10 +243,10 @@ def _box_counts(models, frame, gt, counts, repeats, warmup, dev) -> dict:
                           dev, repeats, warmup)
     one_t, jit_t = jt["1"].to_dict(), jt["jittered"].to_dict()
     jit = {"boxes": JITTER_BOXES, "one_box": one_t, "jittered": jit_t, "ratio": jit_t["median_s"] / one_t["median_s"],
-           "active_tiles": {"1": _active_tiles(pipe, one, (h, w)), "jittered": _active_tiles(pipe, jittered, (h, w))}}
+           "active_tiles": {"1": active_tiles(pipe, one, (h, w)), "jittered": active_tiles(pipe, jittered, (h, w))}}
     # the eager pipeline encodes only the tiles that hold part of a box, so its cost follows the
     # boxes' area: the time per extra tile says more than the time per extra box
-    return {"frame_hw": [h, w], "times": out, "active_tiles": tiles, "grid_tiles": _active_tiles(pipe, None, (h, w)),
+    return {"frame_hw": [h, w], "times": out, "active_tiles": tiles, "grid_tiles": active_tiles(pipe, None, (h, w)),
             "ratio": out[last]["median_s"] / out[first]["median_s"],
             "tile_ratio": tiles[last] / max(tiles[first], 1),
             "per_box_s": dt / max(counts[-1] - counts[0], 1),
@@ -337,28 +337,6 @@ def _survey_ratio(models, frames: list[np.ndarray], rounds: int, dev: torch.devi
         if dev.type == "cpu":   # the op split reads CPU self times; on a GPU they are launch costs
             out["bf16_gain_by_op"] = _bf16_gain_by_op(runners)
     return out
-
-
-def _active_tiles(pipe, boxes, hw) -> int:
-    """How many native-scale tiles the eager pipeline encodes for ``boxes`` (all of them: ``None``)."""
-    if pipe.core.seg_tile <= 0:
-        return 1
-    grid = torch.tensor(pipe.core.tile_grid(hw), dtype=torch.float32)
-    if boxes is None:
-        return len(grid)
-    _, active = tile_prompts(torch.as_tensor(np.asarray(boxes), dtype=torch.float32), grid)
-    return int(active.sum())
-
-
-def _graph_parts(models, frame: np.ndarray, cfg: dict, threads: int, dev: torch.device,
-                 providers: list[str] | None) -> dict:
-    """:mod:`.graph_parts` on the batches ``frame`` gives: its detector slices and the tiles its
-    boxes (found by the eager pipeline at 0 points) touch."""
-    pipe = make_pipeline(models, 0, initial_mask=False)
-    hw = frame.shape[:2]
-    tiles = max(1, _active_tiles(pipe, pipe(frame).boxes, hw))
-    slices = len(pipe.core.det_tile_grid(hw)) if pipe.core.det_tile > 0 else 1
-    return graph_parts.run(models, tiles, slices, cfg["ort_repeats"], cfg["ort_warmup"], threads, dev, providers)
 
 
 #: Rows that measure this process's CPU memory or allocator, or a CPU-only graph setting: on a GPU
@@ -455,8 +433,8 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
             rep["graph_chunks"] = [{"frame": name, **r} for name, r in rows if r is not None]
         if "graph_parts" not in skip:
             name, f = _ort_frames(cfg, data_root, frame)[0]
-            rep["graph_parts"] = {"frame": name, "frame_hw": list(f.shape[:2]),
-                                  **_graph_parts(models, f, cfg, threads, dev, providers)}
+            rep["graph_parts"] = {"frame": name, **graph_parts.run(models, f, cfg["ort_repeats"], cfg["ort_warmup"],
+                                                                   threads, dev, providers)}
     if "reference" not in skip:
         c = cmrm_run(quick=True, device=str(dev), threads=threads, data_root=data_root, progress=False)
         rep["tensor_cmrm_over_reference"] = {"ratio": c["tensor_speedup_vs_reference"], "batch": c["batch"],

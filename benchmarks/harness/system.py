@@ -19,6 +19,7 @@ from crackess.data.datasets import open_dataset
 from crackess.detect import YOLOv8
 from crackess.errors import InputError
 from crackess.pipeline.chain import Pipeline
+from crackess.pipeline.tiles import tile_prompts
 from crackess.refine.kernel_head import KernelHead
 from crackess.segment import EdgeSAM
 
@@ -49,6 +50,17 @@ def make_pipeline(models, points: int, **kw):
     kw.setdefault("hr_head", hr)
     kw.setdefault("det_tile", det_tile)
     return Pipeline(seg, det, head, points, det_imgsz=det_imgsz, **kw)
+
+
+def active_tiles(pipe, boxes, hw) -> int:
+    """How many native-scale tiles the eager pipeline encodes for ``boxes`` (all of them: ``None``)."""
+    if pipe.core.seg_tile <= 0:
+        return 1
+    grid = torch.tensor(pipe.core.tile_grid(hw), dtype=torch.float32)
+    if boxes is None:
+        return len(grid)
+    _, active = tile_prompts(torch.as_tensor(np.asarray(boxes), dtype=torch.float32), grid)
+    return int(active.sum())
 
 
 def survey_frames(count: int, data_root: str | os.PathLike | None = None,
@@ -153,4 +165,4 @@ def finish(args, rep: dict, table, plot) -> int:
     return 0
 
 
-__all__ = ["finish", "build_models", "make_pipeline", "stitched_frame", "bar_chart_png", "default_plot_path"]
+__all__ = ["finish", "build_models", "make_pipeline", "active_tiles", "stitched_frame", "bar_chart_png", "default_plot_path"]
