@@ -292,6 +292,41 @@ def _short_repr(v: Any, limit: int = 80) -> str:
     return r if len(r) <= limit else r[: limit - 3] + "..."
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and v == v
+
+
+#: Pipeline settings a model file may carry in its ``meta`` (``crackess weights pack`` writes them):
+#: the value chosen for these weights on validation data. Each module keeps its own keys when it
+#: loads (``YOLOv8.conf``, ``HRMaskHead.mask_threshold``, ...) and :class:`~crackess.Pipeline`
+#: reads them from there, whichever constructor built it.
+FILE_SETTINGS: dict[str, ConfigField] = {f.name: f for f in (
+    ConfigField("conf", lambda v: _is_number(v) and 0 < v < 1, "a number in (0, 1)"),
+    ConfigField("tile", int_in(32, 8192), "an integer in [32, 8192]"),
+    ConfigField("mask_threshold", lambda v: _is_number(v) and -20 < v < 20, "a logit in (-20, 20)"),
+    ConfigField("min_mask_score", lambda v: _is_number(v) and 0 <= v <= 1, "a number in [0, 1]"),
+)}
+
+
+def file_settings(meta: Any, keys: Iterable[str], *, source: str) -> dict[str, Any]:
+    """The pipeline settings ``keys`` (of :data:`FILE_SETTINGS`) that a crackess file's ``meta``
+    records (``None``: a file without one); a key it does not record is left out. A recorded value of the wrong kind is a
+    :class:`CheckpointError` naming the file and the key: it would otherwise be ignored silently,
+    and the pipeline would run other settings than the ones packed with the weights."""
+    if meta is None:
+        return {}
+    if not isinstance(meta, Mapping):
+        raise CheckpointError(f"{source}: meta must be a mapping, got {type(meta).__name__}")
+    out: dict[str, Any] = {}
+    for key in keys:
+        if key in meta and meta[key] is not None:
+            f = FILE_SETTINGS[key]
+            if not f.check(meta[key]):
+                raise CheckpointError(f"{source}: meta {key!r} must be {f.description}, got {_short_repr(meta[key])}")
+            out[key] = float(meta[key]) if key != "tile" else int(meta[key])
+    return out
+
+
 def file_config(obj: Any, *, arch: str, source: str) -> dict[str, Any]:
     """The ``config`` a loaded checkpoint records, after checking its ``arch``.
 
@@ -355,6 +390,7 @@ def load_module(
     model_name: str,
     hint: str = "",
     source: str | None = None,
+    settings: Iterable[str] = (),
 ) -> M:
     """Load one of crackess' modules from a checkpoint file or an already-read checkpoint object.
 
@@ -368,6 +404,9 @@ def load_module(
         overrides: values the caller passed, by config key; ``None`` means not given.
         model_name, hint: for :func:`load_state_dict_checked`'s error.
         source: names the file in errors (default: the path, or ``"state dict"``).
+
+        settings: the :data:`FILE_SETTINGS` keys this module keeps: each one the file's ``meta``
+            records becomes the module's attribute of that name (the constructor sets ``None``).
 
     Precedence: caller explicit (``overrides``) > the file's ``config`` > the module's default.
     Returns the module in eval mode with the file's weights, loaded strictly.
@@ -389,6 +428,9 @@ def load_module(
         raise CheckpointError(f"{src}: cannot build {model_name} from config {_short_repr(cfg, 200)}: "
                               f"{_first_line(str(exc))}") from None
     load_state_dict_checked(module, sd, model_name=model_name, hint=hint)
+    meta = obj.get("meta") if is_crackess_checkpoint(obj) else None
+    for key, value in file_settings(meta, settings, source=src).items():
+        setattr(module, key, value)
     return module.eval()
 
 
@@ -430,6 +472,8 @@ __all__ = [
     "ConfigSchema",
     "LoadReport",
     "file_config",
+    "file_settings",
+    "FILE_SETTINGS",
     "int_in",
     "int_seq",
     "is_bool",

@@ -23,6 +23,9 @@ Why these and not others:
   training sets lack: the straight, high-contrast edge of a lane line is the
   commonest false crack on road frames. Paint hides what it covers, so the
   mask is cleared under it.
+- **Joints** (:class:`SawCutJoints`) add the other false crack of survey frames:
+  the joint between two concrete slabs (or a saw cut), a thin dark groove
+  that runs dead straight across the road. A crack wanders; a joint does not.
 """
 
 from __future__ import annotations
@@ -325,6 +328,56 @@ class PaintedMarkings:
         return f"PaintedMarkings(p={self.p}, width={self.width}, max_bands={self.max_bands})"
 
 
+class SawCutJoints:
+    """Cut one or two straight, thin, dark grooves across the image (slab joints, saw cuts).
+
+    A groove is a straight line at a uniform random angle, ``width`` pixels wide (drawn from the
+    range), darker than the surface by a factor drawn from ``darkness``, with a softened edge and a
+    little wear along it. The mask is left as it is: a crack a joint crosses is still a crack. With
+    probability ``1 - p`` the sample is returned unchanged (the random draws are made either way).
+    """
+
+    def __init__(self, p: float = 0.3, width: tuple[float, float] = (2.0, 7.0),
+                 darkness: tuple[float, float] = (0.35, 0.7), max_joints: int = 2):
+        self.p = _check_prob("p", p)
+        lo, hi = float(width[0]), float(width[1])
+        if not 0 < lo <= hi <= 64:
+            raise InputError(f"width must be (lo, hi) pixels with 0 < lo <= hi <= 64, got {width!r}")
+        dlo, dhi = float(darkness[0]), float(darkness[1])
+        if not 0 < dlo <= dhi < 1:
+            raise InputError(f"darkness must be (lo, hi) with 0 < lo <= hi < 1, got {darkness!r}")
+        if max_joints < 1:
+            raise InputError(f"max_joints must be >= 1, got {max_joints!r}")
+        self.width, self.darkness, self.max_joints = (lo, hi), (dlo, dhi), int(max_joints)
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        _check_rng(rng)
+        go = rng.random() < self.p
+        n = int(rng.integers(1, self.max_joints + 1))
+        draws = [(rng.uniform(0, np.pi), rng.uniform(-0.45, 0.45), rng.uniform(*self.width),
+                  rng.uniform(*self.darkness), int(rng.integers(0, 2**31 - 1))) for _ in range(n)]
+        if not go:
+            return sample
+        h, w = sample.mask.shape
+        im = sample.image.astype(np.float32)
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        side = float(min(h, w))
+        for angle, offset, width, dark, seed in draws:
+            nx, ny = np.cos(angle), np.sin(angle)
+            d = (xx - w / 2) * nx + (yy - h / 2) * ny - offset * side
+            groove = np.clip(width / 2 + 0.5 - np.abs(d), 0, 1).astype(np.float32)
+            if not groove.any():
+                continue
+            soft = cv2.GaussianBlur(groove, (0, 0), sigmaX=0.7)
+            wear = np.random.default_rng(seed).uniform(0.75, 1.0, size=(h, w)).astype(np.float32)
+            im = im * (1 - (soft * wear * (1 - dark))[:, :, None])
+        out = np.ascontiguousarray(np.rint(np.clip(im, 0, 255)).astype(np.uint8))
+        return _replace(sample, out, sample.mask.copy())
+
+    def __repr__(self) -> str:
+        return f"SawCutJoints(p={self.p}, width={self.width}, darkness={self.darkness}, max_joints={self.max_joints})"
+
+
 def default_train_augment(size: int | tuple[int, int] | None = None, markings: float = 0.0) -> Compose:
     """Flips, 90 degree rotations, (when ``size`` is given) scale/crop to ``size``, painted
     markings with probability ``markings`` (0: none) and colour jitter."""
@@ -345,5 +398,6 @@ __all__ = [
     "RandomScaleCrop",
     "ColorJitter",
     "PaintedMarkings",
+    "SawCutJoints",
     "default_train_augment",
 ]

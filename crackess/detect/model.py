@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import CheckpointError, CheckpointMismatchError, InputError
-from ..checkpoints import load_state_dict_checked
+from ..checkpoints import file_settings, load_state_dict_checked
 from ..layers.common import conv_with, fold_bn, to_channels_last
 from .checkpoint import read_detector_file
 
@@ -317,6 +317,10 @@ class YOLOv8(nn.Module):
         self.imgsz = int(imgsz)
         #: where the weights came from; filled by :meth:`from_checkpoint`
         self.checkpoint_info: dict = {}
+        #: the confidence threshold and the sliced-detection tile (original pixels) recorded in a
+        #: crackess file (``crackess weights pack --conf --tile``), or ``None``
+        self.conf: float | None = None
+        self.tile: int | None = None
         ch = lambda c: scaled_channels(c, spec)  # noqa: E731
         rep = lambda n: scaled_repeats(n, spec)  # noqa: E731
         c = [ch(x) for x in (64, 128, 256, 512, 1024)]
@@ -444,6 +448,9 @@ class YOLOv8(nn.Module):
         except (RuntimeError, ValueError) as exc:
             raise CheckpointError(f"{name}: cannot load weights: {str(exc)[:200]}") from None
         model.checkpoint_info = f.info
+        if f.format == "crackess":
+            for key, value in file_settings(f.info.get("meta"), ("conf", "tile"), source=name).items():
+                setattr(model, key, value)
         return model.eval()
 
 

@@ -22,7 +22,8 @@ from ..metrics.measure import check_mm_per_px
 from ..pipeline.result import CrackResult, measure_mask
 
 PIPELINE_INPUT = "image"
-PIPELINE_OUTPUTS = ("mask", "boxes", "scores", "num_boxes", "points", "point_labels", "point_rows")
+PIPELINE_OUTPUTS = ("mask", "boxes", "scores", "num_boxes", "points", "point_labels", "point_rows", "mask_scores",
+                    "box_kept")
 
 
 def check_providers(providers) -> list[str]:
@@ -84,10 +85,10 @@ class OrtPipeline:
         inputs = self.session.get_inputs()
         outputs = [o.name for o in self.session.get_outputs()]
         if len(inputs) != 1 or inputs[0].name != PIPELINE_INPUT or tuple(outputs) != PIPELINE_OUTPUTS:
-            old = tuple(outputs) == PIPELINE_OUTPUTS[:-1]
+            old = tuple(outputs) in (PIPELINE_OUTPUTS[:-3], PIPELINE_OUTPUTS[:-2])
             raise CheckpointError(f"{p} is not a crackess pipeline graph: inputs {[i.name for i in inputs]}, "
                                   f"outputs {outputs}; expected ['image'] and {list(PIPELINE_OUTPUTS)}"
-                                  + ("; it was exported before point_rows existed: export it again" if old else ""))
+                                  + ("; it was exported by an earlier crackess: export it again" if old else ""))
         shape = inputs[0].shape
         if len(shape) != 4 or not all(isinstance(v, int) for v in shape[2:]):
             raise CheckpointError(f"{p}: the image input must have a static (1, 3, H, W) shape, got {shape}")
@@ -138,6 +139,13 @@ class OrtPipeline:
         n = int(out["num_boxes"][0])
         scale = np.array([sx, sy, sx, sy], np.float32)
         boxes = out["boxes"][:n].astype(np.float32) * scale
+        # the boxes whose masks the graph's mask-quality score kept, as an eager call reports them
+        kept = out["box_kept"][:n].astype(bool)
+        mask_scores = out["mask_scores"][:n].astype(np.float32)
+        scored = bool(n) and bool((mask_scores >= 0).all())
+        dropped = boxes[~kept]
+        boxes, det_scores = boxes[kept], out["scores"][:n][kept].astype(np.float32)
+        mask_scores = mask_scores[kept] if scored else np.zeros(0, np.float32)
         # the rows eager calls return: the boxes', or (native-scale tiles) the tiles that hold a box
         rows = out["point_rows"].astype(bool)
         labels = out["point_labels"][rows].astype(np.int64)
@@ -146,8 +154,8 @@ class OrtPipeline:
         t = time.perf_counter()
         cracks = measure_mask(mask, mm_per_px, min_area=self.min_crack_area, merge_gap=self.merge_gap)
         timings["measure"] = time.perf_counter() - t
-        return CrackResult(mask, mask.copy(), boxes, out["scores"][:n].astype(np.float32), points, labels, cracks,
-                           timings, mm_per_px)
+        return CrackResult(mask, mask.copy(), boxes, det_scores, points, labels, cracks, timings, mm_per_px,
+                           mask_scores, dropped)
 
 
 __all__ = ["OrtPipeline", "PIPELINE_INPUT", "PIPELINE_OUTPUTS", "check_providers"]

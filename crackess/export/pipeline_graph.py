@@ -14,6 +14,8 @@ name                      shape, dtype            meaning
 ``points``                (K, P, 2) float32       CMRM prompts, original pixels
 ``point_labels``          (K, P) int32            1 positive, 0 negative, -1 unused
 ``point_rows``            (K,) int32              1 on the rows an eager call returns
+``mask_scores``           (K,) float32            each box's mask-quality score, -1 when none ran
+``box_kept``              (K,) int32              1 on the valid boxes whose masks are kept
 ========================  ======================  ==========================================
 
 With native-scale tiles (``Pipeline(max_downscale=...)``, the default), the
@@ -81,7 +83,7 @@ class PipelineGraph(nn.Module):
     def forward(self, image: torch.Tensor):
         core = self.core
         boxes, scores, valid = core.detect(image)
-        segd = core.segment(image, boxes, valid if core.seg_tile > 0 else None)
+        segd = core.segment(image, boxes, valid if core.seg_tile > 0 else None, scores=scores)
         logits = core.paste(segd, self.hw, valid=valid)
         # shifted so that probability > 0.5 is exactly the eager rule logit > mask_threshold
         mask = torch.sigmoid(logits - self.threshold)[None, None]
@@ -89,7 +91,14 @@ class PipelineGraph(nn.Module):
         rows = segd.tile_valid if segd.tiled else valid       # points belong to tiles in tiled mode
         labels = torch.where(rows[:, None], segd.labels, torch.full_like(segd.labels, -1)).to(torch.int32)
         points = segd.points * rows[:, None, None].to(segd.points.dtype)
-        return mask, boxes, scores * valid.to(scores.dtype), num, points, labels, rows.to(torch.int32)
+        if segd.mask_scores is not None and segd.box_keep is not None:
+            mask_scores = torch.where(valid, segd.mask_scores, torch.full_like(segd.mask_scores, -1.0))
+            kept = valid & segd.box_keep
+        else:
+            mask_scores = torch.full_like(scores, -1.0)
+            kept = valid
+        return (mask, boxes, scores * valid.to(scores.dtype), num, points, labels, rows.to(torch.int32),
+                mask_scores, kept.to(torch.int32))
 
 
 @dataclass
@@ -252,7 +261,8 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
     # one a graph can hold), and the final mask only
     cfg = replace(pipeline.config, points=points, max_boxes=max_boxes, device="cpu", precision="fp32",
                   cmrm_engine="tensor", initial_mask=False)
-    pipe = Pipeline(pipeline.segmenter, pipeline.detector, pipeline.kernel_head, config=cfg, hr_head=pipeline.hr_head)
+    pipe = Pipeline(pipeline.segmenter, pipeline.detector, pipeline.kernel_head, config=cfg, hr_head=pipeline.hr_head,
+                    mask_score=pipeline.mask_score)
     pipe.core.dynamic_tiles = bool(dynamic_tiles)
     dynamic = bool(dynamic_tiles and pipe.core.seg_tile > 0)
     if cc_loop is None:

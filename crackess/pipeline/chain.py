@@ -29,7 +29,6 @@ import torch
 
 from .._checks import as_float_array, check_boxes, check_device
 from .._files import check_input_file
-from ..checkpoints import read_checkpoint
 from ..data.io import as_rgb_uint8
 from ..detect import YOLOv8, YOLOv8Postprocess
 from ..errors import CheckpointError, ImageError, InputError
@@ -40,14 +39,15 @@ from ..refine.kernel_head import KernelHead
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
 from ..segment.hr_head import HRMaskHead
-from .config import PipelineConfig
+from ..segment.mask_score import MaskScoreHead
+from .config import FILE_SETTING_DEFAULTS, PipelineConfig
 from .core import PipelineCore
 from .precision import check_precision
 from .result import Crack, CrackResult, measure_mask
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 SHIPPED = {"detector": "detector.pt", "segmenter": "segmenter.pt", "kernel_head": "kernel_head.pt",
-           "hr_head": "hr_head.pt"}
+           "hr_head": "hr_head.pt", "mask_score": "mask_score.pt"}
 
 
 def _clock(device: torch.device) -> float:
@@ -69,6 +69,8 @@ class Pipeline:
         hr_head: a :class:`~crackess.segment.HRMaskHead` that predicts each tile's mask at full
             tile resolution; without one, masks are the decoder's ``img_size / 4`` grid
             upsampled. Used with ``max_downscale`` only.
+        mask_score: a :class:`~crackess.segment.MaskScoreHead` that scores each detector box's
+            mask; boxes below ``min_mask_score`` are dropped. Used with ``max_downscale`` only.
         config, **settings: the settings, each a field of :class:`~crackess.PipelineConfig`,
             where every one is documented.
 
@@ -110,10 +112,11 @@ class Pipeline:
         max_pixels: int
         fuse_boxes: float
         neg_clearance: int
+        min_mask_score: float
 
     def __init__(self, segmenter: EdgeSAM, detector: YOLOv8 | None = None, kernel_head: KernelHead | None = None,
                  points: int | None = None, *, config: PipelineConfig | None = None, hr_head: HRMaskHead | None = None,
-                 **settings: Any):
+                 mask_score: MaskScoreHead | None = None, **settings: Any):
         if not isinstance(segmenter, EdgeSAM):
             raise InputError(f"segmenter must be an EdgeSAM, got {type(segmenter).__name__}")
         if config is not None and not isinstance(config, PipelineConfig):
@@ -125,6 +128,8 @@ class Pipeline:
         self._requested = cfg           # before the open choices are made: with_config starts from it
         if hr_head is not None and not isinstance(hr_head, HRMaskHead):
             raise InputError(f"hr_head must be an HRMaskHead, got {type(hr_head).__name__}")
+        if mask_score is not None and not isinstance(mask_score, MaskScoreHead):
+            raise InputError(f"mask_score must be a MaskScoreHead, got {type(mask_score).__name__}")
         self.device = check_device(cfg.device)
         check_precision(cfg.precision, self.device)
         # The caller's modules stay as they are (training mode, adapters, device, layout); the
@@ -134,6 +139,7 @@ class Pipeline:
         # frame). `with_` and the exporter rebuild pipelines from the caller's modules, on other
         # devices too: moving those in place would pull them from under every other pipeline.
         self.segmenter, self.hr_head, self.detector, self.kernel_head = segmenter, hr_head, detector, kernel_head
+        self.mask_score = mask_score
         infer = segmenter.inference_copy().to(self.device)
         hr_infer = to_channels_last(hr_head.fused().to(self.device)) if hr_head is not None else None
         head_infer = copy.deepcopy(kernel_head).to(self.device).eval() if kernel_head is not None else None
@@ -149,6 +155,15 @@ class Pipeline:
         if cfg.det_tile is None:
             tile = int(getattr(self.detector, "tile", 0) or imgsz) if self.detector is not None else 0
             cfg = replace(cfg, det_tile=tile)
+        # the settings left open take the value the model file recorded, else the default
+        recorded = {"conf": getattr(detector, "conf", None), "mask_threshold": getattr(hr_head, "mask_threshold", None),
+                    "min_mask_score": getattr(mask_score, "min_mask_score", None)}
+        chosen: dict[str, Any] = {k: (v if v is not None else FILE_SETTING_DEFAULTS[k])
+                                  for k, v in recorded.items() if getattr(cfg, k) is None}
+        cfg = replace(cfg, **chosen)
+        if cfg.min_mask_score and mask_score is None:
+            raise InputError(f"min_mask_score={cfg.min_mask_score} needs a mask-score head: pass mask_score= "
+                             "(crackess.segment.MaskScoreHead) or leave min_mask_score at 0")
         self._config = cfg
         self.refiner = CrackMaskRefiner(infer, points=cfg.points, kernel_head=head_infer,
                                         fixed_kernel=cfg.fixed_kernel, fallback=fallback,
@@ -156,6 +171,7 @@ class Pipeline:
                                         engine=cfg.cmrm_engine)
         if hr_infer is not None and hr_infer.point_prompt is not None:
             self.refiner.point_prompt = hr_infer.point_prompt
+        assert cfg.conf is not None and cfg.mask_threshold is not None and cfg.min_mask_score is not None
         post = YOLOv8Postprocess(cfg.conf, cfg.iou, cfg.max_boxes) if self.detector is not None else None
         md = cfg.max_downscale
         seg_tile = 0 if md is None else max(32, int(round(segmenter.img_size * md)))
@@ -168,10 +184,15 @@ class Pipeline:
             for m in (hr_infer, det_infer):
                 if m is not None:
                     m.to(torch.bfloat16)
+        score_infer = None
+        if mask_score is not None and seg_tile > 0:
+            score_infer = copy.deepcopy(mask_score).to(self.device).eval()
         self.core = PipelineCore(infer, self.refiner, det_infer, post, imgsz, det_tile=int(cfg.det_tile or 0),
                                  det_overlap=float(cfg.det_overlap), seg_tile=seg_tile, hr_head=hr_infer,
                                  precision=cfg.precision,
-                                 keep_initial=cfg.initial_mask, fuse_boxes=cfg.fuse_boxes)
+                                 keep_initial=cfg.initial_mask, fuse_boxes=cfg.fuse_boxes,
+                                 mask_score=score_infer, min_mask_score=float(cfg.min_mask_score),
+                                 mask_threshold=float(cfg.mask_threshold))
 
     # ------------------------------------------------------------------ settings
     @property
@@ -209,7 +230,7 @@ class Pipeline:
         """
         _check_setting_names(changes)
         return type(self)(self.segmenter, self.detector, self.kernel_head, config=replace(self._requested, **changes),
-                          hr_head=self.hr_head)
+                          hr_head=self.hr_head, mask_score=self.mask_score)
 
     @property
     def active_cmrm_engine(self) -> str:
@@ -221,10 +242,14 @@ class Pipeline:
     def from_checkpoints(cls, segmenter: str | os.PathLike, detector: str | os.PathLike | None = None,
                          kernel_head: str | os.PathLike | None = None, lora: str | os.PathLike | None = None,
                          points: int = 4, img_size: int | None = None, hr_head: str | os.PathLike | None = None,
-                         **kw) -> "Pipeline":
+                         mask_score: str | os.PathLike | None = None, **kw) -> "Pipeline":
         """Build from files: official ``edge_sam.pth`` or crackess segmenter files, a YOLOv8
-        ``best.pt`` (or state dict), an optional kernel head, ConvLoRA adapters and
-        high-resolution mask head (``hr_head.pt``)."""
+        ``best.pt`` (or state dict), an optional kernel head, ConvLoRA adapters,
+        high-resolution mask head (``hr_head.pt``) and mask-score head (``mask_score.pt``).
+
+        Settings the files record (``crackess weights pack``: the detector's ``conf`` and ``tile``,
+        the head's ``mask_threshold``, the score's ``min_mask_score``) apply unless ``kw`` sets
+        them, exactly as in :meth:`from_pretrained` and the constructor."""
         seg = EdgeSAM.from_checkpoint(segmenter, img_size=img_size)
         if lora is not None:
             load_lora_adapters(seg.image_encoder, lora)
@@ -235,6 +260,9 @@ class Pipeline:
         head = KernelHead.from_checkpoint(kernel_head) if kernel_head is not None else None
         if hr_head is not None:
             kw["hr_head"] = hr_head if isinstance(hr_head, HRMaskHead) else HRMaskHead.from_checkpoint(hr_head)
+        if mask_score is not None:
+            kw["mask_score"] = (mask_score if isinstance(mask_score, MaskScoreHead)
+                                else MaskScoreHead.from_checkpoint(mask_score))
         return cls(seg, det, head, points, **kw)
 
     @classmethod
@@ -244,7 +272,8 @@ class Pipeline:
                         **kw) -> "Pipeline":
         """The weights shipped in ``crackess/weights/`` (see its model card).
 
-        ``detector``, ``kernel_head`` (files) replace just that part of the shipped set; ``lora``
+        ``detector``, ``kernel_head`` (files) replace just that part of the shipped set (with the
+        settings that file records, not the shipped file's); ``lora``
         (an adapter file) is merged into the shipped segmenter, and ``img_size`` runs it at that
         input side. A path that does not exist is a :class:`~crackess.CheckpointError`.
         """
@@ -262,27 +291,11 @@ class Pipeline:
             raise CheckpointError(f"shipped weights not found in {folder}: {', '.join(missing)}. Train your own "
                                   "(docs/finetuning.md, docs/detector.md) and use Pipeline.from_checkpoints")
         head = paths["kernel_head"] if paths["kernel_head"].exists() else None
-        if detector is not None:
-            # another detector: its own thresholds, not the shipped detector's
-            kw.setdefault("conf", PipelineConfig.conf)
-            kw.setdefault("det_tile", None)
-        if "conf" not in kw or "det_tile" not in kw:
-            # the shipped detector carries the confidence threshold chosen for it on the val split, and
-            # the tile size at which its training images' scale is matched (sliced detection)
-            meta = read_checkpoint(paths["detector"]).get("meta", {})
-            conf, tile = meta.get("conf"), meta.get("tile")
-            if "conf" not in kw and isinstance(conf, float) and 0 < conf < 1:
-                kw["conf"] = conf
-            if "det_tile" not in kw and isinstance(tile, int) and not isinstance(tile, bool) and 32 <= tile <= 8192:
-                kw["det_tile"] = tile
-        if "hr_head" not in kw and paths["hr_head"].exists():
-            kw["hr_head"] = paths["hr_head"]
-        if "mask_threshold" not in kw and paths["hr_head"].exists():
-            # the logit threshold chosen for the shipped segmenter and head on validation frames
-
-            thr = read_checkpoint(paths["hr_head"]).get("meta", {}).get("mask_threshold")
-            if isinstance(thr, float) and -20 < thr < 20:
-                kw["mask_threshold"] = thr
+        # each file's own settings (the detector's conf and tile, the head's threshold, the score's
+        # cut) are kept by its module and applied by the constructor, as for any other files
+        for name in ("hr_head", "mask_score"):
+            if name not in kw and paths[name].exists():
+                kw[name] = paths[name]
         return cls.from_checkpoints(paths["segmenter"], paths["detector"], head, lora=lora, points=points,
                                     img_size=img_size, **kw)
 
@@ -337,8 +350,10 @@ class Pipeline:
         timings: dict[str, float] = {}
         dev = self.device
         # uint8 crosses to the device and becomes float there: a quarter of the bytes to a GPU,
-        # the same floats, and the same channels-last strides as a float HWC array
-        image = torch.from_numpy(np.ascontiguousarray(img)).to(dev).permute(2, 0, 1)[None].float()
+        # the same floats, and the same channels-last strides as a float HWC array. torch wraps
+        # only writable arrays without a warning; a read-only one (a decoded file, a broadcast
+        # view) is copied once
+        image = torch.from_numpy(np.require(img, requirements=["C", "W"])).to(dev).permute(2, 0, 1)[None].float()
         t = _clock(dev)
         if boxes is None:
             if self.detector is None:
@@ -369,10 +384,17 @@ class Pipeline:
                                np.zeros((0, p, 2), np.float32), np.zeros((0, p), np.int64), [], timings, mm_per_px)
 
         t = _clock(dev)
-        segd = self.core.segment(image, b)
+        segd = self.core.segment(image, b, scores=scores if boxes is None else None)
         timings["segment"] = _clock(dev) - t
+        mask_scores = np.zeros(0, np.float32)
+        dropped = np.zeros((0, 4), np.float32)
+        if segd.mask_scores is not None and segd.box_keep is not None:
+            keep = segd.box_keep
+            dropped = b[~keep].cpu().numpy().astype(np.float32)
+            b, scores = b[keep], scores[keep]
+            mask_scores = segd.mask_scores[keep].cpu().numpy().astype(np.float32)
         t = _clock(dev)
-        thr = self.config.mask_threshold
+        thr = float(self.core.mask_threshold)        # the config's, resolved when the pipeline was built
         refined = (self.core.paste(segd, (h, w)) > thr).cpu().numpy() if self.config.points else None
         if refined is not None and not self.core.keep_initial:
             initial = refined.copy()      # the mask before CMRM was not computed
@@ -387,7 +409,7 @@ class Pipeline:
         cracks = self._measure(mask, mm_per_px)
         timings["measure"] = _clock(dev) - t
         return CrackResult(mask, initial, b.cpu().numpy().astype(np.float32), scores.cpu().numpy().astype(np.float32),
-                           pts, labs, cracks, timings, mm_per_px)
+                           pts, labs, cracks, timings, mm_per_px, mask_scores, dropped)
 
     def _measure(self, mask: np.ndarray, mm_per_px) -> list[Crack]:
         return measure_mask(mask, mm_per_px, min_area=self.config.min_crack_area, merge_gap=self.config.merge_gap)

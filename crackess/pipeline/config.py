@@ -37,9 +37,12 @@ def _unit(name: str, v: Any) -> None:
 class PipelineConfig:
     """The settings of a :class:`~crackess.Pipeline`, every field checked when the record is made.
 
-    A bad value raises :class:`~crackess.InputError` naming the field. ``fallback=None`` and
-    ``det_tile=None`` mean "choose from the layout and the detector"; ``Pipeline.config`` holds
-    the values it chose. A pipeline never changes its config: ``pipe.with_config(**changes)``
+    A bad value raises :class:`~crackess.InputError` naming the field. ``None`` leaves a
+    choice open: ``fallback`` is chosen from the layout, and ``conf``, ``det_tile``,
+    ``mask_threshold`` and ``min_mask_score`` take the value the model file recorded for it
+    (``crackess weights pack``), else the default named below. The rule is the loaders' own: a
+    value the caller gives beats the file's, which beats the default. ``Pipeline.config`` holds
+    the values it chose, whichever constructor built the pipeline. A pipeline never changes its config: ``pipe.with_config(**changes)``
     returns one built from the changed record. Sizes are in original image pixels unless noted.
 
     Attributes:
@@ -47,7 +50,8 @@ class PipelineConfig:
             half positives).
         max_boxes: detector boxes kept per image (top scores), and the most boxes a call may
             pass: more caller boxes raise :class:`~crackess.InputError` (never cut silently).
-        conf: detector confidence threshold (0..1).
+        conf: detector confidence threshold (0..1); ``None``: the detector file's ``conf``,
+            else 0.25.
         iou: IoU threshold of the detector's non-maximum suppression (0..1).
         det_imgsz: the detector's letterbox input side; ``None``: the detector's own
             (``YOLOv8.imgsz``, 640 without one).
@@ -78,7 +82,12 @@ class PipelineConfig:
             default 0.2). More overlap puts more cracks whole inside some tile, at the cost of
             more tiles (``crackess bench variants --det-overlap`` measures both).
         mask_threshold: a pixel is crack where its logit is above this (0: probability 0.5,
-            SAM's rule). The shipped weights carry their own (``Pipeline.from_pretrained``).
+            SAM's rule); ``None``: the high-resolution head file's ``mask_threshold``, else 0.
+        min_mask_score: drop a detector box whose mask scores below this (0..1) on the
+            pipeline's mask-quality head (:class:`~crackess.segment.MaskScoreHead`: the predicted
+            Dice of the box's mask with the true cracks in it); its pixels outside every kept
+            box become background. 0: keep every box. ``None``: the head file's
+            ``min_mask_score``, else 0. Native-scale layout only; caller boxes are always kept.
         cmrm_engine: the code that extracts CMRM's points: ``"auto"`` (OpenCV on a CPU, the
             batched tensor code on CUDA; an exported graph always holds the tensor code),
             ``"tensor"`` or ``"opencv"``. Both give the same points (:mod:`crackess.refine.engines`).
@@ -105,7 +114,7 @@ class PipelineConfig:
 
     points: int = 4
     max_boxes: int = 32
-    conf: float = 0.25
+    conf: float | None = None
     iou: float = 0.7
     det_imgsz: int | None = None
     fixed_kernel: int = 5
@@ -117,18 +126,20 @@ class PipelineConfig:
     max_downscale: float | None = 1.0
     det_tile: int | None = None
     det_overlap: float = 0.2
-    mask_threshold: float = 0.0
+    mask_threshold: float | None = None
     cmrm_engine: str = "auto"
     precision: str = "fp32"
     initial_mask: bool = True
     max_pixels: int = MAX_PIXELS
     fuse_boxes: float = 0.5
     neg_clearance: int = 8
+    min_mask_score: float | None = None
 
     def __post_init__(self) -> None:
         check_point_variant(self.points)
         _int_in("max_boxes", self.max_boxes, 1, 4096)
-        _unit("conf", self.conf)
+        if self.conf is not None:
+            _unit("conf", self.conf)
         _unit("iou", self.iou)
         if self.det_imgsz is not None:
             _int_in("det_imgsz", self.det_imgsz, 32, 8192)
@@ -145,7 +156,10 @@ class PipelineConfig:
         ov = self.det_overlap
         if isinstance(ov, bool) or not isinstance(ov, (int, float)) or not 0.0 <= ov <= 0.75:
             raise InputError(f"det_overlap must be a number in [0, 0.75] (a share of det_tile), got {ov!r}")
-        check_mask_threshold(self.mask_threshold)
+        if self.mask_threshold is not None:
+            check_mask_threshold(self.mask_threshold)
+        if self.min_mask_score is not None:
+            _unit("min_mask_score (0: keep every box)", self.min_mask_score)
         check_engine(self.cmrm_engine)
         if not isinstance(self.precision, str) or self.precision not in PRECISIONS:
             raise InputError(f"precision must be one of {', '.join(repr(p) for p in PRECISIONS)}, "
@@ -161,4 +175,8 @@ class PipelineConfig:
         return tuple(f.name for f in fields(cls))
 
 
-__all__ = ["PipelineConfig", "FALLBACKS"]
+#: What an open (``None``) setting becomes when no model file records a value for it.
+FILE_SETTING_DEFAULTS = {"conf": 0.25, "mask_threshold": 0.0, "min_mask_score": 0.0}
+
+
+__all__ = ["PipelineConfig", "FALLBACKS", "FILE_SETTING_DEFAULTS"]

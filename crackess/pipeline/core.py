@@ -40,6 +40,7 @@ from ..refine.crops import (
 )
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
+from ..segment.mask_score import IMAGE_SUMS, MaskScoreHead, box_feature_sums, box_features, box_image_sums
 from ..segment.transforms import boxes_to_model_frame, model_input_hw, resize_longest_tensor
 from .precision import autocast
 from .tiles import (
@@ -74,6 +75,11 @@ class Segmented:
     ``S / 4``) before and after CMRM; ``rois`` then are the tiles, ``points``
     and ``labels`` are per tile, and ``box_rois``/``box_valid`` are the
     enlarged boxes outside which the frame is background.
+
+    ``mask_scores (K,)``: each detector box's mask-quality score (``None`` when none ran:
+    caller boxes, no score head); ``box_keep (K,)`` bool: the boxes whose masks are kept
+    (score at least ``min_mask_score``), ``None`` when every box is kept; ``box_features
+    (K, F)``: what the score read (:func:`~crackess.segment.mask_score.box_features`).
     """
 
     low_full: torch.Tensor
@@ -88,6 +94,9 @@ class Segmented:
     tile_final: torch.Tensor | None = None
     box_rois: torch.Tensor | None = None
     box_valid: torch.Tensor | None = None
+    mask_scores: torch.Tensor | None = None
+    box_keep: torch.Tensor | None = None
+    box_features: torch.Tensor | None = None
 
     @property
     def tiled(self) -> bool:
@@ -143,14 +152,24 @@ class PipelineCore(nn.Module):
         fuse_boxes: > 0 joins the detector's boxes whose intersection covers more than this share
             of the smaller one into their union box (:func:`~crackess.detect.box_ops.fuse_contained`:
             one box per crack out of overlapping slices); 0 keeps the NMS boxes.
+        mask_score, min_mask_score: the mask-quality head and its cut: native-scale segmentation
+            of detector boxes drops the boxes whose mask scores below the cut
+            (:mod:`crackess.segment.mask_score`); ``mask_threshold`` is the logit its mask
+            features count as crack.
     """
 
     def __init__(self, segmenter: EdgeSAM, refiner: CrackMaskRefiner, detector: nn.Module | None = None,
                  postprocess: YOLOv8Postprocess | None = None, det_imgsz: int = 640, det_tile: int = 0,
                  det_overlap: float = 0.2, seg_tile: int = 0, hr_head: nn.Module | None = None, tile_batch: int = 8,
                  precision: str = "fp32", dynamic_tiles: bool = True, keep_initial: bool = True,
-                 fuse_boxes: float = 0.0):
+                 fuse_boxes: float = 0.0, mask_score: MaskScoreHead | None = None, min_mask_score: float = 0.0,
+                 mask_threshold: float = 0.0):
         super().__init__()
+        self.mask_score = mask_score
+        self.min_mask_score = float(min_mask_score)
+        #: compute ``Segmented.box_features`` for detector boxes even without a score head (training)
+        self.collect_box_features = False
+        self.mask_threshold = float(mask_threshold)
         self.fuse_boxes = float(fuse_boxes)
         self.precision = precision
         self.keep_initial = bool(keep_initial)
@@ -230,16 +249,22 @@ class PipelineCore(nn.Module):
         boxes = torch.stack([x1.clamp(0, w), y1.clamp(0, h), x2.clamp(0, w), y2.clamp(0, h)], -1)
         return boxes * valid[:, None].to(boxes.dtype), scores[0], valid
 
-    def segment(self, image: torch.Tensor, boxes: torch.Tensor, valid: torch.Tensor | None = None) -> Segmented:
+    def segment(self, image: torch.Tensor, boxes: torch.Tensor, valid: torch.Tensor | None = None,
+                scores: torch.Tensor | None = None) -> Segmented:
         """Segment ``K`` boxes ``(K, 4)`` (original pixels) of ``image (1, 3, H, W)``, in the
-        core's ``precision`` (masks come back fp32 either way); see :meth:`_segment`."""
+        core's ``precision`` (masks come back fp32 either way); see :meth:`_segment`.
+
+        ``scores (K,)``: the detector's confidences, for detector boxes: with a mask-score head
+        and native-scale tiles their masks are scored and the low ones dropped
+        (``Segmented.box_keep``). Caller boxes (``None``) are all kept."""
         if self.precision == "fp32":
-            return self._segment(image, boxes, valid)
+            return self._segment(image, boxes, valid, scores)
         with autocast(self.precision, image.device):
-            segd = self._segment(image, boxes, valid)
+            segd = self._segment(image, boxes, valid, scores)
         return segd.float()
 
-    def _segment(self, image: torch.Tensor, boxes: torch.Tensor, valid: torch.Tensor | None = None) -> Segmented:
+    def _segment(self, image: torch.Tensor, boxes: torch.Tensor, valid: torch.Tensor | None = None,
+                 scores: torch.Tensor | None = None) -> Segmented:
         """Segment ``K`` boxes ``(K, 4)`` (original pixels) of ``image (1, 3, H, W)``.
 
         The full image goes through the encoder once and all boxes through
@@ -250,7 +275,7 @@ class PipelineCore(nn.Module):
         """
         if self.seg_tile > 0:
             # eager calls pass the valid rows only and skip empty tiles; the traced graph masks them
-            return self.segment_tiles(image, boxes, valid, active_only=valid is None)
+            return self.segment_tiles(image, boxes, valid, active_only=valid is None, scores=scores)
         seg = self.segmenter
         h, w = int(image.shape[-2]), int(image.shape[-1])
         s, low = seg.img_size, seg.img_size // 4
@@ -289,7 +314,7 @@ class PipelineCore(nn.Module):
         return frame_tiles(image_hw, self.seg_tile, max(self.seg_tile // 8, 1))
 
     def segment_tiles(self, image: torch.Tensor, boxes: torch.Tensor, box_valid: torch.Tensor | None = None,
-                      active_only: bool = True) -> Segmented:
+                      active_only: bool = True, scores: torch.Tensor | None = None) -> Segmented:
         """Native-scale segmentation: the frame is cut into a fixed grid of ``seg_tile`` tiles,
         each encoded at the segmenter's input size ``S`` (so no crack is shrunk by more than
         ``seg_tile / S``), and prompted with the bounding box of the boxes' parts inside it.
@@ -299,6 +324,9 @@ class PipelineCore(nn.Module):
         the tile again. With a high-resolution head, masks come back at ``S`` per tile
         (native pixels when ``seg_tile == S``). ``active_only`` (eager calls) encodes only
         tiles that hold part of a box; the exported graph encodes every tile and masks the rest.
+        With ``scores`` (detector boxes) and a mask-score head, each box's mask is scored from
+        what its tiles computed (:mod:`crackess.segment.mask_score`) and ``box_keep`` holds the
+        boxes at or above ``min_mask_score``.
         """
         seg = self.segmenter
         h, w = int(image.shape[-2]), int(image.shape[-1])
@@ -316,6 +344,8 @@ class PipelineCore(nn.Module):
         n = tiles.shape[0]
         nh, nw = model_input_hw(h, w, s)
         res = s if self.hr_head is not None else low
+        wants = self.mask_score is not None or self.collect_box_features
+        score_boxes = boxes if (scores is not None and wants) else None
         if n == 0:
             z = image.new_zeros(0, 1, res, res)
             return Segmented(image.new_zeros(0, 1, low, low), None, tiles, boxes.new_zeros(0, p, 2),
@@ -341,26 +371,49 @@ class PipelineCore(nn.Module):
             # the markers let an exported graph run these tiles a few at a time (export.chunk_loop)
             picked = chunk_inputs(tiles[idx], prompts[idx], *([] if grid_crops is None else [grid_crops[idx]]))
             sub = chunk_outputs(*self._tiles_forward(image, picked[0], picked[1], full_map, (nh, nw), (h, w),
-                                                     picked[2] if len(picked) > 2 else None))
-            fills = (FILL_LOGIT, FILL_LOGIT, FILL_LOGIT, FILL_LOGIT, 0.0, -1)
-            low_full, final_low, initial, final, pts, labels = (rows_back(t, pick, slot, f)
-                                                                 for t, f in zip(sub, fills))
+                                                     picked[2] if len(picked) > 2 else None, score_boxes))
+            fills = (FILL_LOGIT, FILL_LOGIT, FILL_LOGIT, FILL_LOGIT, 0.0, -1, 0.0)
+            low_full, final_low, initial, final, pts, labels, sums = (rows_back(t, pick, slot, f)
+                                                                       for t, f in zip(sub, fills))
+            feats, mask_scores, keep = self._score_boxes(sums, active, boxes, scores)
             return Segmented(low_full, final_low if p > 0 else None, tiles, pts, labels, (nh, nw), tiles, active,
-                             initial, final, box_rois, box_valid)
+                             initial, final, box_rois, box_valid, mask_scores, keep, feats)
         # Eager calls bound memory by running tiles in chunks (a 3500 x 2000 frame has up to 144
         # tiles, and the head's full-resolution features of all of them at once take gigabytes);
         # a static graph runs them as one batch.
         step = self.tile_batch if active_only else n
         parts = [self._tiles_forward(image, tiles[i:i + step], prompts[i:i + step], full_map, (nh, nw), (h, w),
-                                     crop_tile_grid(image, grid[i:i + step], s) if native else None)
+                                     crop_tile_grid(image, grid[i:i + step], s) if native else None, score_boxes)
                  for i in range(0, n, step)]
-        low_full, final_low, initial, final, pts, labels = (torch.cat(t, 0) for t in zip(*parts))
+        low_full, final_low, initial, final, pts, labels, sums = (torch.cat(t, 0) for t in zip(*parts))
+        feats, mask_scores, keep = self._score_boxes(sums, active, boxes, scores)
         return Segmented(low_full, final_low if p > 0 else None, tiles, pts, labels, (nh, nw), tiles, active,
-                         initial, final, box_rois, box_valid)
+                         initial, final, box_rois, box_valid, mask_scores, keep, feats)
 
-    def _tiles_forward(self, image, tiles, prompts, full_map, input_hw, image_hw, crops=None):
-        """One batch of tiles: ``(M, refined low-res, initial, final, points, labels)``.
-        ``crops``: the tiles' image crops when the caller cut them already (native scale)."""
+    def _score_boxes(self, sums: torch.Tensor, tile_valid: torch.Tensor, boxes: torch.Tensor,
+                     scores: torch.Tensor | None) -> tuple[torch.Tensor | None, torch.Tensor | None,
+                                                           torch.Tensor | None]:
+        """``(features (K, F), mask_scores (K,), keep (K,) bool)`` from the tiles' feature sums
+        ``(n, K, F')``; ``None`` for what was not computed (no detector scores, no score head)."""
+        head = self.mask_score
+        if scores is None or sums.shape[-1] == 0:
+            return None, None, None
+        s = self.segmenter.img_size
+        total = (sums * tile_valid[:, None, None].to(sums.dtype)).sum(0)              # (K, F)
+        c = total.shape[-1] - IMAGE_SUMS
+        tile_px = float(self.seg_tile)
+        feats = box_features(total[:, :c], scores.float(), boxes.float(), tile_px, tile_px / (s // 4),
+                             total[:, c:], tile_px / s)
+        if head is None:
+            return feats, None, None
+        ms = head.score(feats)
+        return feats, ms, ms >= self.min_mask_score
+
+    def _tiles_forward(self, image, tiles, prompts, full_map, input_hw, image_hw, crops=None, score_boxes=None):
+        """One batch of tiles: ``(M, refined low-res, initial, final, points, labels, sums)``.
+        ``crops``: the tiles' image crops when the caller cut them already (native scale);
+        ``score_boxes (K, 4)``: the boxes whose mask-score features ``sums (n, K, F)`` to compute
+        (``(n, 0, 0)`` without)."""
         seg, p = self.segmenter, self.points
         s, low = seg.img_size, seg.img_size // 4
         nw, w = input_hw[1], image_hw[1]
@@ -390,7 +443,15 @@ class PipelineCore(nn.Module):
                 initial = final = self._head(x, early, [final_low if p > 0 else m2])[0]
         else:
             initial, final = m2, final_low
-        return low_full, final_low, initial, final, pts, labels
+        if score_boxes is None:
+            sums = m2.new_zeros(n, 0, 0)
+        else:
+            # what the score reads: the box-prompted M' and the final mask, before any box is dropped
+            thr = self.mask_threshold
+            grey = crops.float().mean(1) / 255.0
+            sums = torch.cat([box_feature_sums(emb, m2, score_boxes, tiles, s, thr),
+                              box_image_sums(grey, final, score_boxes, tiles, s, thr)], -1)
+        return low_full, final_low, initial, final, pts, labels, sums
 
     # Tiles per high-resolution head call on a CPU. The head is a few 16-channel convolutions at
     # full crop resolution, bound by memory traffic: two tiles' activations stay in the cache, eight
@@ -429,8 +490,13 @@ class PipelineCore(nn.Module):
         if maps is None or segd.tiles is None or segd.box_rois is None or segd.tile_valid is None:
             raise InputError("paste_tiles needs a tiled segmentation (PipelineCore.segment_tiles)")
         tracing = torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
+        keep = segd.box_keep
         if not tracing and segd.box_valid is None:
-            return paste_tiles_windowed(maps, segd.tiles, self.segmenter.img_size, image_hw, segd.box_rois)
+            rois = segd.box_rois if keep is None else segd.box_rois[keep]
+            return paste_tiles_windowed(maps, segd.tiles, self.segmenter.img_size, image_hw, rois)
+        box_valid = segd.box_valid
+        if keep is not None:
+            box_valid = keep if box_valid is None else box_valid & keep
         out = None
         if self.seg_tile > 0:
             grid = self.tile_grid(image_hw)
@@ -442,7 +508,7 @@ class PipelineCore(nn.Module):
         if out is None:
             out = paste_crops_max(maps, segd.tiles, self.segmenter.img_size, image_hw, segd.tile_valid,
                                   fill=FILL_LOGIT)
-        inside = inside_any_box(segd.box_rois, image_hw, segd.box_valid)
+        inside = inside_any_box(segd.box_rois, image_hw, box_valid)
         return torch.where(inside, out, out.new_tensor(FILL_LOGIT))
 
     def paste(self, segd: Segmented, image_hw: tuple[int, int], valid: torch.Tensor | None = None,

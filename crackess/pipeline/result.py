@@ -52,6 +52,10 @@ class CrackResult:
             positive, 0 negative, -1 unused slot.
         cracks: measured crack instances.
         timings: seconds per stage.
+        mask_scores: ``(K,)`` float32, each kept box's mask-quality score (empty when no score
+            ran: caller boxes, or a pipeline without a mask-score head).
+        dropped_boxes: ``(D, 4)`` float32 XYXY, the detector boxes whose masks scored below
+            ``min_mask_score`` and were dropped (``boxes`` holds the kept ones).
     """
 
     mask: np.ndarray
@@ -63,6 +67,8 @@ class CrackResult:
     cracks: list[Crack] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     mm_per_px: float | None = None
+    mask_scores: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    dropped_boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.float32))
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -103,6 +109,8 @@ class CrackResult:
             "mm_per_px": self.mm_per_px,
             "boxes": self.boxes.round(2).tolist(),
             "scores": [round(float(s), 4) for s in self.scores],
+            "mask_scores": [round(float(s), 4) for s in self.mask_scores],
+            "dropped_boxes": self.dropped_boxes.round(2).tolist(),
             "points": self.points.round(2).tolist(),
             "point_labels": self.point_labels.tolist(),
             "cracks": [c.to_dict() for c in self.cracks],

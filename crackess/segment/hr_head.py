@@ -158,6 +158,8 @@ class HRMaskHead(nn.Module):
         if early_channels < 1 or width < 1:
             raise InputError(f"early_channels and width must be >= 1, got {early_channels}, {width}")
         self.early_channels, self.width = int(early_channels), int(width)
+        #: the logit threshold recorded in the file (chosen for these weights), or ``None``
+        self.mask_threshold: float | None = None
         self.image_branch = nn.Sequential(_cbr(3, width), _cbr(width, width))
         self.early_proj = nn.Sequential(nn.Conv2d(early_channels, width, 1, bias=False), nn.BatchNorm2d(width),
                                         nn.ReLU(inplace=True))
@@ -228,6 +230,9 @@ class HRMaskHead(nn.Module):
         if self.is_fused:
             raise CheckpointError("cannot save a fused HRMaskHead: its keys no longer match hr_head.pt files; "
                                   "save the head it was made from")
+        meta = dict(meta or {})
+        if self.mask_threshold is not None:
+            meta.setdefault("mask_threshold", float(self.mask_threshold))
         atomic_save(make_checkpoint(ARCH, self.state_dict(), self.config(), meta, half=half), path)
 
     #: The ``config`` keys a crackess hr_head.pt may record (:meth:`config`). Each one sets weight
@@ -254,7 +259,7 @@ class HRMaskHead(nn.Module):
     def from_state_dict(cls, obj: Any, source: str | None = None) -> "HRMaskHead":
         """:meth:`from_checkpoint` for what ``read_checkpoint`` returned (or a path)."""
         return load_module(obj, arch=ARCH, schema=cls.CONFIG_SCHEMA, build=lambda cfg: cls(**cfg),
-                           model_name="HRMaskHead", source=source,
+                           model_name="HRMaskHead", source=source, settings=("mask_threshold",),
                            hint="Expected a crackess hr_head.pt (crackess train segmenter --hr-head).")
 
 

@@ -13,6 +13,7 @@ from crackess.export import export_pipeline
 from crackess.export.ort import OrtPipeline
 from crackess.pipeline import Pipeline
 from crackess.segment import HRMaskHead
+from crackess.segment.mask_score import MaskScoreHead
 
 from ..threads import single_thread
 
@@ -30,12 +31,17 @@ def tiled(tmp_path_factory, data_dir):
             for p in list(head.out.parameters()) + list(head.point_prompt.net[-1].parameters()):
                 p.normal_(0, 0.05)
         # 128 px tiles (max_downscale 0.5) on a 160 x 224 frame: a 2 x 2 tile grid; 96 px detector tiles
+        score = MaskScoreHead().eval()        # random weights: the graph must reproduce its cut exactly
         pipe = Pipeline(base.segmenter, base.detector, base.kernel_head, points=4, max_boxes=6, conf=base.conf,
                         det_imgsz=base.core.det_imgsz, det_tile=96, max_downscale=0.5, hr_head=head,
-                        mask_threshold=0.7)
+                        mask_threshold=0.7, mask_score=score)
         stem = (data_dir / "uav_crack_kaggle" / "splits" / "val.txt").read_text().split()[0]
         img = cv2.resize(read_image(data_dir / "uav_crack_kaggle" / "images" / f"{stem}.jpg"), (W, H),
                          interpolation=cv2.INTER_AREA)
+        # a cut between the image's box scores: some boxes are kept and some dropped
+        ms = np.sort(pipe(img).mask_scores)
+        assert len(ms) >= 2 and ms[0] < ms[-1], ms
+        pipe = pipe.with_config(min_mask_score=float((ms[0] + ms[1]) / 2))
         folder = tmp_path_factory.mktemp("tiled")
         # three tiles a turn: the 2 x 2 grid's four tiles take two turns, the second filled with copies
         report = export_pipeline(pipe, folder / "tiled.onnx", H, W, tile_chunk=3)
@@ -80,7 +86,7 @@ def _eager_probability(pipe, img):
     x = torch.from_numpy(img.astype(np.float32)).permute(2, 0, 1)[None]
     with torch.no_grad():
         boxes, scores, valid = pipe.core.detect(x)
-        segd = pipe.core.segment(x, boxes[valid])
+        segd = pipe.core.segment(x, boxes[valid], scores=scores[valid])
         # the graph's probability is shifted so that > 0.5 means logit > mask_threshold
         prob = torch.sigmoid(pipe.core.paste(segd, (H, W)) - pipe.mask_threshold).numpy()
         return prob, boxes[valid].numpy(), segd
@@ -108,6 +114,13 @@ def test_graph_matches_eager_tile_for_tile(tiled, tiles):
     # the runner returns the rows of the tiles that hold a box, point for point as eager code does
     ref = pipe(img)
     res = OrtPipeline(path)(img)
+    # the mask-quality score: the same scores, the same boxes kept and dropped
+    assert segd.mask_scores is not None and 0 < int(segd.box_keep.sum()) < n
+    np.testing.assert_allclose(raw["mask_scores"][:n], segd.mask_scores.numpy(), atol=1e-4)
+    assert np.array_equal(raw["box_kept"][:n].astype(bool), segd.box_keep.numpy())
+    assert np.array_equal(res.boxes, ref.boxes) or np.abs(res.boxes - ref.boxes).max() < 1e-2
+    assert len(res.dropped_boxes) == len(ref.dropped_boxes) > 0
+    np.testing.assert_allclose(res.mask_scores, ref.mask_scores, atol=1e-4)
     assert res.point_labels.shape == ref.point_labels.shape and (ref.point_labels >= 0).sum() > 0
     assert np.array_equal(res.point_labels, ref.point_labels)
     assert np.abs(res.points - ref.points).max() < 0.5

@@ -11,6 +11,7 @@ import torch
 from crackess import ImageError, InputError, Pipeline, PipelineConfig
 from crackess.detect import YOLOv8
 from crackess.segment import EdgeSAM
+from crackess.segment.mask_score import MaskScoreHead
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +25,7 @@ def seg():
     ("paste_chunk", 0), ("min_crack_area", -1), ("merge_gap", 2.5), ("fallback", "nearest"),
     ("max_downscale", 0.1), ("det_tile", -4), ("det_overlap", 0.9), ("det_overlap", True),
     ("mask_threshold", 50.0), ("cmrm_engine", "cuda"),
-    ("initial_mask", "yes"), ("max_boxes", True),
+    ("initial_mask", "yes"), ("max_boxes", True), ("min_mask_score", 1.5), ("min_mask_score", True),
 ])
 def test_every_field_is_checked_with_its_name(field, value):
     with pytest.raises(InputError, match=field.split("_")[0]):
@@ -64,7 +65,7 @@ def test_unknown_settings_and_wrong_config_types_are_refused(seg):
 def det_pipe(seg):
     torch.manual_seed(0)
     det = YOLOv8("n", nc=1, names={0: "crack"}).eval()
-    return Pipeline(seg, det, None, 4, det_imgsz=64, max_downscale=None)
+    return Pipeline(seg, det, None, 4, det_imgsz=64, max_downscale=None, mask_score=MaskScoreHead())
 
 
 def _run(pipe, size=64, boxes=None):
@@ -107,6 +108,7 @@ EFFECTS = {
     "max_pixels": (100, lambda p: _refused(p, lambda: _run(p))),
     "fuse_boxes": (0.0, lambda p: p.core.fuse_boxes),
     "neg_clearance": (0, lambda p: p.refiner.neg_clearance),
+    "min_mask_score": (0.4, lambda p: p.core.min_mask_score),
 }
 
 
