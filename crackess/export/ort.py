@@ -118,7 +118,7 @@ class OrtPipeline:
             if not image:
                 raise ImageError("empty image list")
             return [self(im, mm_per_px) for im in image]
-        check_mm_per_px(mm_per_px)
+        mm_per_px = check_mm_per_px(mm_per_px)      # numpy scalars become a plain float
         img = as_rgb_uint8(image)
         h0, w0 = img.shape[:2]
         sx, sy = 1.0, 1.0

@@ -16,7 +16,9 @@ The chain for one image (paper Section III-A):
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import functools
 import os
 import time
 import warnings
@@ -48,6 +50,38 @@ from .result import Crack, CrackResult, measure_mask
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 SHIPPED = {"detector": "detector.pt", "segmenter": "segmenter.pt", "kernel_head": "kernel_head.pt",
            "hr_head": "hr_head.pt", "mask_score": "mask_score.pt"}
+REQUIRED = ("detector", "segmenter", "hr_head")
+
+
+@contextlib.contextmanager
+def own_torch_defaults():
+    """Run the pipeline's own code under its own torch defaults, whatever the caller set.
+
+    ``torch.set_default_dtype(torch.float64)`` would build float64 modules that refuse float32
+    inputs, ``torch.set_default_device("meta")`` (or ``"cuda"`` in a notebook) would put every
+    tensor the pipeline makes on another device, and a caller's ``torch.autocast`` would change the
+    arithmetic that ``config.precision`` says is fp32. Inside: float32, the CPU, no autocast (the
+    pipeline enters its own where ``precision="bf16"``); the caller's settings come back after.
+    """
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float32)
+    try:
+        with torch.device("cpu"), torch.autocast("cpu", enabled=False), _no_cuda_autocast():
+            yield
+    finally:
+        torch.set_default_dtype(old)
+
+
+def _no_cuda_autocast():
+    return torch.autocast("cuda", enabled=False) if torch.cuda.is_available() else contextlib.nullcontext()
+
+
+def _with_own_defaults(fn):
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        with own_torch_defaults():
+            return fn(*args, **kwargs)
+    return run
 
 
 def _clock(device: torch.device) -> float:
@@ -114,6 +148,7 @@ class Pipeline:
         neg_clearance: int
         min_mask_score: float
 
+    @_with_own_defaults
     def __init__(self, segmenter: EdgeSAM, detector: YOLOv8 | None = None, kernel_head: KernelHead | None = None,
                  points: int | None = None, *, config: PipelineConfig | None = None, hr_head: HRMaskHead | None = None,
                  mask_score: MaskScoreHead | None = None, **settings: Any):
@@ -239,6 +274,7 @@ class Pipeline:
 
     # ------------------------------------------------------------------ construction
     @classmethod
+    @_with_own_defaults
     def from_checkpoints(cls, segmenter: str | os.PathLike, detector: str | os.PathLike | None = None,
                          kernel_head: str | os.PathLike | None = None, lora: str | os.PathLike | None = None,
                          points: int = 4, img_size: int | None = None, hr_head: str | os.PathLike | None = None,
@@ -286,10 +322,14 @@ class Pipeline:
             paths["detector"] = Path(detector)
         if kernel_head is not None:
             paths["kernel_head"] = Path(kernel_head)
-        missing = [str(p.name) for k, p in paths.items() if k in ("detector", "segmenter") and not p.exists()]
+        # a packed folder holds the detector, the segmenter and the head its mask threshold belongs to;
+        # without the head the masks would silently be another model's (the kernel head and the mask
+        # score are optional: without them CMRM uses a fixed kernel and every box is kept)
+        missing = [str(p.name) for k, p in paths.items() if k in REQUIRED and not p.exists()]
         if missing:
-            raise CheckpointError(f"shipped weights not found in {folder}: {', '.join(missing)}. Train your own "
-                                  "(docs/finetuning.md, docs/detector.md) and use Pipeline.from_checkpoints")
+            raise CheckpointError(f"weights not found in {folder}: {', '.join(missing)}. A weights folder holds "
+                                  f"{', '.join(SHIPPED[k] for k in REQUIRED)} (crackess weights pack); train your "
+                                  "own (docs/finetuning.md, docs/detector.md) or use Pipeline.from_checkpoints")
         head = paths["kernel_head"] if paths["kernel_head"].exists() else None
         # each file's own settings (the detector's conf and tile, the head's threshold, the score's
         # cut) are kept by its module and applied by the constructor, as for any other files
@@ -300,6 +340,7 @@ class Pipeline:
                                     img_size=img_size, **kw)
 
     # ------------------------------------------------------------------ calling
+    @_with_own_defaults
     def __call__(self, image, boxes=None, mm_per_px: float | None = None):
         """Run on one image or a batch.
 
@@ -309,7 +350,8 @@ class Pipeline:
         a single image (a list of them for a batch); they replace the
         detector. Returns a :class:`CrackResult`, or a list for batch input.
         """
-        check_mm_per_px(mm_per_px)              # before any work: a bad scale must not cost a run
+        # before any work: a bad scale must not cost a run; numpy scalars become a plain float
+        mm_per_px = check_mm_per_px(mm_per_px)
         images, single = self._split(image)
         if boxes is not None and not single:
             if not isinstance(boxes, (list, tuple)) or len(boxes) != len(images):
@@ -334,7 +376,12 @@ class Pipeline:
                 out += parts
             return out, False
         if isinstance(image, torch.Tensor):
+            if image.is_sparse or image.layout != torch.strided or image.is_meta or image.is_complex():
+                raise ImageError(f"image tensors must be dense real tensors with data, got layout {image.layout}, "
+                                 f"device {image.device.type}, dtype {image.dtype}")
             t = image.detach().cpu()
+            if t.dtype in (torch.bfloat16, torch.float16):
+                t = t.float()                  # numpy has no bfloat16; the values are kept
             if t.dim() == 3:
                 t = t[None]
             if t.dim() != 4 or t.shape[1] != 3:

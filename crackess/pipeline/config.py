@@ -21,6 +21,7 @@ from ..refine.engines import check_engine
 from .precision import PRECISIONS
 
 FALLBACKS = ("initial", "recrop")
+MIN_DET_TILE = 32       # original pixels: the detector's coarsest stride
 
 
 def _int_in(name: str, v: Any, lo: int, hi: int) -> None:
@@ -75,7 +76,7 @@ class PipelineConfig:
             factor (default 1: native pixels). ``None`` is the paper's layout: the whole image and
             each enlarged box are resized to ``img_size``, however large.
         det_tile: sliced detection: the detector runs on overlapping tiles of this many original
-            pixels (resized to its input) and their boxes are merged by NMS. ``None`` takes the
+            pixels (resized to its input; at least 32) and their boxes are merged by NMS. ``None`` takes the
             detector file's ``tile`` (or its input size); 0 runs it once on the whole letterboxed
             frame.
         det_overlap: share of ``det_tile`` that neighbouring detector tiles overlap (0 to 0.75;
@@ -151,8 +152,9 @@ class PipelineConfig:
         md = self.max_downscale
         if md is not None and (isinstance(md, bool) or not isinstance(md, (int, float)) or not 0.25 <= md <= 16):
             raise InputError(f"max_downscale must be a number in [0.25, 16] or None, got {md!r}")
-        if self.det_tile is not None:
-            _int_in("det_tile (0: whole frame)", self.det_tile, 0, 8192)
+        if self.det_tile is not None and self.det_tile != 0:
+            # below the detector's coarsest stride a tile holds no anchor worth running
+            _int_in("det_tile (0: whole frame)", self.det_tile, MIN_DET_TILE, 8192)
         ov = self.det_overlap
         if isinstance(ov, bool) or not isinstance(ov, (int, float)) or not 0.0 <= ov <= 0.75:
             raise InputError(f"det_overlap must be a number in [0, 0.75] (a share of det_tile), got {ov!r}")

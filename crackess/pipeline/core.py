@@ -231,11 +231,18 @@ class PipelineCore(nn.Module):
         ph, pw = max(0, t - h), max(0, t - w)
         x = F.pad(image, (0, pw, 0, ph), value=float(PAD_VALUE)) if (ph or pw) else image
         tiles = self.det_tile_grid((h, w))
-        per_tile = not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export())
-        crops = detector_tiles(x, tiles, d, per_tile=per_tile)
+        eager = not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export())
         detector, post = self._detector()
-        with autocast(self.precision, image.device):
-            raw = detector(crops / 255.0).float()                                     # (N, 4 + nc, A)
+        # eager calls cut, resize and detect the tiles a chunk at a time, so memory follows the chunk
+        # and not the tile count (a small det_tile cuts a frame into thousands of tiles); a traced
+        # graph holds one batch
+        step = self.DET_CHUNK if eager else len(tiles)
+        parts = []
+        for i in range(0, len(tiles), step):
+            crops = detector_tiles(x, tiles[i:i + step], d, per_tile=eager)
+            with autocast(self.precision, image.device):
+                parts.append(detector(crops / 255.0).float())                         # (n, 4 + nc, A)
+        raw = parts[0] if len(parts) == 1 else torch.cat(parts, 0)
         g = t / d
         off = torch.tensor([[x0, y0] for x0, y0, _, _ in tiles], dtype=raw.dtype, device=raw.device)
         xy = raw[:, 0:2] * g + off[:, :, None]
@@ -452,6 +459,10 @@ class PipelineCore(nn.Module):
             sums = torch.cat([box_feature_sums(emb, m2, score_boxes, tiles, s, thr),
                               box_image_sums(grey, final, score_boxes, tiles, s, thr)], -1)
         return low_full, final_low, initial, final, pts, labels, sums
+
+    # Detector tiles per eager call: a 3500 x 2000 frame at the shipped 448-px slices is 60 tiles, one
+    # call within the pipeline's measured 1 GB peak; only far smaller slices or larger frames take more.
+    DET_CHUNK = 64
 
     # Tiles per high-resolution head call on a CPU. The head is a few 16-channel convolutions at
     # full crop resolution, bound by memory traffic: two tiles' activations stay in the cache, eight
