@@ -61,6 +61,21 @@ def to_json(obj: Any, *, indent: int | None = None, nonfinite: str = "error", de
         raise OutputError(f"refusing to write non-finite numbers (NaN or infinity) as JSON: {e}") from None
 
 
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON")
+
+
+def loads_strict(text: str | bytes) -> Any:
+    """Parse JSON as the standard defines it: ``NaN`` and ``Infinity`` (which Python's ``json``
+    accepts) and nesting too deep to parse raise ``ValueError``, like any other text that is not
+    JSON. For files crackess reads back and that others may have written (manifests, run records,
+    result JSON): a value that could never have been written must not be half-trusted."""
+    try:
+        return json.loads(text, parse_constant=_no_constant)
+    except RecursionError:
+        raise ValueError("JSON nested too deeply") from None
+
+
 _TEMP_SUFFIX = ".tmp"
 
 
@@ -135,4 +150,4 @@ def _umask() -> int:
     return mask
 
 
-__all__ = ["atomic_write_bytes", "ensure_writable_dir", "remove_stale_temps"]
+__all__ = ["atomic_write_bytes", "ensure_writable_dir", "remove_stale_temps", "loads_strict"]

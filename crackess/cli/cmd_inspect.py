@@ -31,6 +31,8 @@ def register(sub) -> None:
 
 def run(args) -> int:
     # imported when the command runs: `crackess --help` and the other commands start without it
+    from pathlib import Path
+
     from ..errors import DataError
     from ..inspect.distributed import finish, inspect_sharded, local_device, resolve_shard
     from ..inspect.folder import IMAGE_SUFFIXES
@@ -40,17 +42,15 @@ def run(args) -> int:
     try:
         args.device = local_device(args.device)
         pipe = build_pipeline(args)
-        # every rank checks the folder's settings (a rank rerun alone must not mix them); under
-        # torchrun rank 0 goes first, so the others compare with the record it wrote
-        if shard.group and shard.rank != 0:
-            _barrier()                  # wait for rank 0's record
-        write_run_file(args, pipe)
-        if shard.group and shard.rank == 0:
-            _barrier()
+        # every rank checks the folder's record, under the folder's lock, before it writes there
+        # (a rank rerun alone must not mix settings); under torchrun rank 0 goes first
         c = inspect_sharded(pipe, args.folder, args.out, shard, mm_per_px=args.mm_per_px,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress, run=run_record(args, pipe),
+                            new_settings=bool(getattr(args, "new_settings", False)))
     finally:
         finish(shard)
+    if c.get("superseded"):
+        print(f"--new-settings: the earlier results moved to {Path(args.out) / c['superseded']}")
     who = f"rank {shard.rank} of {shard.world}: " if shard.world > 1 else ""
     redone = c.get("redone") or {}
     why = ", ".join(f"{n} {reason}" for reason, n in sorted(redone.items()))
@@ -58,6 +58,8 @@ def run(args) -> int:
           f"{c['total']}" + (f"; redone: {why}" if why else ""))
     for sub in c.get("skipped_run_folders") or ():
         print(f"note: skipped {sub}: it holds a crackess run, not frames")
+    for note in c.get("notes") or ():
+        print(f"note: {note}")
     if shard.world > 1:
         print("merged the manifest parts into manifest.jsonl" if c["merged"] else
               "manifest parts not all complete yet: rerun the missing ranks (--rank R --world-size W)")
@@ -70,23 +72,37 @@ def run(args) -> int:
     return 1 if c["error"] and not (c["ok"] or c["skipped"]) else 0
 
 
-def _barrier() -> None:
-    import torch.distributed as dist  # only under torchrun: a plain run never initialises it
+def weight_files(args) -> dict:
+    """The weight files ``build_pipeline(args)`` loads, by part: the flags' files, and without
+    ``--segmenter`` the shipped files of every part no flag replaces (as ``Pipeline.from_pretrained``
+    picks them)."""
+    from pathlib import Path
 
-    dist.barrier()
+    from ..pipeline.chain import SHIPPED, WEIGHTS_DIR
+
+    given = {"segmenter": args.segmenter, "detector": args.detector, "kernel_head": args.kernel_head,
+             "lora": args.lora, "hr_head": args.hr_head, "mask_score": getattr(args, "mask_score", None)}
+    used = {k: Path(v) for k, v in given.items() if v}
+    if not args.segmenter:
+        for part, name in SHIPPED.items():
+            if part not in used and (WEIGHTS_DIR / name).is_file():
+                used[part] = WEIGHTS_DIR / name
+    return used
 
 
-def write_run_file(args, pipe) -> None:
-    """``OUT/run.json``: what the report shows as the run's settings, weights and source folder."""
+def run_record(args, pipe) -> dict:
+    """What ``OUT/run.json`` records and a resume compares: the settings, the weights (their paths
+    and each file's SHA-256, so a file replaced at the same path is seen), the scale and the input
+    folder. Writes nothing: the run writes it under the folder's lock."""
     # imported when the command runs: `crackess --help` and the other commands start without it
     import dataclasses
     import os
     from pathlib import Path
 
-    from .._files import ensure_writable_dir
     from .._version import __version__
     from ..errors import DataError
-    from ..inspect.folder import _check_out_outside, image_key, start_run
+    from ..inspect.folder import _check_out_outside, image_key
+    from ..inspect.runfile import weight_files_record
 
     if not Path(args.folder).is_dir():
         raise DataError(f"input folder not found or not a folder: {args.folder}")
@@ -98,9 +114,6 @@ def write_run_file(args, pipe) -> None:
                 ("lora", args.lora), ("hr_head", args.hr_head))}
     folder = Path(args.folder).resolve()
     # escaped like image keys: a folder name that is not UTF-8 stays one-to-one and valid JSON
-    run = {"crackess": __version__, "folder": "/" + image_key(folder, Path("/")),
-           "settings": settings, "weights": weights, "mm_per_px": args.mm_per_px}
-    out = ensure_writable_dir(Path(args.out))
-    moved = start_run(out, run, new_settings=bool(getattr(args, "new_settings", False)))
-    if moved:
-        print(f"--new-settings: the earlier results moved to {out / moved}")
+    return {"crackess": __version__, "folder": "/" + image_key(folder, Path("/")),
+            "settings": settings, "weights": weights, "weight_files": weight_files_record(weight_files(args)),
+            "mm_per_px": args.mm_per_px}

@@ -17,6 +17,10 @@ Where the rank comes from:
   one share alone, with no process group: the way to rerun a rank that died.
   Whichever process finds all parts complete merges them;
 * neither: one process, exactly the single-folder behaviour.
+
+Every write into the output folder happens under its locks (:mod:`crackess.inspect.runfile`):
+each rank holds its manifest part and the folder while it works, rank 0 makes the folder the
+run's (``run.json``) before the other ranks start, and the merge holds ``manifest.jsonl``.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from .folder import _rewrite_manifest, image_key, inspect_folder, list_images, read_manifest, write_summary
+from .runfile import LOCK_WAIT_S, RunLock
 
 #: Barrier timeout under torchrun: ranks that finish early wait for the slowest.
 BARRIER_TIMEOUT = datetime.timedelta(hours=float(os.environ.get("CRACKESS_BARRIER_HOURS", "72")))
@@ -92,38 +97,57 @@ def merge_parts(folder, out_dir, world: int, manifest_name: str = "manifest.json
     """Merge the ``world`` manifest parts into ``manifest_name`` if each covers its share.
 
     Returns False (and writes nothing) while some share is unfinished. The
-    merge is an atomic rewrite, so doing it twice, or from two processes, is harmless.
+    merge is an atomic rewrite, so doing it twice, or from two processes, is harmless;
+    it holds the lock of ``manifest_name`` (waiting a moment for another merge).
     """
     root, out = Path(folder), Path(out_dir)
     keys = sorted(image_key(p, root) for p in list_images(root, exclude=out))
-    merged: dict[str, dict] = {}
-    for r in range(world):
-        part = read_manifest(out / part_name(r, world))
-        if any(k not in part for k in shard_keys(keys, r, world)):
-            return False
-        merged.update(part)
-    rows = [merged[k] for k in keys]
-    _rewrite_manifest(out / manifest_name, rows)
-    if summarise:
-        write_summary(out, rows)
-    return True
+    lock = RunLock(out, manifest_name, exclusive=False, wait_s=LOCK_WAIT_S)
+    try:
+        merged: dict[str, dict] = {}
+        for r in range(world):
+            part = read_manifest(out / part_name(r, world))
+            if any(k not in part for k in shard_keys(keys, r, world)):
+                return False
+            merged.update(part)
+        rows = [merged[k] for k in keys]
+        lock.check()
+        _rewrite_manifest(out / manifest_name, rows)
+        if summarise:
+            write_summary(out, rows)
+        return True
+    finally:
+        lock.close()
+
+
+def _barrier() -> None:
+    import torch.distributed as dist  # only under torchrun: a plain run never initialises it
+
+    dist.barrier()
 
 
 def inspect_sharded(pipe, folder, out_dir, shard: Shard, *, mm_per_px: float | None = None,
-                    progress: bool = True) -> dict:
+                    progress: bool = True, run: dict | None = None, new_settings: bool = False) -> dict:
     """This rank's share of :func:`~crackess.inspect.folder.inspect_folder`, then the merge.
 
+    ``run`` (a ``run.json`` record) is checked and written by each process under the folder's
+    lock; under torchrun rank 0 goes first, so the other ranks compare with the record it wrote.
     Returns this rank's counts plus ``merged`` (whether the normal manifest
     was written by this call).
     """
     if shard.world == 1:
-        c = inspect_folder(pipe, folder, out_dir, mm_per_px=mm_per_px, progress=progress)
+        c = inspect_folder(pipe, folder, out_dir, mm_per_px=mm_per_px, progress=progress, run=run,
+                           new_settings=new_settings)
         return {**c, "merged": True}
     root = Path(folder)
     keys = [image_key(p, root) for p in list_images(root, exclude=out_dir)]
     mine = shard_keys(keys, shard.rank, shard.world)
+    if shard.group and shard.rank != 0:
+        _barrier()                      # wait for rank 0's record
     counts = inspect_folder(pipe, folder, out_dir, mm_per_px=mm_per_px, keys=mine, manifest_name=shard.part,
-                            progress=progress and shard.rank == 0, summarise=False)
+                            progress=progress and shard.rank == 0, summarise=False, run=run,
+                            new_settings=new_settings,
+                            started=_barrier if shard.group and shard.rank == 0 else None)
     merged = False
     if shard.group:
         import torch.distributed as dist  # only under torchrun: a plain run never initialises it

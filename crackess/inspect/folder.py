@@ -6,47 +6,68 @@ file. The inspection manifest is JSON Lines, one line per image, appended
 only after that image's files are in place; on resume, a torn last line is
 dropped.
 
-A resume checks what it skips. An image counts as done only when its last
-manifest line says ``ok``, its three result files exist, and its source file
-has the size, modification time and content fingerprint (BLAKE2b of its size
-and its first and last 64 KiB) recorded in that line. Anything else is
-inspected again: images that failed, whose results were deleted, or whose
-file was replaced. :func:`inspect_folder` returns how many were redone, and
-why.
+A run holds its folder's locks before it writes anything there, and checks
+before every write that the folder is still the one it locked
+(:class:`~crackess.inspect.runfile.RunLock`): a second run is refused before
+it changes anything, and a run whose folder was deleted stops instead of
+making a new one.
 
-Image keys are paths relative to the input folder. A file name the file
-system holds as bytes that are not UTF-8 (an old network share's Latin-1
-``café.jpg``) gets its undecodable bytes written ``%XX`` and a literal ``%``
-written ``%25``: one-to-one, valid text in every manifest, CSV, JSON and
-report (:func:`image_key`, :func:`key_path`).
+A resume checks what it skips. An image counts as done only when its last
+manifest line says ``ok``, names the result files this version gives its key
+(inside the output folder), those files have the size and SHA-256 recorded in
+that line, and its source file has the size, modification time and content
+fingerprint (BLAKE2b of its size and its first and last 64 KiB) recorded
+there too. Anything else is inspected again: images that failed, whose
+results were deleted, truncated or replaced, or whose file was replaced.
+:func:`inspect_folder` returns how many were redone, and why. The manifest is
+read as untrusted input (:func:`read_manifest`): a line that is not a row of
+a run is ignored with a note, never the end of the run.
+
+Image keys and result names are in :mod:`crackess.inspect.keys`: keys are
+paths relative to the input folder, one-to-one with the file names' bytes;
+result names are bounded so that every legal input name can be written.
 
 Inputs are only frames: a folder that holds a crackess run (a ``run.json`` or
-a manifest) is not searched for images, wherever it lies in the input.
+a manifest) is not searched for images, wherever it lies in the input, and
+is refused as the input itself.
 """
 
 from __future__ import annotations
 
 import csv
+import errno
 import hashlib
 import io
-import json
+import math
 import os
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .._files import atomic_write_bytes, to_json
+from .._files import atomic_write_bytes, loads_strict, to_json
 from ..data.io import read_image, write_png_atomic
-from ..errors import CrackessError, DataError, OutputError
+from ..errors import CrackessError, DataError, InputError, OutputError
 from ..pipeline.result import CrackResult
+from .keys import image_key, inside, key_path, printable, result_stem, within
+from .runfile import (RESULT_ENTRIES, RUN_FILE, RUN_MARKERS, VOLATILE_SETTINGS, RunLock, _lock_output,
+                      is_run_folder, run_differences, start_run)
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+#: The result files of one image, by manifest field, and how their names end.
+RESULT_FILES = {"mask": "_mask.png", "overlay": "_overlay.png", "json": ".json"}
+# Write errors that belong to one file's name, not to the folder or the disk: that frame fails,
+# the run goes on (every other error stops it: nothing later could be written either).
+_NAME_ERRNOS = frozenset({errno.ENAMETOOLONG, errno.EILSEQ, errno.EINVAL})
+
+# the old private names, kept for code that imported them
+_stem_for = result_stem
+_RESULT_ENTRIES = RESULT_ENTRIES
 
 
 @dataclass
@@ -54,38 +75,76 @@ class WrittenFiles:
     mask: Path
     overlay: Path
     json: Path
+    #: ``{"mask" | "overlay" | "json": {"size": bytes, "sha256": hex}}`` of what was written
+    digests: dict = field(default_factory=dict)
 
 
-def write_result(result: CrackResult, image: np.ndarray, out_dir: str | os.PathLike, stem: str) -> WrittenFiles:
-    """``<stem>_mask.png`` (0/255), ``<stem>_overlay.png`` and ``<stem>.json`` in ``out_dir``."""
+def _png(array: np.ndarray) -> bytes:
+    """PNG bytes of an ``(H, W)`` bool mask (0/255) or an ``(H, W, 3)`` uint8 RGB image, encoded
+    as :func:`~crackess.data.io.write_png_atomic` encodes them."""
+    if array.ndim == 2 and array.dtype == bool:
+        a = array.astype(np.uint8) * np.uint8(255)
+    elif array.ndim == 3 and array.shape[2] == 3 and array.dtype == np.uint8:
+        a = cv2.cvtColor(np.ascontiguousarray(array), cv2.COLOR_RGB2BGR)
+    else:
+        raise InputError(f"a result image must be (H, W) bool or (H, W, 3) uint8, got {array.shape} {array.dtype}")
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a))
+    if not ok:  # pragma: no cover - OpenCV fails only on absurd sizes
+        raise OutputError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def _digest(data: bytes) -> dict:
+    return {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def write_result(result: CrackResult, image: np.ndarray, out_dir: str | os.PathLike, stem: str, *,
+                 create: bool = True) -> WrittenFiles:
+    """``<stem>_mask.png`` (0/255), ``<stem>_overlay.png`` and ``<stem>.json`` in ``out_dir``,
+    with the size and SHA-256 of each (what a resume checks before it trusts them).
+
+    ``create=False`` never makes ``out_dir``: an inspection run writes only into the folder it
+    locked, and a folder that vanished is an error, not a folder to make again. An
+    :class:`OutputError` keeps the ``errno`` of its cause.
+    """
     out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputError(f"cannot create output folder {out}: {exc.strerror or exc}") from None
+    if create:
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"cannot create output folder {out}: {exc.strerror or exc}") from None
     files = WrittenFiles(out / f"{stem}_mask.png", out / f"{stem}_overlay.png", out / f"{stem}.json")
     try:
-        write_png_atomic(files.mask, result.mask)
-        write_png_atomic(files.overlay, result.overlay(image))
-        atomic_write_bytes(files.json, result.to_json().encode())
+        text = result.to_json()
+    except OutputError as exc:
+        # a measurement that is not a finite number belongs to this result, not to the disk
+        raise InputError(f"the result of {printable(stem)} cannot be written: {exc}") from None
+    data = {"mask": _png(result.mask), "overlay": _png(result.overlay(image)), "json": text.encode()}
+    try:
+        for name, blob in data.items():
+            atomic_write_bytes(getattr(files, name), blob)
+            files.digests[name] = _digest(blob)
     except OSError as exc:
-        raise OutputError(f"cannot write results for {stem} in {out}: {exc.strerror or exc}") from None
+        err = OutputError(f"cannot write results for {printable(stem)} in {out}: {exc.strerror or exc}")
+        err.errno = exc.errno
+        raise err from None
     return files
 
 
-#: The record of a run's settings, weights, scale and input folder.
-RUN_FILE = "run.json"
-#: Files that mark a folder as a crackess run's output (never searched for frames).
-RUN_MARKERS = (RUN_FILE, "manifest.jsonl")
-
-
-def is_run_folder(folder: Path) -> bool:
-    """True when ``folder`` holds a crackess run: a ``run.json``, a manifest or a manifest part."""
+def _run_folder_holding(root: Path) -> tuple[Path, bool] | None:
+    """The crackess run folder that ``root`` is (``(root, True)``) or lies in the output of
+    (``(run, False)``: its results, report files or a superseded run), else None."""
+    if is_run_folder(root):
+        return root, True
     try:
-        names = os.listdir(folder)
-    except OSError:
-        return False
-    return any(n in RUN_MARKERS or (n.startswith("manifest.") and n.endswith(".jsonl")) for n in names)
+        full = root.resolve()
+    except (OSError, RuntimeError):
+        return None
+    for parent in full.parents:
+        first = full.relative_to(parent).parts[0]
+        if (first in RESULT_ENTRIES or first.startswith("superseded-")) and is_run_folder(parent):
+            return parent, False
+    return None
 
 
 def list_images(folder: str | os.PathLike, exclude: str | os.PathLike | None = None,
@@ -95,11 +154,19 @@ def list_images(folder: str | os.PathLike, exclude: str | os.PathLike | None = N
     Files under ``exclude`` (the output folder, when it lies inside ``folder``) are left out,
     and so is every folder below ``folder`` that holds a crackess run (:func:`is_run_folder`),
     so a rerun never inspects its own results or an earlier run's. Those folders are appended
-    to ``skipped`` when it is given.
+    to ``skipped`` when it is given. A ``folder`` that is itself a run's output, or lies in one
+    (its ``results/``), is refused with :class:`DataError`: its masks and overlays are not frames.
     """
     root = Path(folder)
     if not root.is_dir():
         raise DataError(f"input folder not found or not a folder: {root}")
+    holder = _run_folder_holding(root)
+    if holder is not None:
+        run, itself = holder
+        raise DataError(f"the input folder {printable(str(root))} " + (
+            "holds a crackess run (run.json or a manifest), not frames" if itself else
+            f"lies in the output of the crackess run {printable(str(run))}, not among frames")
+            + ": give the folder of the frames")
     skip = Path(exclude).resolve() if exclude is not None else None
     found = []
     for dirpath, dirnames, filenames in os.walk(root):
@@ -122,51 +189,6 @@ def list_images(folder: str | os.PathLike, exclude: str | os.PathLike | None = N
     return sorted(found)
 
 
-def _escape(text: str, percent: bool) -> str:
-    # os.fsdecode keeps an undecodable byte b as the lone surrogate U+DC00 + b
-    out = []
-    for ch in text:
-        if percent and ch == "%":
-            out.append("%25")
-        elif "\udc80" <= ch <= "\udcff":
-            out.append(f"%{ord(ch) - 0xDC00:02X}")
-        elif "\ud800" <= ch <= "\udfff":
-            out.append(f"%u{ord(ch):04X}")
-        else:
-            out.append(ch)
-    return "".join(out)
-
-
-def image_key(path: Path, root: Path) -> str:
-    """The key of an image: its path relative to ``root`` as text, ``/``-separated, with bytes
-    that are not UTF-8 written ``%XX`` and ``%`` written ``%25`` (one-to-one; module docstring)."""
-    return _escape(path.relative_to(root).as_posix(), percent=True)
-
-
-def printable(text: str) -> str:
-    """``text`` with the bytes of undecodable file names written ``%XX``: always valid UTF-8, so a
-    message that quotes such a name can go into any JSON, CSV or page."""
-    return _escape(text, percent=False)
-
-
-def key_path(key: str, root: Path) -> Path:
-    """The file an :func:`image_key` names under ``root`` (its inverse)."""
-    buf = bytearray()
-    i = 0
-    while i < len(key):
-        if key[i] == "%" and _is_hex(key[i + 1:i + 3]):
-            buf.append(int(key[i + 1:i + 3], 16))
-            i += 3
-        else:
-            buf += key[i].encode("utf-8")
-            i += 1
-    return root / os.fsdecode(bytes(buf))
-
-
-def _is_hex(s: str) -> bool:
-    return len(s) == 2 and all(c in "0123456789abcdefABCDEF" for c in s)
-
-
 def source_fingerprint(path: Path) -> dict:
     """``size``, ``mtime_ns`` and ``hash`` (BLAKE2b of the size and the first and last 64 KiB) of a
     source file: what a resume compares before it trusts an earlier result."""
@@ -181,15 +203,57 @@ def source_fingerprint(path: Path) -> dict:
     return {"size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns), "hash": h.hexdigest()}
 
 
-def _redo_reason(row: dict | None, path: Path, out: Path) -> str | None:
-    """Why an image must be inspected (again), or None when its earlier result stands."""
+def valid_scale(v: object) -> bool:
+    """True for a scale a manifest row may hold: None or a finite number above 0."""
+    return v is None or (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0)
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _redo_reason(row: dict | None, path: Path, out: Path, key: str, notes: list[str] | None = None) -> str | None:
+    """Why an image must be inspected (again), or None when its earlier result stands.
+
+    The row is untrusted (module docstring): its result paths must be the names this version
+    gives ``key``, resolve inside ``out``, and hold the bytes whose size and SHA-256 it records.
+    """
     if row is None:
         return "new"
     if row.get("status") != "ok":
         return "failed before"
-    for rel in (row.get("mask"), row.get("json"), row.get("overlay")):
-        if not isinstance(rel, str) or not (out / rel).is_file():
-            return "result files missing"
+    stem = result_stem(key)
+    for name, end in RESULT_FILES.items():
+        given = row.get(name)
+        if not isinstance(given, str) or not within(out, out / given):
+            if notes is not None:
+                notes.append(f"{key}: its manifest line names the {name} {printable(repr(given))[:120]}, outside "
+                             f"{printable(str(out))}; inspected again")
+            return "result path outside the output folder"
+        if given != f"results/{stem}{end}":
+            return "result paths not this frame's"
+    if not valid_scale(row.get("mm_per_px")):
+        return "malformed manifest row"
+    if any(not (out / row[name]).is_file() for name in RESULT_FILES):
+        return "result files missing"
+    digests = row.get("files")
+    if not isinstance(digests, dict):
+        return "no result checksums"
+    try:
+        for name in RESULT_FILES:
+            rec = digests.get(name)
+            if not isinstance(rec, dict) or not isinstance(rec.get("size"), int) or \
+                    not isinstance(rec.get("sha256"), str):
+                return "no result checksums"
+            f = out / row[name]
+            if f.stat().st_size != rec["size"] or _file_sha256(f) != rec["sha256"]:
+                return "result files damaged"
+    except OSError:
+        return "result files damaged"
     src = row.get("source")
     if not isinstance(src, dict):
         return "no source fingerprint"
@@ -204,26 +268,47 @@ def _redo_reason(row: dict | None, path: Path, out: Path) -> str | None:
     return None
 
 
-def _stem_for(key: str) -> str:
-    """The output name of an image key (its path relative to the input folder): the whole key,
-    extension included, with ``%`` and ``/`` percent-encoded. The map is one-to-one, so
-    ``a.jpg`` and ``a.png``, or ``sub/x.png`` and ``sub__x.png``, can never share results, and
-    the key can be read back from the name (``urllib.parse.unquote``)."""
-    return key.replace("%", "%25").replace("/", "%2F")
+def read_manifest(path: Path, notes: list[str] | None = None) -> dict[str, dict]:
+    """Entries by image key, the last line of a key winning.
 
-
-def read_manifest(path: Path) -> dict[str, dict]:
-    """Entries by image key; lines that do not parse (a torn final line) are ignored."""
+    A manifest is read as untrusted input: a torn final line (a crash mid-append) is dropped,
+    and any other line that is not a JSON object with a text ``image`` (not JSON, ``NaN``, an
+    image key of ``5`` or ``null``) is ignored, with a note appended to ``notes``. A ``path``
+    that is there but not a file is :class:`DataError`.
+    """
+    path = Path(path)
     entries: dict[str, dict] = {}
     if not path.exists():
         return entries
-    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
-        try:
-            row = json.loads(line)
-        except ValueError:
+    if not path.is_file():
+        raise DataError(f"{path} is not a manifest file (a folder or a device): remove it, or use another folder")
+    try:
+        text = path.read_bytes().decode("utf-8", errors="replace")
+    except OSError as exc:
+        raise DataError(f"cannot read {path}: {exc.strerror or exc}") from None
+    lines = text.split("\n")
+    ignored: list[str] = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
             continue
-        if isinstance(row, dict) and "image" in row:
-            entries[row["image"]] = row
+        try:
+            row = loads_strict(line)
+        except ValueError as exc:
+            if n == len(lines):
+                continue                    # no newline after it: the torn end of a crashed append
+            ignored.append(f"line {n} is not JSON ({str(exc)[:60]})")
+            continue
+        image = row.get("image") if isinstance(row, dict) else None
+        if not isinstance(image, str) or not image:
+            what = "not a JSON object" if not isinstance(row, dict) else \
+                f"its image is {printable(repr(image))[:40]}, not a file name"
+            ignored.append(f"line {n}: {what}")
+            continue
+        entries[image] = row
+    if ignored and notes is not None:
+        notes.append(f"{path.name}: ignored {len(ignored)} line(s) that are not rows of a run ("
+                     + "; ".join(ignored[:3]) + (f"; +{len(ignored) - 3} more" if len(ignored) > 3 else "")
+                     + "); their frames are inspected again")
     return entries
 
 
@@ -234,17 +319,30 @@ def _rewrite_manifest(path: Path, entries: Iterable[dict]) -> None:
         raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
+def _check_type(out_dir: object) -> Path:
+    if not isinstance(out_dir, (str, os.PathLike)):
+        raise OutputError(f"output folder must be a str or os.PathLike, got {type(out_dir).__name__}")
+    return Path(out_dir)
+
+
+def _make_out(out_dir: str | os.PathLike) -> Path:
+    """Create the output folder (the only write before its lock: the lock file lives there)."""
+    p = _check_type(out_dir)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot write to output folder {p}: {exc.strerror or exc}") from None
+    return p
+
+
 def _writable_out(out_dir: str | os.PathLike) -> Path:
     """Create ``out_dir`` and prove it writable now, so a run fails before its work, not after.
 
     The probe file has a unique name, so processes sharing one output folder
     (ranks of a split run) cannot remove each other's probe.
     """
-    if not isinstance(out_dir, (str, os.PathLike)):
-        raise OutputError(f"output folder must be a str or os.PathLike, got {type(out_dir).__name__}")
-    p = Path(out_dir)
+    p = _make_out(out_dir)
     try:
-        p.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".write-test.", dir=p)
         os.close(fd)
         os.unlink(probe)
@@ -286,44 +384,66 @@ def _append(path: Path, row: dict) -> None:
 
 def inspect_folder(pipe, folder: str | os.PathLike, out_dir: str | os.PathLike, *, mm_per_px: float | None = None,
                    keys: list[str] | None = None, manifest_name: str = "manifest.jsonl", progress: bool = True,
-                   summarise: bool = True) -> dict:
+                   summarise: bool = True, run: dict | None = None, new_settings: bool = False,
+                   started: Callable[[], None] | None = None) -> dict:
     """Run ``pipe`` on every image of ``folder``; resumable.
 
     ``keys`` restricts the run to these image keys (paths relative to
-    ``folder``), e.g. one rank's share. Returns counts of this call.
+    ``folder``), e.g. one rank's share. ``run``, a ``run.json`` record, makes
+    the folder this run's first (:func:`~crackess.inspect.runfile.start_run`,
+    with ``new_settings``), under the folder's lock like every other write;
+    ``started`` is called once that is done (torchrun's rank 0 lets the other
+    ranks go on). Returns counts of this call, with ``superseded`` (where
+    ``--new-settings`` moved earlier results) and ``notes`` (what was found
+    wrong in the folder and how it was handled).
     """
     root = Path(folder)
-    _check_out_outside(root, Path(out_dir))
+    out = _check_type(out_dir)
+    _check_out_outside(root, out)
     skipped_runs: list[Path] = []
-    images = list_images(root, exclude=out_dir, skipped=skipped_runs)
-    out = _writable_out(out_dir)
-    lock = _lock_output(out, manifest_name)
+    images = list_images(root, exclude=out, skipped=skipped_runs)
+    out = _make_out(out)
+    lock = RunLock(out, manifest_name)
     try:
-        counts = _inspect(pipe, root, images, out, mm_per_px, keys, manifest_name, progress, summarise)
+        _writable_out(out)
+        moved = start_run(out, run, new_settings=new_settings, alone=lock.alone) if run is not None else None
+        lock.share()
+        if started is not None:
+            started()
+        counts = _inspect(pipe, root, images, out, mm_per_px, keys, manifest_name, progress, summarise, lock)
     finally:
-        if lock is not None:
-            lock.close()            # closing the file releases the lock
+        lock.close()
+    counts["superseded"] = moved
     counts["skipped_run_folders"] = [p.relative_to(root).as_posix() for p in skipped_runs]
     return counts
 
 
 def _inspect(pipe, root: Path, images: list[Path], out: Path, mm_per_px, keys, manifest_name: str, progress: bool,
-             summarise: bool) -> dict:
+             summarise: bool, lock: RunLock) -> dict:
     by_key = {image_key(p, root): p for p in images}
     todo_keys = list(by_key)
     if keys is not None:
         wanted = set(keys)
         todo_keys = [k for k in todo_keys if k in wanted]
     manifest = out / manifest_name
-    done = read_manifest(manifest)
-    scales = {r["mm_per_px"] for r in done.values() if r.get("status") == "ok" and "mm_per_px" in r}
+    results = out / "results"
+    if results.is_symlink() or (results.exists() and not within(out, results)):
+        raise OutputError(f"{results} is a link out of the output folder: a run writes only inside {out}")
+    notes: list[str] = []
+    done = read_manifest(manifest, notes)
+    scales = {r["mm_per_px"] for r in done.values()
+              if r.get("status") == "ok" and "mm_per_px" in r and valid_scale(r["mm_per_px"])}
     if scales - {mm_per_px}:
         raise OutputError(f"{out} holds results made with mm_per_px={sorted(scales, key=str)}, and this run uses "
                           f"{mm_per_px}: one run has one unit. Use another output folder, or start the results "
                           "over (crackess inspect --new-settings)")
-    # Compact once: drops a torn line and duplicates from earlier crashes.
+    # Compact once: drops a torn line, lines that are not rows, and duplicates from earlier crashes.
+    lock.check()
     _rewrite_manifest(manifest, done.values())
-    reasons = {k: _redo_reason(done.get(k), by_key[k], out) for k in todo_keys}
+    path_notes: list[str] = []
+    reasons = {k: _redo_reason(done.get(k), by_key[k], out, k, path_notes) for k in todo_keys}
+    notes += path_notes[:5] + ([f"+{len(path_notes) - 5} more manifest lines named files outside {out}"]
+                               if len(path_notes) > 5 else [])
     todo = [k for k in todo_keys if reasons[k] is not None]
     redone: dict[str, int] = {}
     for k in todo:
@@ -332,10 +452,13 @@ def _inspect(pipe, root: Path, images: list[Path], out: Path, mm_per_px, keys, m
             redone[why] = redone.get(why, 0) + 1
     # A kill -9 inside an atomic write leaves its temporary file; clear ours.
     _remove_stale_temps(out, {manifest_name})
-    _remove_stale_temps(out / "results", {f"{_stem_for(k)}{end}" for k in todo
-                                          for end in ("_mask.png", "_overlay.png", ".json")})
+    _remove_stale_temps(results, {f"{result_stem(k)}{end}" for k in todo for end in RESULT_FILES.values()})
+    try:
+        results.mkdir(exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot write to output folder {out}: {exc.strerror or exc}") from None
     counts: dict = {"total": len(todo_keys), "skipped": len(todo_keys) - len(todo), "ok": 0, "error": 0,
-                    "redone": redone}
+                    "redone": redone, "notes": notes}
     for key in tqdm(todo, desc="inspect", disable=not progress, dynamic_ncols=True):
         t0 = time.perf_counter()
         row: dict = {"image": key}
@@ -344,16 +467,21 @@ def _inspect(pipe, root: Path, images: list[Path], out: Path, mm_per_px, keys, m
             source = source_fingerprint(path)
             img = read_image(path)
             res = pipe(img, mm_per_px=mm_per_px)
-            files = write_result(res, img, out / "results", _stem_for(key))
+            lock.check()
+            files = write_result(res, img, results, result_stem(key), create=False)
             row.update(status="ok", cracks=res.num_cracks, crack_pixels=int(res.mask.sum()),
                        total_length_px=round(float(sum(c.length_px for c in res.cracks)), 2),
                        max_width_px=round(float(max((c.max_width_px for c in res.cracks), default=0.0)), 2),
                        mask=files.mask.relative_to(out).as_posix(), json=files.json.relative_to(out).as_posix(),
                        overlay=files.overlay.relative_to(out).as_posix(), source=source,
-                       mm_per_px=mm_per_px)
+                       mm_per_px=mm_per_px, files=files.digests)
             counts["ok"] += 1
-        except OutputError:
-            raise  # a full or read-only disk stops the run: nothing later could be written either
+        except OutputError as exc:
+            if exc.errno not in _NAME_ERRNOS:
+                raise  # a full or read-only disk stops the run: nothing later could be written either
+            # this frame's name cannot be written here: the frame fails, the run goes on
+            row.update(status="error", error=printable(f"OutputError: {exc}"))
+            counts["error"] += 1
         except CrackessError as exc:
             row.update(status="error", error=printable(f"{type(exc).__name__}: {exc}"))
             counts["error"] += 1
@@ -365,6 +493,7 @@ def _inspect(pipe, root: Path, images: list[Path], out: Path, mm_per_px, keys, m
             row.update(status="error", error=printable(f"internal error {type(exc).__name__}: {str(exc)[:300]}"))
             counts["error"] += 1
         row["seconds"] = round(time.perf_counter() - t0, 3)
+        lock.check()
         try:
             _append(manifest, row)
         except OSError as exc:
@@ -372,81 +501,13 @@ def _inspect(pipe, root: Path, images: list[Path], out: Path, mm_per_px, keys, m
     redid = any(done.get(k) is not None for k in todo)
     if redid or summarise:
         final = read_manifest(manifest)
+        lock.check()
         if redid:
             # a redone image has a newer line: keep one line per image
             _rewrite_manifest(manifest, final.values())
         if summarise:
             write_summary(out, final.values())
     return counts
-
-
-#: Settings that change how a run computes, not what it finds: they may differ between a run and its resume.
-VOLATILE_SETTINGS = frozenset({"device", "paste_chunk", "cmrm_engine", "initial_mask"})
-_RESULT_ENTRIES = ("results", "summary.csv", "summary.png", "report.html", "report_files")
-
-
-def run_differences(old: dict, new: dict) -> list[str]:
-    """What differs between two ``run.json`` records (settings, weights, scale, input folder),
-    leaving out :data:`VOLATILE_SETTINGS`; one readable line each."""
-    diffs = []
-    for field in ("folder", "mm_per_px"):
-        if old.get(field) != new.get(field):
-            diffs.append(f"{field}: {old.get(field)!r} -> {new.get(field)!r}")
-    for group in ("settings", "weights"):
-        a, b = old.get(group) or {}, new.get(group) or {}
-        for k in sorted(set(a) | set(b)):
-            if group == "settings" and k in VOLATILE_SETTINGS:
-                continue
-            if a.get(k) != b.get(k):
-                diffs.append(f"{group}.{k}: {a.get(k)!r} -> {b.get(k)!r}")
-    return diffs
-
-
-def start_run(out: Path, run: dict, new_settings: bool = False) -> str | None:
-    """Make ``out`` a folder of one run with the settings ``run`` (a ``run.json`` record) before
-    anything is inspected, and write ``run.json``.
-
-    An ``out`` holding results of other settings (or results and no ``run.json`` to say how they
-    were made) is refused with :class:`OutputError` naming the differences, unless
-    ``new_settings``: then the earlier results move to ``out/superseded-<UTC time>/`` and the run
-    starts over. Returns that folder's name when results moved, else None.
-    """
-    out = Path(out)
-    run_file = out / RUN_FILE
-    # an empty manifest part or results folder is another rank of this run starting up
-    has_results = any(m.stat().st_size > 0 for m in out.glob("manifest*.jsonl")) or \
-        ((out / "results").is_dir() and any((out / "results").iterdir()))
-    old: dict | None = None
-    if run_file.is_file():
-        try:
-            loaded = json.loads(run_file.read_text(encoding="utf-8"))
-            old = loaded if isinstance(loaded, dict) else {}
-        except ValueError:
-            old = {}
-    diffs = run_differences(old, run) if old is not None else (["no run.json says how they were made"]
-                                                                 if has_results else [])
-    moved = None
-    if diffs:
-        if not new_settings:
-            raise OutputError(f"{out} holds results of another run: " + "; ".join(diffs[:8])
-                              + (f" (+{len(diffs) - 8} more)" if len(diffs) > 8 else "")
-                              + ". Use another --out, or pass --new-settings to start the results over "
-                              "(the earlier ones move to a superseded-<time> subfolder)")
-        moved = f"superseded-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
-        dest = out / moved
-        try:
-            dest.mkdir()
-            for entry in sorted(out.iterdir()):
-                if entry.name in _RESULT_ENTRIES or entry.name == RUN_FILE or \
-                        (entry.name.startswith("manifest") and entry.name.endswith(".jsonl")):
-                    entry.rename(dest / entry.name)
-        except OSError as exc:
-            raise OutputError(f"cannot move the earlier results into {dest}: {exc.strerror or exc}") from None
-    try:
-        atomic_write_bytes(run_file, to_json(run, indent=1, nonfinite="null").encode())
-    except OSError as exc:
-        raise OutputError(f"cannot write {run_file}: {exc.strerror or exc}") from None
-    return moved
 
 
 def _check_out_outside(root: Path, out: Path) -> None:
@@ -458,32 +519,14 @@ def _check_out_outside(root: Path, out: Path) -> None:
                           f"outside {root}, or to a new subfolder of it")
 
 
-def _lock_output(out: Path, manifest_name: str):
-    """An exclusive lock on this manifest for the whole run: a second run into the same folder stops
-    at once instead of doing the same work and writing duplicate lines. torchrun ranks each write
-    their own manifest part, so each takes its own lock. Released when the process ends."""
-    try:
-        import fcntl  # POSIX only: elsewhere (Windows) runs go unlocked
-    except ImportError:  # pragma: no cover - the project runs on Linux
-        return None
-    path = out / f".{manifest_name}.lock"
-    try:
-        f = open(path, "a+")
-    except OSError as exc:
-        raise OutputError(f"cannot create the lock file {path}: {exc.strerror or exc}") from None
-    try:
-        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.close()
-        raise OutputError(f"another crackess run is writing {manifest_name} in {out}; wait for it to finish "
-                          "or choose another --out") from None
-    return f
+def _number(v: object) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
 
 
 def write_summary(out: Path, rows: Iterable[dict]) -> None:
     """``summary.csv`` and ``summary.png`` (crack counts and sizes) from manifest rows."""
     out = Path(out)
-    rows = sorted(rows, key=lambda r: r["image"])
+    rows = sorted(rows, key=lambda r: str(r.get("image", "")))
     cols = ["image", "status", "cracks", "crack_pixels", "total_length_px", "max_width_px", "error"]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
@@ -503,10 +546,12 @@ def _summary_plot(rows: list[dict]) -> np.ndarray:
     img = np.full((360, 900, 3), 255, np.uint8)
     cv2.putText(img, f"{len(ok)} images inspected, {len(rows) - len(ok)} failed", (20, 30),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.7, (0, 0, 0), 2)
-    panels = [("cracks per image", [r.get("cracks", 0) for r in ok], 20),
-              ("total crack length (px)", [r.get("total_length_px", 0.0) for r in ok], 470)]
-    for title, vals, x0 in panels:
+    # a row another tool wrote may hold anything: only finite numbers are drawn
+    panels = [("cracks per image", [_number(r.get("cracks", 0)) for r in ok], 20),
+              ("total crack length (px)", [_number(r.get("total_length_px", 0.0)) for r in ok], 470)]
+    for title, raw, x0 in panels:
         cv2.putText(img, title, (x0, 70), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1)
+        vals = [v for v in raw if v is not None]
         if not vals:
             continue
         hist, edges = np.histogram(np.asarray(vals, float), bins=10)
@@ -522,4 +567,5 @@ def _summary_plot(rows: list[dict]) -> np.ndarray:
 
 __all__ = ["write_result", "inspect_folder", "list_images", "read_manifest", "write_summary", "IMAGE_SUFFIXES",
            "image_key", "key_path", "source_fingerprint", "is_run_folder", "RUN_MARKERS", "start_run",
-           "run_differences", "VOLATILE_SETTINGS", "printable", "RUN_FILE"]
+           "run_differences", "VOLATILE_SETTINGS", "printable", "RUN_FILE", "result_stem", "inside", "within",
+           "valid_scale", "RESULT_FILES", "RunLock", "WrittenFiles"]
