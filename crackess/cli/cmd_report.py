@@ -25,4 +25,6 @@ def run(args) -> int:
                         progress=not args.no_progress)
     print(f"wrote {info.path} ({info.html_bytes / 1e6:.2f} MB page): {info.frames} frame(s), "
           f"{info.with_cracks} with cracks, {info.errors} error(s), in {info.seconds:.1f} s")
+    for note in info.notes:
+        print(f"note: {note}")
     return 0

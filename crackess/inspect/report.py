@@ -16,16 +16,27 @@ Everything from the run placed in the page (file names, error messages) goes thr
 ``<``, ``>`` and ``&`` escaped, and the page sets it with ``textContent``: a file name holding
 ``<script>`` stays text. The URL hash drives the view (``#sort=max_width:desc&frame=3``), so a
 link can open the page sorted, on one frame.
+
+A run folder is untrusted input: others wrote it, and a page made from it is shared. Every path
+it names (result files in the manifest, frames under ``run.json``'s folder) is resolved and must
+stay inside the run folder, or inside the recorded input folder for frames
+(:func:`~crackess.inspect.keys.inside`); a frame is drawn only when its content fingerprint is the
+one the run recorded, else the view shows the overlay. A row that names a file outside, a result
+JSON or ``run.json`` of the wrong shape (a number where a list belongs, a missing key, text for a
+scale, ``NaN``) becomes an error row naming the file, and the page is still written. A file of the
+report that cannot be written (a full disk) stops it with :class:`~crackess.OutputError` naming
+the file.
 """
 
 from __future__ import annotations
 
 import html
 import json
+import math
 import os
 import string
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -34,11 +45,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .._files import atomic_write_bytes, ensure_writable_dir
+from .._files import atomic_write_bytes, ensure_writable_dir, loads_strict
 from .._version import __version__
 from ..data.io import read_image, read_mask
 from ..errors import CrackessError, DataError, OutputError
-from .folder import RUN_FILE, _stem_for, key_path, printable, read_manifest
+from .folder import read_manifest, source_fingerprint, valid_scale
+from .keys import inside, key_path, printable, result_stem, within
+from .runfile import RUN_FILE, lock_folder_shared
 
 FILES_DIR = "report_files"
 MAX_CONTOUR_POINTS = 400     # per crack outline: keeps a frame file small at any image size
@@ -54,6 +67,8 @@ class ReportInfo:
     with_cracks: int
     errors: int
     seconds: float
+    #: what was found wrong in the run folder and ignored (manifest lines, run.json fields)
+    notes: list[str] = field(default_factory=list)
 
 
 def _safe_json(obj: Any) -> str:
@@ -73,11 +88,20 @@ def _resize(img: np.ndarray, width: int) -> np.ndarray:
     return cv2.resize(img, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
 
 
+def _write(path: Path, data: bytes) -> None:
+    """Write one file of the report, or :class:`OutputError` naming it: a full disk or a read-only
+    folder stops the report (every later file would fail too), it never becomes a frame's row."""
+    try:
+        atomic_write_bytes(path, data)
+    except OSError as exc:
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
 def _write_jpeg(path: Path, rgb: np.ndarray, quality: int = 80) -> None:
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise OutputError(f"cannot encode {path.name}")
-    atomic_write_bytes(path, buf.tobytes())
+    _write(path, buf.tobytes())
 
 
 def _outlines(mask: np.ndarray, cracks: list[dict], scale: float) -> list[str]:
@@ -85,8 +109,15 @@ def _outlines(mask: np.ndarray, cracks: list[dict], scale: float) -> list[str]:
     ones and those of holes (intact concrete a crack network encloses), drawn with the even-odd
     fill rule so that a hole stays a hole."""
     paths = []
+    h, w = mask.shape
     for c in cracks:
         x0, y0, x1, y1 = (int(round(v)) for v in c["bbox_xyxy"])
+        # a box another tool wrote may lie off the mask: only its part on the mask is drawn
+        x0, x1 = min(max(x0, 0), w), min(max(x1, 0), w)
+        y0, y1 = min(max(y0, 0), h), min(max(y1, 0), h)
+        if x1 <= x0 or y1 <= y0:
+            paths.append("")
+            continue
         sub = np.ascontiguousarray(mask[y0:y1, x0:x1]).astype(np.uint8)
         # two levels (outer boundaries and hole boundaries); the page fills the path even-odd
         contours, _ = cv2.findContours(sub, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
@@ -112,25 +143,65 @@ def _measure(c: dict, key: str, unit: str) -> float | None:
     return float(v) if v is not None else None
 
 
-def _result_json(root: Path, row: dict) -> Path:
-    """A manifest row's result JSON (rows of older versions name no file: the default name)."""
-    return root / str(row.get("json") or f"results/{_stem_for(str(row.get('image', '')))}.json")
+def _num(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _result_path(root: Path, row: dict, name: str, end: str) -> Path:
+    """A manifest row's result file ``name`` (``mask``, ``overlay``, ``json``), inside ``root``
+    (rows of older versions name no file: the default name), or :class:`DataError` naming it."""
+    key = row["image"]
+    rel = row[name] if name in row else f"results/{result_stem(key)}{end}"
+    return inside(root, rel, f"the {name} file of {printable(key)}")
+
+
+def _check_result(res: object, name: str) -> dict:
+    """A result JSON as the report reads it, or :class:`DataError` naming the file and the field."""
+    if not isinstance(res, dict):
+        raise DataError(f"{name} is not a JSON object")
+    if not valid_scale(res.get("mm_per_px")):
+        raise DataError(f"{name}: mm_per_px is {printable(repr(res.get('mm_per_px')))[:60]}, not a scale")
+    cracks = res.get("cracks")
+    if not isinstance(cracks, list):
+        raise DataError(f"{name}: 'cracks' is " + ("missing" if "cracks" not in res else
+                                                    f"{type(cracks).__name__}, not a list"))
+    for n, c in enumerate(cracks, 1):
+        if not isinstance(c, dict):
+            raise DataError(f"{name}: crack {n} is {type(c).__name__}, not an object")
+        box = c.get("bbox_xyxy")
+        if not isinstance(box, list) or len(box) != 4 or not all(_num(v) for v in box):
+            raise DataError(f"{name}: crack {n} has no bbox_xyxy of 4 numbers")
+        for k in ("length_px", "max_width_px", "mean_width_px", "length_mm", "max_width_mm", "mean_width_mm",
+                  "orientation_deg"):
+            if c.get(k) is not None and not _num(c[k]):
+                raise DataError(f"{name}: crack {n} {k} is {printable(repr(c[k]))[:60]}, not a number")
+    return res
+
+
+def _load_result(root: Path, row: dict) -> dict:
+    path = _result_path(root, row, "json", ".json")
+    try:
+        res = loads_strict(path.read_text(encoding="utf-8"))
+    except ValueError as exc:       # not JSON, NaN, not UTF-8
+        raise DataError(f"{path.name} is not valid JSON ({str(exc)[:80]})") from None
+    return _check_result(res, path.name)
 
 
 def _report_unit(root: Path, rows: list[dict]) -> tuple[str, str]:
     """The one unit of the whole report and a note: ``mm`` only when every finished frame was
-    measured with a scale, else ``px`` (every result has pixels), so no figure mixes the two."""
+    measured with a scale, else ``px`` (every result has pixels), so no figure mixes the two.
+    Rows whose scale is malformed are left out here: they become error rows."""
     scales = set()
     for row in rows:
         if row.get("status") != "ok":
             continue
         if "mm_per_px" in row:
-            scales.add(row["mm_per_px"])
+            if valid_scale(row["mm_per_px"]):
+                scales.add(row["mm_per_px"])
             continue
         try:
-            res = json.loads(_result_json(root, row).read_text(encoding="utf-8"))
-            scales.add(res.get("mm_per_px"))
-        except (OSError, ValueError):
+            scales.add(_load_result(root, row).get("mm_per_px"))
+        except (CrackessError, OSError, ValueError):
             continue
     if scales and None not in scales:
         note = "" if len(scales) == 1 else f" (frames measured at {len(scales)} scales)"
@@ -164,81 +235,137 @@ def _frame_script(i: int, payload: dict) -> str:
     return f"window.crackessFrame({i}, JSON.parse({json.dumps(_safe_json(payload))}));\n"
 
 
+def _read_run(root: Path, notes: list[str]) -> dict:
+    """``run.json`` as the report uses it: each field of the wrong type is dropped with a note."""
+    path = root / RUN_FILE
+    if not path.exists():
+        return {}
+    if not within(root, path):
+        notes.append(f"{RUN_FILE} is a link out of the run folder: ignored")
+        return {}
+    try:
+        run = loads_strict(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        notes.append(f"{RUN_FILE} cannot be read ({type(exc).__name__}: {str(exc)[:80]}): ignored")
+        return {}
+    if not isinstance(run, dict):
+        notes.append(f"{RUN_FILE} is not a JSON object: ignored")
+        return {}
+    for name, kind in (("folder", str), ("crackess", str), ("settings", dict), ("weights", dict),
+                       ("weight_files", dict)):
+        if name in run and not isinstance(run[name], kind):
+            notes.append(f"{RUN_FILE}: {name} is {type(run[name]).__name__}, not {kind.__name__}: ignored")
+            del run[name]
+    return run
+
+
 def write_report(inspection_dir: str | os.PathLike, out: str | os.PathLike | None = None, *,
                  thumb_px: int = 240, view_px: int = 1280, progress: bool = True) -> ReportInfo:
     """Write the HTML report of an inspection folder; see the module docstring.
 
     Args:
         inspection_dir: the ``--out`` folder of ``crackess inspect`` (holds ``manifest.jsonl``).
+            Read as untrusted input: what it names outside itself is an error row, not a file read.
         out: the page; default ``INSPECTION_DIR/report.html``. Its images go in
             ``report_files/`` beside it, so the page and that folder travel together.
         thumb_px, view_px: widths of the table thumbnails and of the frame view, in pixels.
 
     Returns:
         :class:`ReportInfo` with the page's path and size.
+
+    Raises:
+        DataError: no manifest, bad sizes. OutputError: a file of the report cannot be written.
     """
     t0 = time.perf_counter()
     root = Path(inspection_dir)
     manifest = root / "manifest.jsonl"
     if not manifest.is_file():
         raise DataError(f"{root} holds no manifest.jsonl: give the --out folder of a crackess inspect run")
+    if not within(root, manifest):
+        raise DataError(f"{manifest} is a link out of the run folder: a report reads only the run's own files")
     for name, v, lo in (("thumb_px", thumb_px, 32), ("view_px", view_px, 128)):
         if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= 8192:
             raise DataError(f"{name} must be an integer in [{lo}, 8192], got {v!r}")
     page = Path(out) if out is not None else root / "report.html"
     if page.suffix.lower() not in (".html", ".htm"):
         raise OutputError(f"the report must end in .html, got {page.name!r}")
-    ensure_writable_dir(page.parent if str(page.parent) else Path("."))
+    parent = page.parent if str(page.parent) else Path(".")
+    ensure_writable_dir(parent)
+    # a page written into the run folder writes there under the folder's lock, like a run
+    lock = lock_folder_shared(root) if within(root, parent) else None
+    try:
+        return _write_report(root, manifest, page, thumb_px, view_px, progress, t0)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def _write_report(root: Path, manifest: Path, page: Path, thumb_px: int, view_px: int, progress: bool,
+                  t0: float) -> ReportInfo:
     files = page.parent / FILES_DIR
     for sub in ("thumbs", "views", "frames"):
+        # a folder someone else wrote may hold report_files as a link: never write through it
+        if not within(page.parent, files / sub):
+            raise OutputError(f"{files / sub} is a link out of {page.parent}: remove it, or give another --out")
         ensure_writable_dir(files / sub)
-    run: dict = {}
-    if (root / RUN_FILE).is_file():
-        try:
-            run = json.loads((root / RUN_FILE).read_text(encoding="utf-8"))
-        except ValueError:
-            run = {}
+    notes: list[str] = []
+    run = _read_run(root, notes)
     # run.json writes the folder escaped like the image keys (bytes that are not UTF-8 as %XX)
     folder = run.get("folder")
     source = (key_path(folder[1:], Path("/")) if folder.startswith("/") else Path(folder)) \
-        if isinstance(folder, str) else None
-    rows = sorted(read_manifest(manifest).values(), key=lambda r: str(r.get("image", "")))
+        if isinstance(folder, str) and folder else None
+    rows = sorted(read_manifest(manifest, notes).values(), key=lambda r: r["image"])
     table: list[dict] = []
     widths: list[float] = []
     unit, unit_note = _report_unit(root, rows)
     total_len = {"px": 0.0, "mm": 0.0}
     widest: tuple[float, str, str] | None = None
     for i, row in enumerate(tqdm(rows, desc="report", disable=not progress, dynamic_ncols=True)):
-        key = str(row.get("image", ""))
-        error = str(row.get("error", ""))
+        key = row["image"]
+        raw_error = row.get("error", "")
+        error = printable(raw_error if isinstance(raw_error, str) else repr(raw_error))[:2000]
         if source is not None:
             error = error.replace(str(source) + os.sep, "")      # frame names relative to the run's folder
-        entry: dict[str, Any] = {"i": i, "image": key, "status": row.get("status", "error"),
+        status = row.get("status")
+        entry: dict[str, Any] = {"i": i, "image": key, "status": "ok" if status == "ok" else "error",
                                  "cracks": 0, "longest": None, "max_width": None, "unit": unit, "error": error}
+        if status not in ("ok", "error"):
+            entry["error"] = f"manifest: status is {printable(repr(status))[:60]}, neither 'ok' nor 'error'"
         if entry["status"] == "ok":
             try:
                 entry.update(_one_frame(root, files, i, key, row, source, thumb_px, view_px, unit))
+            except OutputError:
+                raise               # the disk, not the frame: nothing later could be written either
             except (CrackessError, OSError, ValueError, KeyError) as exc:
-                entry.update(status="error", error=f"report: {type(exc).__name__}: {exc}")
+                entry.update(status="error", error=printable(f"report: {type(exc).__name__}: {exc}")[:2000])
+            except Exception as exc:  # noqa: BLE001 - one odd row must not cost the page
+                entry.update(status="error",
+                             error=printable(f"report: internal error {type(exc).__name__}: {str(exc)[:300]}"))
         if entry["status"] == "ok":
             widths += entry.pop("widths")
             total_len[unit] += entry.pop("total_length")
             if entry["max_width"] is not None and (widest is None or entry["max_width"] > widest[0]):
                 widest = (entry["max_width"], unit, key)
+        else:
+            entry.pop("widths", None)
+            entry.pop("total_length", None)
         table.append(entry)
     ok = [e for e in table if e["status"] == "ok"]
     with_cracks = sum(1 for e in ok if e["cracks"] > 0)
     errors = len(table) - len(ok)
-    settings = run.get("settings") if isinstance(run.get("settings"), dict) else {}
-    weights = run.get("weights") if isinstance(run.get("weights"), dict) else {}
     summary = [("frames inspected", str(len(table))), ("frames with cracks", str(with_cracks)),
                ("errors", str(errors)), ("total crack length", _fmt(total_len[unit], unit)),
                ("widest crack", "–" if widest is None else f"{_fmt(widest[0], widest[1])} ({widest[2]})"),
                ("unit", unit_note)]
-    summary_html = "".join(f"<div class=\"card\"><div class=\"v\">{html.escape(v)}</div>"
+    summary_html = "".join(f"<div class=\"card\"><div class=\"v\">{html.escape(printable(v))}</div>"
                            f"<div class=\"k\">{html.escape(k)}</div></div>" for k, v in summary)
-    details = {"settings": settings, "weights": weights, "crackess": run.get("crackess", __version__),
-               "made": time.strftime("%Y-%m-%d %H:%M"), "source": str(source) if source else None}
+    details = {"settings": run.get("settings", {}), "weights": run.get("weights", {}),
+               "crackess": run.get("crackess", __version__), "made": time.strftime("%Y-%m-%d %H:%M"),
+               "source": printable(str(source)) if source else None}
+    if "weight_files" in run:
+        details["weight_files"] = run["weight_files"]
+    if notes:
+        details["notes"] = notes
     template = string.Template(resources.files("crackess.inspect").joinpath("report_template.html")
                                .read_text(encoding="utf-8"))
     text = template.substitute(
@@ -249,22 +376,36 @@ def write_report(inspection_dir: str | os.PathLike, out: str | os.PathLike | Non
         data=_safe_json({"rows": table, "details": details, "files": FILES_DIR}),
     )
     data = text.encode("utf-8")
-    atomic_write_bytes(page, data)
-    return ReportInfo(page, len(data), len(table), with_cracks, errors, time.perf_counter() - t0)
+    _write(page, data)
+    return ReportInfo(page, len(data), len(table), with_cracks, errors, time.perf_counter() - t0, notes)
+
+
+def _frame_path(key: str, row: dict, source: Path) -> Path | None:
+    """The frame to draw under the outlines: the run's own frame, inside its input folder and with
+    the content the run recorded, else None (the view then shows the overlay)."""
+    path = key_path(key, source)
+    if not within(source, path):
+        raise DataError(f"the frame {printable(key)!r} lies outside the run's input folder {printable(str(source))}")
+    rec = row.get("source")
+    if not isinstance(rec, dict) or not path.is_file():
+        return None
+    fp = source_fingerprint(path)
+    # the size and content fingerprint, not the time: a copied folder keeps its content
+    return path if (fp["size"], fp["hash"]) == (rec.get("size"), rec.get("hash")) else None
 
 
 def _one_frame(root: Path, files: Path, i: int, key: str, row: dict, source: Path | None,
                thumb_px: int, view_px: int, unit: str) -> dict:
-    stem = _stem_for(key)
-    result = json.loads(_result_json(root, row).read_text(encoding="utf-8"))
-    cracks = list(result.get("cracks") or [])
-    mask_rel = str(row.get("mask") or f"results/{stem}_mask.png")
-    mask = read_mask(root / mask_rel)
-    overlay_path = root / (mask_rel[: -len("_mask.png")] + "_overlay.png" if mask_rel.endswith("_mask.png")
-                           else f"results/{stem}_overlay.png")
-    frame_path = key_path(key, source) if source is not None else None
-    overlay = read_image(overlay_path)
-    base = read_image(frame_path) if frame_path is not None and frame_path.is_file() else overlay
+    if not valid_scale(row.get("mm_per_px")):
+        raise DataError(f"manifest: mm_per_px is {printable(repr(row.get('mm_per_px')))[:60]}, not a scale")
+    result = _load_result(root, row)
+    cracks = result["cracks"]
+    mask = read_mask(_result_path(root, row, "mask", "_mask.png"))
+    if "overlay" not in row and isinstance(row.get("mask"), str) and row["mask"].endswith("_mask.png"):
+        row = {**row, "overlay": row["mask"][: -len("_mask.png")] + "_overlay.png"}   # rows of older versions
+    overlay = read_image(_result_path(root, row, "overlay", "_overlay.png"))
+    frame_path = _frame_path(key, row, source) if source is not None else None
+    base = read_image(frame_path) if frame_path is not None else overlay
     if base.shape[:2] != mask.shape:
         base = cv2.resize(base, (mask.shape[1], mask.shape[0]), interpolation=cv2.INTER_AREA)
     _write_jpeg(files / "thumbs" / f"{i}.jpg", _resize(overlay, thumb_px), 75)
@@ -285,7 +426,7 @@ def _one_frame(root: Path, files: Path, i: int, key: str, row: dict, source: Pat
                          "mean_width": round(mean or 0.0, 3), "unit": unit,
                          "orientation": round(float(c.get("orientation_deg") or 0.0), 1)})
     payload = {"image": key, "w": int(view.shape[1]), "h": int(view.shape[0]), "cracks": measured}
-    atomic_write_bytes(files / "frames" / f"{i}.js", _frame_script(i, payload).encode("utf-8"))
+    _write(files / "frames" / f"{i}.js", _frame_script(i, payload).encode("utf-8"))
     return {"cracks": len(cracks), "longest": max(lengths) if lengths else None,
             "max_width": max(widths) if widths else None, "unit": unit, "widths": widths,
             "total_length": float(sum(lengths)) if lengths else 0.0}
