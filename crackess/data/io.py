@@ -20,6 +20,11 @@ Conversion rules (files and arrays alike)
   reading only the first would lose the others without a word.
 - **EXIF orientation is not applied.** The pixels are returned as stored,
   because masks are aligned with the stored pixels, not with the rotated view.
+- **Whole files only.** A truncated or corrupt file is refused, never read as
+  far as it goes: a JPEG that ends early, and a PNG whose image data holds
+  fewer rows than its header declares (Pillow fills the missing rows with
+  black and reports no error, so crackess counts the rows itself:
+  :func:`_png_rows_missing`).
 - **Size limit**: a file whose header declares more than
   :data:`MAX_PIXELS` pixels is refused before any pixel is decoded
   (decompression bombs). 150 MP covers a stitched 15000x10000 panorama; a
@@ -60,7 +65,9 @@ Mask rules (:func:`read_mask`, :func:`as_bool_mask`)
 from __future__ import annotations
 
 import os
+import struct
 import warnings
+import zlib
 from pathlib import Path
 from typing import Any, cast
 
@@ -254,6 +261,63 @@ def _png_depth_and_colour(head: bytes) -> tuple[int, int] | None:
     return head[24], head[25]
 
 
+#: Samples per pixel of each PNG colour type (gray, RGB, palette, gray + alpha, RGBA).
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
+#: Adam7's seven passes: first column and row, column and row step.
+_ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
+
+
+def _png_rows_missing(p: Path) -> str | None:
+    """Why a PNG's image data is shorter than its header declares, or None when it is whole.
+
+    Pillow decodes a PNG whose compressed data ends early (a zlib stream closed after 4 of 64
+    rows) without an error and leaves the missing rows black; a frame read that way would be
+    inspected as a real one. This inflates the ``IDAT`` data once more, counting bytes only, and
+    compares them with the size the header implies (one filter byte per row, interlaced or not).
+    """
+    try:
+        with open(p, "rb") as f:
+            if f.read(8) != _PNG_SIGNATURE:
+                return None
+            inflate = zlib.decompressobj()
+            expected = got = None
+            row_bytes, rows, interlaced = 1, 0, False
+            while True:
+                head = f.read(8)
+                if len(head) < 8:
+                    break
+                length, kind = struct.unpack(">I4s", head)
+                data = f.read(length)
+                f.seek(4, os.SEEK_CUR)                      # the chunk's CRC: Pillow checked it
+                if kind == b"IHDR" and len(data) >= 13:
+                    w, h, depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", data[:13])
+                    bits = depth * _PNG_CHANNELS.get(colour, 4)
+                    row_bytes, rows, interlaced = 1 + (w * bits + 7) // 8, h, bool(interlace)
+                    if interlaced:
+                        expected = sum(((h - y0 + dy - 1) // dy) * (1 + (((w - x0 + dx - 1) // dx) * bits + 7) // 8)
+                                       for x0, y0, dx, dy in _ADAM7 if w > x0 and h > y0)
+                    else:
+                        expected = h * row_bytes
+                    got = 0
+                elif kind == b"IDAT" and expected is not None and got is not None:
+                    while data and got < expected:
+                        got += len(inflate.decompress(data, 1 << 20))     # bounded: a bomb stays small
+                        data = inflate.unconsumed_tail
+                    if got >= expected:
+                        return None
+                elif kind == b"IEND":
+                    break
+    except (OSError, zlib.error, struct.error):
+        return "its image data cannot be inflated"
+    if expected is None or got is None:
+        return None
+    if got >= expected:
+        return None
+    if not interlaced:
+        return f"its image data holds {got // row_bytes} of {rows} rows"
+    return f"its image data holds {got} of {expected} bytes"
+
+
 def _decode(p: Path, what: str, max_pixels: int) -> np.ndarray:
     """Header check, full decode and mode handling: (H, W) or (H, W, C) uint8/uint16/bool, alpha kept.
 
@@ -298,6 +362,10 @@ def _decode(p: Path, what: str, max_pixels: int) -> np.ndarray:
                 f"{what} {p} is corrupt or truncated ({im.format or 'unknown'} {w}x{h}): "
                 f"{type(exc).__name__}: {str(exc)[:200]}"
             ) from None
+        if im.format == "PNG":
+            missing = _png_rows_missing(p)
+            if missing:
+                raise ImageReadError(f"{what} {p} is corrupt or truncated (PNG {w}x{h}): {missing}")
         return _pil_to_array(im, head, p, what)
 
 

@@ -289,3 +289,34 @@ def test_write_png_refuses(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(OutputError, match="cannot write"):
         write_png_atomic(tmp_path / "file" / "x.png", np.zeros((2, 2), np.uint8))
+
+
+def _png(w: int, h: int, raw: bytes, colour: int = 2, interlace: int = 0) -> bytes:
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, colour, 0, 0, interlace)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b"")
+
+
+@pytest.mark.parametrize("w,h,rows,colour", [(32, 64, 4, 2), (8, 12000, 10, 0)])
+def test_a_png_with_fewer_rows_than_its_header_is_refused(tmp_path, w, h, rows, colour):
+    # a whole zlib stream and an IEND: only the row count tells (Pillow fills the rest black)
+    ch = 3 if colour == 2 else 1
+    row = b"\x00" + bytes([100]) * (w * ch)
+    (tmp_path / "short.png").write_bytes(_png(w, h, row * rows, colour))
+    with pytest.raises(ImageReadError, match=f"truncated.*{rows} of {h} rows"):
+        read_image(tmp_path / "short.png")
+    with pytest.raises(ImageReadError, match="truncated"):
+        read_mask(tmp_path / "short.png")
+    (tmp_path / "whole.png").write_bytes(_png(w, h, row * h, colour))
+    assert read_image(tmp_path / "whole.png").shape == (h, w, 3)
+
+
+def test_a_whole_interlaced_png_is_read(tmp_path):
+    w, h = 13, 11
+    passes = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
+    size = sum(((h - y0 + dy - 1) // dy) * (1 + 3 * ((w - x0 + dx - 1) // dx)) for x0, y0, dx, dy in passes)
+    (tmp_path / "i.png").write_bytes(_png(w, h, bytes(size), interlace=1))
+    assert Image.open(tmp_path / "i.png").info.get("interlace") == 1
+    assert read_image(tmp_path / "i.png").shape == (h, w, 3)
