@@ -1,4 +1,12 @@
-"""``crackess weights pack``: turn training outputs into the small files shipped in ``crackess/weights``."""
+"""``crackess weights pack``: turn training outputs into the small files shipped in ``crackess/weights``.
+
+A pack is the whole set of weight files in its folder: packing into a folder that holds an
+earlier pack removes the earlier pack's weight files this pack does not write (an optional head
+left out this time: ``kernel_head.pt``, ``hr_head.pt``, ``mask_score.pt``), so the folder never
+mixes two packs (``Pipeline.from_pretrained`` loads every known file it finds). Other files
+(a model card, ``*.pt`` files of other names) are left as they are. Every input is read and
+checked before anything is written.
+"""
 
 from __future__ import annotations
 
@@ -7,14 +15,21 @@ def register(sub) -> None:
     p = sub.add_parser("weights", help="package trained weights for shipping (fp16, no optimizer state)")
     kinds = p.add_subparsers(dest="weights_cmd", metavar="{pack,info}")
     kinds.required = True
-    k = kinds.add_parser("pack", help="write segmenter.pt / detector.pt / kernel_head.pt / hr_head.pt into a folder",
+    k = kinds.add_parser("pack", help="write segmenter.pt / detector.pt / kernel_head.pt / hr_head.pt / mask_score.pt "
+                                      "into a folder",
                          description="Reads training checkpoints (best.pt of crackess train ...), keeps only the "
                                      "weights and the model config, stores floats as fp16, and sets the "
-                                     "segmenter's fusion upsampling (bilinear: what the exported graph uses).")
+                                     "segmenter's fusion upsampling (bilinear: what the exported graph uses). "
+                                     "The weight files of an earlier pack in --out that this pack does not write "
+                                     "are removed, so the folder holds one pack.")
     k.add_argument("--segmenter", required=True)
     k.add_argument("--detector", required=True)
     k.add_argument("--kernel-head")
     k.add_argument("--hr-head", help="high-resolution mask head (hr_head_best.pt of crackess train segmenter --hr-head)")
+    k.add_argument("--mask-score", help="mask-quality score head (mask_score.pt of crackess train mask-score)")
+    k.add_argument("--min-mask-score", type=float,
+                   help="the score below which a box is dropped, stored with the score head (default: the one "
+                        "its training chose)")
     k.add_argument("--out", required=True, help="output folder (e.g. crackess/weights)")
     k.add_argument("--upsample", default="bilinear", choices=["bilinear", "bicubic"])
     k.add_argument("--fp32", action="store_true", help="keep float32")
@@ -43,10 +58,11 @@ def run_pack(args) -> int:
 
     from .._checks import check_mask_threshold
     from ..detect import YOLOv8
-    from ..errors import InputError
+    from ..errors import InputError, OutputError
     from ..refine.kernel_head import KernelHead
     from ..segment import EdgeSAM
     from ..checkpoints import atomic_save, ensure_writable_dir, make_checkpoint, read_checkpoint
+    from ..pipeline.chain import SHIPPED
 
     # every setting is checked before anything is written, so a bad flag leaves no half-packed folder
     if args.conf is not None and not 0.0 < args.conf < 1.0:
@@ -57,21 +73,24 @@ def run_pack(args) -> int:
         if not args.hr_head:
             raise InputError("--mask-threshold is stored with the high-resolution head; give --hr-head too")
         check_mask_threshold(args.mask_threshold, "--mask-threshold")
-    out = ensure_writable_dir(args.out)
-    half = not args.fp32
+    if args.min_mask_score is not None:
+        if not args.mask_score:
+            raise InputError("--min-mask-score is stored with the mask-score head; give --mask-score too")
+        if not 0.0 <= args.min_mask_score <= 1.0:
+            raise InputError(f"--min-mask-score must be in [0, 1], got {args.min_mask_score}")
+    # read and check every input first, so a bad file leaves the folder as it was
     seg = EdgeSAM.from_checkpoint(args.segmenter)
     seg.image_encoder.upsample_mode = args.upsample
-    seg.save(out / "segmenter.pt", half=half, meta=_meta(read_checkpoint(args.segmenter)))
+    seg_meta = _meta(read_checkpoint(args.segmenter))
     det = YOLOv8.from_checkpoint(args.detector)
     det_meta = _meta(read_checkpoint(args.detector))
     if args.conf is not None:
         det_meta["conf"] = float(args.conf)
     if args.tile is not None:
         det_meta["tile"] = int(args.tile)
-    atomic_save(make_checkpoint("yolov8", det.state_dict(), det.config, det_meta, half=half), out / "detector.pt")
-    if args.kernel_head:
-        head = KernelHead.from_checkpoint(args.kernel_head)
-        head.save(out / "kernel_head.pt", meta=_meta(read_checkpoint(args.kernel_head)))
+    head = KernelHead.from_checkpoint(args.kernel_head) if args.kernel_head else None
+    head_meta = _meta(read_checkpoint(args.kernel_head)) if args.kernel_head else {}
+    hr, hr_meta = None, {}
     if args.hr_head:
         # imported when the command runs: `crackess --help` and the other commands start without it
         from ..segment.hr_head import HRMaskHead
@@ -80,7 +99,40 @@ def run_pack(args) -> int:
         hr_meta = _meta(read_checkpoint(args.hr_head))
         if args.mask_threshold is not None:
             hr_meta["mask_threshold"] = float(args.mask_threshold)
-        hr.save(out / "hr_head.pt", half=half, meta=hr_meta)
+    score = None
+    if args.mask_score:
+        # imported when the command runs: `crackess --help` and the other commands start without it
+        from ..segment.mask_score import MaskScoreHead
+
+        score = MaskScoreHead.from_checkpoint(args.mask_score)
+        if args.min_mask_score is not None:
+            score.min_mask_score = float(args.min_mask_score)
+    out = ensure_writable_dir(args.out)
+    half = not args.fp32
+    written = [SHIPPED["segmenter"], SHIPPED["detector"]]      # every file this pack writes is listed here
+    seg.save(out / SHIPPED["segmenter"], half=half, meta=seg_meta)
+    atomic_save(make_checkpoint("yolov8", det.state_dict(), det.config, det_meta, half=half),
+                out / SHIPPED["detector"])
+    if head is not None:
+        head.save(out / SHIPPED["kernel_head"], meta=head_meta)
+        written.append(SHIPPED["kernel_head"])
+    if hr is not None:
+        hr.save(out / SHIPPED["hr_head"], half=half, meta=hr_meta)
+        written.append(SHIPPED["hr_head"])
+    if score is not None:
+        score.save(out / SHIPPED["mask_score"], half=half,
+                   meta={k: v for k, v in _meta(read_checkpoint(args.mask_score)).items() if k != "min_mask_score"})
+        written.append(SHIPPED["mask_score"])
+    # an earlier pack's files that this one did not write would be loaded with it: remove them
+    for name in sorted(set(SHIPPED.values()) - set(written)):
+        stale = Path(out) / name
+        if stale.is_file() or stale.is_symlink():
+            try:
+                stale.unlink()
+            except OSError as exc:
+                raise OutputError(f"cannot remove {stale}, left by an earlier pack: {exc.strerror or exc}; "
+                                  "remove it, or pack into an empty folder") from None
+            print(f"removed {stale}: an earlier pack's file, not part of this one")
     for f in sorted(Path(out).glob("*.pt")):
         print(f"{f}: {f.stat().st_size / 1e6:.2f} MB")
     return 0

@@ -63,3 +63,25 @@ def test_pack_refuses_bad_settings_before_writing(tmp_path, capsys, flags, word)
                "--out", str(out), *flags])
     assert rc == 1 and word in capsys.readouterr().err
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_pack_into_a_folder_of_an_earlier_pack_leaves_no_file_of_it(tmp_path, capsys):
+    from crackess.segment.hr_head import HRMaskHead
+
+    EdgeSAM(img_size=64).save(tmp_path / "seg.pt")
+    det = YOLOv8(scale="n", nc=1)
+    atomic_save(make_checkpoint("yolov8", det.state_dict(), det.config, {}), tmp_path / "det.pt")
+    KernelHead().save(tmp_path / "kh.pt")
+    HRMaskHead().save(tmp_path / "hr.pt")
+    out = tmp_path / "pack"
+    base = ["weights", "pack", "--segmenter", str(tmp_path / "seg.pt"), "--detector", str(tmp_path / "det.pt"),
+            "--out", str(out)]
+    assert main([*base, "--kernel-head", str(tmp_path / "kh.pt"), "--hr-head", str(tmp_path / "hr.pt")]) == 0
+    (out / "mask_score.pt").write_bytes(b"an earlier pack's score head")
+    (out / "MODEL_CARD.md").write_text("kept")
+    capsys.readouterr()
+    assert main([*base, "--hr-head", str(tmp_path / "hr.pt")]) == 0      # this pack has no kernel head
+    assert "removed" in capsys.readouterr().out
+    assert sorted(p.name for p in out.iterdir()) == ["MODEL_CARD.md", "detector.pt", "hr_head.pt", "segmenter.pt"]
+    pipe = Pipeline.from_pretrained(points=4, weights_dir=out)
+    assert pipe.kernel_head is None and pipe.mask_score is None and pipe.hr_head is not None
