@@ -221,7 +221,8 @@ class Pipeline:
                     m.to(torch.bfloat16)
         score_infer = None
         if mask_score is not None and seg_tile > 0:
-            score_infer = copy.deepcopy(mask_score).to(self.device).eval()
+            # BatchNorm folded, as for the high-resolution head
+            score_infer = to_channels_last(mask_score.fused().to(self.device))
         self.core = PipelineCore(infer, self.refiner, det_infer, post, imgsz, det_tile=int(cfg.det_tile or 0),
                                  det_overlap=float(cfg.det_overlap), seg_tile=seg_tile, hr_head=hr_infer,
                                  precision=cfg.precision,

@@ -40,7 +40,7 @@ from ..refine.crops import (
 )
 from ..refine.refiner import CrackMaskRefiner
 from ..segment.edge_sam import EdgeSAM
-from ..segment.mask_score import IMAGE_SUMS, MaskScoreHead, box_feature_sums, box_features, box_image_sums
+from ..segment.mask_score import MaskScoreHead, box_score_sums, head_inputs, scores_from_sums
 from ..segment.transforms import boxes_to_model_frame, model_input_hw, resize_longest_tensor
 from .precision import autocast
 from .tiles import (
@@ -78,8 +78,7 @@ class Segmented:
 
     ``mask_scores (K,)``: each detector box's mask-quality score (``None`` when none ran:
     caller boxes, no score head); ``box_keep (K,)`` bool: the boxes whose masks are kept
-    (score at least ``min_mask_score``), ``None`` when every box is kept; ``box_features
-    (K, F)``: what the score read (:func:`~crackess.segment.mask_score.box_features`).
+    (score at least ``min_mask_score``), ``None`` when every box is kept.
     """
 
     low_full: torch.Tensor
@@ -96,7 +95,6 @@ class Segmented:
     box_valid: torch.Tensor | None = None
     mask_scores: torch.Tensor | None = None
     box_keep: torch.Tensor | None = None
-    box_features: torch.Tensor | None = None
 
     @property
     def tiled(self) -> bool:
@@ -154,8 +152,8 @@ class PipelineCore(nn.Module):
             one box per crack out of overlapping slices); 0 keeps the NMS boxes.
         mask_score, min_mask_score: the mask-quality head and its cut: native-scale segmentation
             of detector boxes drops the boxes whose mask scores below the cut
-            (:mod:`crackess.segment.mask_score`); ``mask_threshold`` is the logit its mask
-            features count as crack.
+            (:mod:`crackess.segment.mask_score`); ``mask_threshold`` is the logit above which
+            the score counts a pixel as crack (the pipeline's own rule).
     """
 
     def __init__(self, segmenter: EdgeSAM, refiner: CrackMaskRefiner, detector: nn.Module | None = None,
@@ -167,8 +165,6 @@ class PipelineCore(nn.Module):
         super().__init__()
         self.mask_score = mask_score
         self.min_mask_score = float(min_mask_score)
-        #: compute ``Segmented.box_features`` for detector boxes even without a score head (training)
-        self.collect_box_features = False
         self.mask_threshold = float(mask_threshold)
         self.fuse_boxes = float(fuse_boxes)
         self.precision = precision
@@ -351,8 +347,7 @@ class PipelineCore(nn.Module):
         n = tiles.shape[0]
         nh, nw = model_input_hw(h, w, s)
         res = s if self.hr_head is not None else low
-        wants = self.mask_score is not None or self.collect_box_features
-        score_boxes = boxes if (scores is not None and wants) else None
+        score_boxes = boxes if (scores is not None and self.mask_score is not None) else None
         if n == 0:
             z = image.new_zeros(0, 1, res, res)
             return Segmented(image.new_zeros(0, 1, low, low), None, tiles, boxes.new_zeros(0, p, 2),
@@ -382,9 +377,9 @@ class PipelineCore(nn.Module):
             fills = (FILL_LOGIT, FILL_LOGIT, FILL_LOGIT, FILL_LOGIT, 0.0, -1, 0.0)
             low_full, final_low, initial, final, pts, labels, sums = (rows_back(t, pick, slot, f)
                                                                        for t, f in zip(sub, fills))
-            feats, mask_scores, keep = self._score_boxes(sums, active, boxes, scores)
+            mask_scores, keep = self._score_boxes(sums, active, score_boxes)
             return Segmented(low_full, final_low if p > 0 else None, tiles, pts, labels, (nh, nw), tiles, active,
-                             initial, final, box_rois, box_valid, mask_scores, keep, feats)
+                             initial, final, box_rois, box_valid, mask_scores, keep)
         # Eager calls bound memory by running tiles in chunks (a 3500 x 2000 frame has up to 144
         # tiles, and the head's full-resolution features of all of them at once take gigabytes);
         # a static graph runs them as one batch.
@@ -393,33 +388,24 @@ class PipelineCore(nn.Module):
                                      crop_tile_grid(image, grid[i:i + step], s) if native else None, score_boxes)
                  for i in range(0, n, step)]
         low_full, final_low, initial, final, pts, labels, sums = (torch.cat(t, 0) for t in zip(*parts))
-        feats, mask_scores, keep = self._score_boxes(sums, active, boxes, scores)
+        mask_scores, keep = self._score_boxes(sums, active, score_boxes)
         return Segmented(low_full, final_low if p > 0 else None, tiles, pts, labels, (nh, nw), tiles, active,
-                         initial, final, box_rois, box_valid, mask_scores, keep, feats)
+                         initial, final, box_rois, box_valid, mask_scores, keep)
 
-    def _score_boxes(self, sums: torch.Tensor, tile_valid: torch.Tensor, boxes: torch.Tensor,
-                     scores: torch.Tensor | None) -> tuple[torch.Tensor | None, torch.Tensor | None,
-                                                           torch.Tensor | None]:
-        """``(features (K, F), mask_scores (K,), keep (K,) bool)`` from the tiles' feature sums
-        ``(n, K, F')``; ``None`` for what was not computed (no detector scores, no score head)."""
-        head = self.mask_score
-        if scores is None or sums.shape[-1] == 0:
-            return None, None, None
-        s = self.segmenter.img_size
-        total = (sums * tile_valid[:, None, None].to(sums.dtype)).sum(0)              # (K, F)
-        c = total.shape[-1] - IMAGE_SUMS
-        tile_px = float(self.seg_tile)
-        feats = box_features(total[:, :c], scores.float(), boxes.float(), tile_px, tile_px / (s // 4),
-                             total[:, c:], tile_px / s)
-        if head is None:
-            return feats, None, None
-        ms = head.score(feats)
-        return feats, ms, ms >= self.min_mask_score
+    def _score_boxes(self, sums: torch.Tensor, tile_valid: torch.Tensor, score_boxes: torch.Tensor | None
+                     ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """``(mask_scores (K,), keep (K,) bool)`` from the tiles' score sums ``(n, K, 2)``
+        (:func:`~crackess.segment.mask_score.box_score_sums`); ``(None, None)`` when no score ran."""
+        if score_boxes is None:
+            return None, None
+        total = (sums * tile_valid[:, None, None].to(sums.dtype)).sum(0)                # (K, 2)
+        ms = scores_from_sums(total)
+        return ms, ms >= self.min_mask_score
 
     def _tiles_forward(self, image, tiles, prompts, full_map, input_hw, image_hw, crops=None, score_boxes=None):
         """One batch of tiles: ``(M, refined low-res, initial, final, points, labels, sums)``.
         ``crops``: the tiles' image crops when the caller cut them already (native scale);
-        ``score_boxes (K, 4)``: the boxes whose mask-score features ``sums (n, K, F)`` to compute
+        ``score_boxes (K, 4)``: the boxes whose mask-score sums ``(n, K, 2)`` to compute
         (``(n, 0, 0)`` without)."""
         seg, p = self.segmenter, self.points
         s, low = seg.img_size, seg.img_size // 4
@@ -450,14 +436,13 @@ class PipelineCore(nn.Module):
                 initial = final = self._head(x, early, [final_low if p > 0 else m2])[0]
         else:
             initial, final = m2, final_low
-        if score_boxes is None:
+        if score_boxes is None or self.mask_score is None:
             sums = m2.new_zeros(n, 0, 0)
         else:
-            # what the score reads: the box-prompted M' and the final mask, before any box is dropped
+            # the score reads the tile's grey image and its final mask, before any box is dropped
             thr = self.mask_threshold
-            grey = crops.float().mean(1) / 255.0
-            sums = torch.cat([box_feature_sums(emb, m2, score_boxes, tiles, s, thr),
-                              box_image_sums(grey, final, score_boxes, tiles, s, thr)], -1)
+            cells = self.mask_score(head_inputs(crops.float().mean(1) / 255.0, final, thr))
+            sums = box_score_sums(cells, final, score_boxes, tiles, s, thr)
         return low_full, final_low, initial, final, pts, labels, sums
 
     # Detector tiles per eager call: a 3500 x 2000 frame at the shipped 448-px slices is 60 tiles, one

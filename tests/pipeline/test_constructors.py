@@ -30,7 +30,7 @@ def packed(tmp_path_factory):
     assert main(["weights", "pack", "--segmenter", str(tmp / "seg.pt"), "--detector", str(tmp / "det.pt"),
                  "--kernel-head", str(tmp / "kh.pt"), "--hr-head", str(tmp / "hr.pt"), "--conf", "0.07",
                  "--tile", "96", "--mask-threshold", "0.5", "--out", str(out)]) == 0
-    score = MaskScoreHead(embed_dim=256, hidden=8)
+    score = MaskScoreHead(width=4)
     score.min_mask_score = 0.3
     score.save(out / "mask_score.pt")
     return out

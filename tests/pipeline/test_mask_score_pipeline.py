@@ -18,11 +18,10 @@ def frame(data_dir):
 
 
 def _constant_head(logit: float) -> MaskScoreHead:
-    head = MaskScoreHead().eval()
+    head = MaskScoreHead(width=4).eval()
     with torch.no_grad():
-        for p in head.mlp.parameters():
-            p.zero_()
-        head.mlp[-1].bias.fill_(logit)
+        head.out.weight.zero_()
+        head.out.bias.fill_(logit)
     return head
 
 
