@@ -106,6 +106,8 @@ def add_variants_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--det-tile", type=int, nargs="+", metavar="PX",
                    help="sliced-detector tile sizes (original pixels) to compare side by side, for box recall "
                         "against slice size (default: the weights' own; 0: the whole frame)")
+    p.add_argument("--min-mask-score", type=float, nargs="+", metavar="CUT",
+                   help="mask-score cuts to run side by side (default: the weights' own; 0 keeps every box)")
     p.add_argument("--det-overlap", type=float, nargs="+", metavar="SHARE",
                    help="sliced-detector tile overlaps (shares of a tile, 0 to 0.75) to compare side by side, "
                         "for box recall against overlap (default 0.2)")

@@ -28,7 +28,8 @@ def run(data: str = "crack500_448:val", max_images: int | None = None, quick: bo
         random_weights: bool = False, threads: int = 2, data_root=None, points: int = 4) -> dict:
     set_threads(threads)
     max_images = max_images if max_images is not None else (4 if quick else None)
-    seg, _, _, _, source, _, hr, _, _ = build_models(random_weights)
+    models = build_models(random_weights)
+    seg, source, hr = models.seg, models.source, models.hr
     ds = open_dataset(data, data_root=data_root, transform=Compose([RandomScaleCrop(seg.img_size, scale=(1.0, 1.0))]))
     cfg = SegmenterTrainConfig(data=[], out="", img_size=seg.img_size, max_val=max_images, native_crops=True)
     t0 = time.perf_counter()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -22,34 +23,52 @@ from crackess.pipeline.chain import Pipeline
 from crackess.pipeline.tiles import tile_prompts
 from crackess.refine.kernel_head import KernelHead
 from crackess.segment import EdgeSAM
+from crackess.segment.mask_score import MaskScoreHead
 
 from .common import write_json
 
 
+class Models(NamedTuple):
+    """What :func:`build_models` loads, and the settings its files record."""
+
+    seg: EdgeSAM
+    det: YOLOv8
+    head: KernelHead | None
+    det_imgsz: int
+    source: str
+    conf: float
+    hr: object
+    det_tile: int
+    mask_threshold: float
+    mask_score: MaskScoreHead | None = None
+    min_mask_score: float = 0.0
+
+
 def build_models(random_weights: bool = False, img_size: int | None = None, seed: int = 0,
-                 weights_dir: str | os.PathLike | None = None):
-    """``(segmenter, detector, kernel_head, det_imgsz, source, conf, hr_head, det_tile, mask_threshold)``: shipped
-    weights or random ones (random ones have no high-resolution head and slice the detector at its
-    input size). ``weights_dir``: a folder laid out like ``crackess/weights`` (``crackess weights
-    pack``) instead of the shipped one."""
+                 weights_dir: str | os.PathLike | None = None) -> Models:
+    """The models of the shipped weights (or a folder laid out like ``crackess/weights``: ``crackess
+    weights pack``) and the settings their files record, or small random ones (random ones have no
+    high-resolution head or mask score, and slice the detector at its input size)."""
     if random_weights:
         torch.manual_seed(seed)
         seg = EdgeSAM(img_size=img_size or 256, upsample_mode="bilinear").eval()
-        return seg, YOLOv8(scale="n", nc=1).eval(), KernelHead().eval(), 320, "random", 0.25, None, 320, 0.0
+        return Models(seg, YOLOv8(scale="n", nc=1).eval(), KernelHead().eval(), 320, "random", 0.25, None, 320, 0.0)
 
     pipe = Pipeline.from_pretrained(points=4, img_size=img_size, weights_dir=weights_dir)
-    return (pipe.segmenter, pipe.detector, pipe.kernel_head, pipe.core.det_imgsz,
-            "shipped" if weights_dir is None else str(weights_dir), pipe.config.conf,
-            pipe.hr_head, pipe.config.det_tile, pipe.config.mask_threshold)
+    return Models(pipe.segmenter, pipe.detector, pipe.kernel_head, pipe.core.det_imgsz,
+                  "shipped" if weights_dir is None else str(weights_dir), pipe.config.conf,
+                  pipe.hr_head, pipe.config.det_tile, pipe.config.mask_threshold, pipe.mask_score,
+                  pipe.config.min_mask_score)
 
 
-def make_pipeline(models, points: int, **kw):
-    seg, det, head, det_imgsz, _, conf, hr, det_tile, threshold = models
-    kw.setdefault("conf", conf)
-    kw.setdefault("mask_threshold", threshold)
-    kw.setdefault("hr_head", hr)
-    kw.setdefault("det_tile", det_tile)
-    return Pipeline(seg, det, head, points, det_imgsz=det_imgsz, **kw)
+def make_pipeline(models: Models, points: int, **kw):
+    kw.setdefault("conf", models.conf)
+    kw.setdefault("mask_threshold", models.mask_threshold)
+    kw.setdefault("hr_head", models.hr)
+    kw.setdefault("det_tile", models.det_tile)
+    kw.setdefault("mask_score", models.mask_score)
+    kw.setdefault("min_mask_score", models.min_mask_score if kw["mask_score"] is not None else 0.0)
+    return Pipeline(models.seg, models.det, models.head, points, det_imgsz=models.det_imgsz, **kw)
 
 
 def active_tiles(pipe, boxes, hw) -> int:

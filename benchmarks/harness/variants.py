@@ -36,12 +36,14 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
         quick: bool = False, random_weights: bool = False, threads: int = 2, data_root=None,
         progress: bool = True, fallback: str | None = None, layouts=("native",), thresholds=None,
         weights_dir=None, precisions=("fp32",), confs=None, fuses=None, clearances=None, det_tiles=None,
-        det_overlaps=None) -> dict:
+        det_overlaps=None, mask_scores=None) -> dict:
     """``thresholds``: mask thresholds (logits) to run side by side (default: the weights' own);
     ``weights_dir``: a packed weights folder instead of the shipped one; ``precisions``: segmenter
     precisions (``"fp32"``, ``"bf16"``) to run side by side; ``det_tiles``: sliced-detector tile sizes
     (original pixels; default the weights' own) to run side by side, for box recall against slice size;
-    ``det_overlaps``: their overlaps (shares of a tile; default :class:`PipelineConfig`'s)."""
+    ``det_overlaps``: their overlaps (shares of a tile; default :class:`PipelineConfig`'s);
+    ``mask_scores``: ``min_mask_score`` cuts to run side by side (default the weights' own; 0 keeps
+    every box)."""
     cfg = dict(QUICK if quick else FULL)
     points = tuple(points or cfg["points"])
     max_images = max_images if max_images is not None else cfg["max_images"]
@@ -63,15 +65,18 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
     clearances = tuple(clearances) if clearances else (PipelineConfig().neg_clearance,)
     tiles = tuple(det_tiles) if det_tiles else (models[7],)
     overlaps = tuple(det_overlaps) if det_overlaps else (PipelineConfig().det_overlap,)
+    cuts = tuple(mask_scores) if mask_scores else (models.min_mask_score,)
+    for c in cuts:
+        PipelineConfig(min_mask_score=c)    # a bad value is refused before the first run
     for ov in overlaps:
         PipelineConfig(det_overlap=ov)      # a bad value is refused before the first run
-    runs = [(pr, lay, src, p, thr, cf, fu, nc, dt, ov) for pr in precisions for lay in layouts for thr in thresholds
-            for cf in confs for fu in fuses for nc in clearances for dt in tiles for ov in overlaps for src in prompts
-            for p in points]
-    for pr, lay, src, p, thr, cf, fu, nc, dt, ov in runs:
+    runs = [(pr, lay, src, p, thr, cf, fu, nc, dt, ov, ms) for pr in precisions for lay in layouts for thr in thresholds
+            for cf in confs for fu in fuses for nc in clearances for dt in tiles for ov in overlaps for ms in cuts
+            for src in prompts for p in points]
+    for pr, lay, src, p, thr, cf, fu, nc, dt, ov, ms in runs:
         kw: dict[str, Any] = {"max_downscale": None, "det_tile": 0} if lay == "paper" else {"det_tile": dt}
         kw["det_overlap"] = ov
-        kw.update(conf=cf, fuse_boxes=fu, neg_clearance=nc)
+        kw.update(conf=cf, fuse_boxes=fu, neg_clearance=nc, min_mask_score=ms)
         pipe = make_pipeline(models, p, fallback=fallback, mask_threshold=thr, precision=pr, **kw)
         met = SegMetrics()
         cracked = SegMetrics()           # frames holding a crack only
@@ -82,12 +87,14 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
         stages: dict[str, float] = {}
         elapsed = 0.0
         boxes_used = 0
+        dropped = 0
         for s in tqdm(samples, desc=f"{lay} {src} {p} pts", disable=not progress, dynamic_ncols=True):
             boxes = gt_box_prompts(s.mask) if src == "gt" else None
             t0 = time.perf_counter()
             r = pipe(s.image, boxes=boxes)
             elapsed += time.perf_counter() - t0
             boxes_used += len(r.boxes)
+            dropped += len(r.dropped_boxes)
             met.update(r.mask, s.mask)
             thin.update(r.mask, s.mask)
             box_stats.update(r.boxes, s.mask)
@@ -115,9 +122,12 @@ def run(data: str = "uav_crack_kaggle:val", points=None, prompts=("gt", "detecto
             key = f"d{dt}/{key}"
         if len(overlaps) > 1:
             key = f"o{ov:g}/{key}"
+        if len(cuts) > 1:
+            key = f"m{ms:g}/{key}"
         results[key] = {"layout": lay, "prompts": src, "points": p, "mask_threshold": float(thr), "images": n,
                         "conf": float(cf), "fuse_boxes": float(fu), "neg_clearance": int(nc),
                         "det_tile": int(pipe.config.det_tile or 0), "det_overlap": float(ov),
+                        "min_mask_score": float(ms), "dropped_boxes": dropped,
                         "det_tiles_per_frame": _det_tiles_per_frame(pipe, samples),
                         "boxes": boxes_used,
                         "fps": n / elapsed if elapsed > 0 else float("inf"),
@@ -219,7 +229,7 @@ def run_from_args(args) -> int:
               args.data_root, progress=not args.no_progress, fallback=args.fallback, layouts=tuple(args.layout),
               thresholds=args.mask_threshold, weights_dir=args.weights, precisions=tuple(args.precision),
               confs=args.conf, fuses=args.fuse_boxes, clearances=args.neg_clearance, det_tiles=args.det_tile,
-              det_overlaps=args.det_overlap)
+              det_overlaps=args.det_overlap, mask_scores=args.min_mask_score)
     return finish(args, rep, table, plot)
 
 

@@ -23,6 +23,10 @@ def add_pipeline_args(p) -> None:
     p.add_argument("--lora", help="ConvLoRA adapters to merge into --segmenter (default: the shipped segmenter)")
     p.add_argument("--img-size", type=int, help="segmenter input side")
     p.add_argument("--hr-head", help="high-resolution mask head file (default: the shipped one, if any)")
+    p.add_argument("--mask-score", help="mask-quality score head file (default: the shipped one, if any)")
+    p.add_argument("--min-mask-score", type=float,
+                   help="drop detector boxes whose mask scores below this (default: the score file's own; 0: "
+                        "keep every box)")
     p.add_argument("--max-downscale", type=_downscale, default=1.0, metavar="F|none",
                    help="segment in native-scale tiles of IMG_SIZE * F pixels, so no crack is shrunk by more "
                         "than F (default 1); 'none': the paper's layout, whole image and boxes resized")
@@ -42,8 +46,8 @@ def add_pipeline_args(p) -> None:
                    help="code that extracts CMRM's points: OpenCV on a CPU, the tensor code on CUDA (auto); "
                         "both give the same points")
     p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
-                   help="segmenter arithmetic: bf16 autocast is about twice as fast on CPUs with AVX512-BF16/AMX "
-                        "and on recent GPUs, and refused elsewhere (default fp32)")
+                   help="segmenter arithmetic: bf16 ran a survey frame 1.2-1.7x as fast on CPUs with "
+                        "AVX512-BF16 (docs/benchmarks.md); refused without native bf16 (default fp32)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-progress", action="store_true")
 
@@ -69,6 +73,10 @@ def build_pipeline(args):
         kw["mask_threshold"] = args.mask_threshold
     if args.hr_head:
         kw["hr_head"] = args.hr_head
+    if getattr(args, "mask_score", None):
+        kw["mask_score"] = args.mask_score
+    if getattr(args, "min_mask_score", None) is not None:
+        kw["min_mask_score"] = args.min_mask_score
     if args.segmenter:
         return Pipeline.from_checkpoints(args.segmenter, args.detector, args.kernel_head, lora=args.lora,
                                          points=args.points, img_size=args.img_size, **kw)
