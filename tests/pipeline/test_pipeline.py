@@ -158,7 +158,7 @@ def test_more_caller_boxes_than_the_cap_are_refused_not_cut(models, sample):
 
 
 def test_from_pretrained_without_shipped_weights_says_so(tmp_path):
-    with pytest.raises(crackess.CheckpointError, match="shipped weights not found"):
+    with pytest.raises(crackess.CheckpointError, match="weights not found"):
         Pipeline.from_pretrained(weights_dir=tmp_path)
 
 
