@@ -37,10 +37,17 @@ $PY -m crackess train segmenter --data paveseg_preview:train paveseg_preview:tra
     --mode full --img-size 256 --native-crops --point-rounds 3 --point-prompts 4 --negatives 0.15 \
     --epochs 2 --batch-size 4 --lr 1e-4 --no-progress
 
+# 2b. The mask-quality score that drops boxes on no crack, for the detector and segmenter of the folder given
+#     (default: the shipped ones): the chain runs once over the frames (about 30 min on one thread for these
+#     sets), the tiles are cached in $RUNS/score/cache, then 12 epochs of about 2 min; min_mask_score is chosen
+#     on held-out training frames. Rerun with --resume after an interruption.
+$PY -m crackess train mask-score --data paveseg_preview:train deepcrack:train crack500_448:train crackforest_cfd \
+    uav_crack_kaggle:train --val nha12d_dev:val paveseg_preview:val --out $RUNS/score --threads 1 --no-progress
+
 # 3. Choose on self-prompted full frames, never on windows: pack each candidate and compare, e.g.
 #    $PY -m crackess weights pack --segmenter $RUNS/seg_thin/last.pt --hr-head $RUNS/seg_thin/hr_head_last.pt \
 #        --kernel-head crackess/weights/kernel_head.pt --detector $RUNS/det_pave2/epoch_N.pt --conf 0.1 \
-#        --tile 448 --mask-threshold 1.0 --out $RUNS/w_candidate
+#        --tile 448 --mask-threshold 1.0 --mask-score $RUNS/score/mask_score.pt --out $RUNS/w_candidate
 #    $PY -m crackess bench variants --weights $RUNS/w_candidate --data nha12d_dev:val --prompts detector gt \
 #        --points 0 4 --json $RUNS/nha.json
 #    $PY -m crackess bench variants --weights $RUNS/w_candidate --data paveseg_preview:val --prompts detector gt \

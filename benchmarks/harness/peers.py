@@ -80,7 +80,8 @@ def unet_vgg16_runner(hw: tuple[int, int], precision: str = "fp32", device: torc
     torch.manual_seed(0)
     h, w = (-(-hw[0] // 32) * 32, -(-hw[1] // 32) * 32)        # padded to the network's stride
     dtype = torch.bfloat16 if precision == "bf16" else torch.float32
-    net = UNetVGG16().eval().to(device=device, dtype=dtype).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    # torch before 2.16 types Module.to without memory_format (the ignore is unused on 2.16)
+    net = UNetVGG16().eval().to(device=device, dtype=dtype).to(memory_format=torch.channels_last)  # type: ignore[call-overload, unused-ignore]
     x = torch.rand(1, 3, h, w).to(device=device, dtype=dtype).contiguous(memory_format=torch.channels_last)
 
     def run() -> torch.Tensor:

@@ -122,7 +122,8 @@ M = TypeVar("M", bound=nn.Module)
 def to_channels_last(module: M) -> M:
     """``module`` with its 4-D weights channels-last, in place (oneDNN and cuDNN convolutions run
     faster on that layout; the values are unchanged). Returns ``module``."""
-    module.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # torch's stubs omit it
+    # torch before 2.16 types Module.to without memory_format; 2.16 has it (the ignore is unused there)
+    module.to(memory_format=torch.channels_last)  # type: ignore[call-overload, unused-ignore]
     return module
 
 
