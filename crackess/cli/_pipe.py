@@ -16,7 +16,9 @@ def _downscale(v: str):
 
 
 def add_pipeline_args(p) -> None:
-    p.add_argument("--points", type=int, default=4, choices=[0, 2, 4, 6], help="CMRM points (0: no refinement)")
+    p.add_argument("--points", type=int, default=0, choices=[0, 2, 4, 6],
+                   help="CMRM points (default 0, no refinement: with the shipped weights CMRM still costs "
+                        "accuracy and time, see the model card; 4 is the paper's variant)")
     p.add_argument("--segmenter", help="EdgeSAM checkpoint (default: the shipped weights)")
     p.add_argument("--detector", help="YOLOv8 best.pt or state dict (default: the shipped weights)")
     p.add_argument("--kernel-head", help="CMRM kernel head checkpoint")

@@ -31,7 +31,7 @@ import torch
 
 from .._checks import as_float_array, check_boxes, check_device
 from .._files import check_input_file
-from ..data.io import as_rgb_uint8
+from ..data.io import as_rgb_uint8, read_image
 from ..detect import YOLOv8, YOLOv8Postprocess
 from ..errors import CheckpointError, ImageError, InputError
 from ..layers.common import to_channels_last
@@ -303,11 +303,15 @@ class Pipeline:
         return cls(seg, det, head, points, **kw)
 
     @classmethod
-    def from_pretrained(cls, points: int = 4, weights_dir: str | os.PathLike | None = None, *,
+    def from_pretrained(cls, points: int = 0, weights_dir: str | os.PathLike | None = None, *,
                         detector: str | os.PathLike | None = None, kernel_head: str | os.PathLike | None = None,
                         lora: str | os.PathLike | None = None, img_size: int | None = None,
                         **kw) -> "Pipeline":
         """The weights shipped in ``crackess/weights/`` (see its model card).
+
+        ``points`` defaults to 0 (no CMRM): with the shipped weights CMRM still costs accuracy
+        (-0.3 Dice points on ``nha12d_dev`` self-prompted, -0.6 on ``crack500_448:val`` with
+        ground-truth boxes) and a third more time per frame; ``points=4`` runs the paper's variant.
 
         ``detector``, ``kernel_head`` (files) replace just that part of the shipped set (with the
         settings that file records, not the shipped file's); ``lora``
@@ -346,8 +350,8 @@ class Pipeline:
         """Run on one image or a batch.
 
         ``image``: ``(H, W, 3)`` uint8 RGB numpy (float on the 0..255 scale is
-        accepted too), a ``(B, 3, H, W)`` tensor (uint8, or float 0..255), or a
-        list of either. ``boxes``: optional ``(K, 4)`` XYXY original pixels for
+        accepted too), a ``(B, 3, H, W)`` tensor (uint8, or float 0..255), an image file's
+        path (read with :func:`crackess.data.io.read_image`), or a list of any of these. ``boxes``: optional ``(K, 4)`` XYXY original pixels for
         a single image (a list of them for a batch); they replace the
         detector. Returns a :class:`CrackResult`, or a list for batch input.
         """
@@ -364,6 +368,9 @@ class Pipeline:
         return results[0] if single else results
 
     def _split(self, image) -> tuple[list[np.ndarray], bool]:
+        if isinstance(image, (str, os.PathLike)):
+            # a path is read as the CLI reads it (16-bit and grey converted, typed errors naming the file)
+            return [read_image(image, max_pixels=self.config.max_pixels)], True
         if isinstance(image, (list, tuple)):
             if not image:
                 raise ImageError("empty image list")

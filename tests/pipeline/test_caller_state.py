@@ -100,3 +100,10 @@ def test_a_weights_folder_without_the_head_is_refused(tmp_path):
         shutil.copy(WEIGHTS_DIR / name, tmp_path / name)
     with pytest.raises(CheckpointError, match="hr_head.pt"):
         Pipeline.from_pretrained(weights_dir=tmp_path)
+
+
+def test_a_path_is_read_as_the_cli_reads_it(pipe, ref, tmp_path):
+    assert np.array_equal(pipe(str(EXAMPLE)).mask, ref.mask) and np.array_equal(pipe(EXAMPLE).mask, ref.mask)
+    assert len(pipe([EXAMPLE, EXAMPLE])) == 2
+    with pytest.raises(crackess.ImageReadError, match="nope.jpg"):
+        pipe(tmp_path / "nope.jpg")
