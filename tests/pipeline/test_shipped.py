@@ -124,3 +124,19 @@ def test_shipped_chain_on_full_road_frames(data_dir, one_thread):
         dice.append(2 * (m & gt).sum() / max(m.sum() + gt.sum(), 1))
     print(f"self-prompted Dice on 4 nha12d_dev frames: {np.mean(dice):.3f}")
     assert np.mean(dice) >= 0.40
+
+
+def test_the_shipped_score_drops_false_boxes_on_crack_free_survey_frames(data_dir, one_thread):
+    """Crack-free frames of the second camera (``paveseg_preview:val``): the detector boxes sealed
+    cracks and the bonnet there, and the shipped score must drop some of them and their pixels."""
+    ds = open_dataset("paveseg_preview:val", data_root=data_dir)
+    free = [s for s in (ds[i] for i in range(len(ds))) if not s.mask.any()][:3]
+    pipe = crackess.Pipeline.from_pretrained(points=0)
+    assert pipe.mask_score is not None and 0 < pipe.config.min_mask_score < 1
+    every = pipe.with_config(min_mask_score=0.0)
+    before = [every(s.image) for s in free]
+    after = [pipe(s.image) for s in free]
+    assert sum(len(r.dropped_boxes) for r in after) > 0
+    assert sum(int(r.mask.sum()) for r in after) < sum(int(r.mask.sum()) for r in before)
+    for b, a in zip(before, after):
+        assert len(a.boxes) + len(a.dropped_boxes) == len(b.boxes)       # every box kept or dropped, none lost
