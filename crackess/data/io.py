@@ -93,7 +93,9 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 def _to_numpy(array: Any, what: str) -> np.ndarray:
     if isinstance(array, np.ndarray):
-        return array
+        # a subclass (np.matrix from scipy's .todense(), a masked array) keeps its own indexing rules,
+        # which broke the conversions below: read its data as a plain array
+        return np.asarray(array) if type(array) is not np.ndarray else array
     try:
         import torch  # torch only for tensor inputs: crackess.data works without it
     except ImportError:  # pragma: no cover - torch is a dependency

@@ -129,6 +129,18 @@ class MetricsLog:
         atomic_write_bytes(self.folder / "metrics.csv", buf.getvalue().encode())
 
 
+def check_resume_settings(saved: dict[str, Any], current: dict[str, Any], keys: tuple[str, ...], source: str) -> None:
+    """Refuse a resume whose settings differ from the run's in ``keys`` (those that shape the data or
+    the optimisation), naming each difference: the optimiser state and the data order would be
+    the old run's, so the new values would be logged and not used. Raising the number of epochs
+    is what a resume is for and is not among them."""
+    diff = [f"{k} {saved[k]!r} -> {current[k]!r}" for k in keys if k in saved and k in current
+            and saved[k] != current[k]]
+    if diff:
+        raise InputError(f"cannot resume from {source} with other settings than it was trained with "
+                         f"({'; '.join(diff)}): resume with the same ones, or train into another folder")
+
+
 def save_training_state(path: Path, checkpoint: dict[str, Any], train_state: dict[str, Any]) -> None:
     """One atomic file: a loadable model checkpoint plus what resume needs."""
     obj = dict(checkpoint)
@@ -137,4 +149,4 @@ def save_training_state(path: Path, checkpoint: dict[str, Any], train_state: dic
 
 
 __all__ = ["DistInfo", "setup_distributed", "cleanup_distributed", "seed_everything", "prepare_run_dir", "MetricsLog",
-           "save_training_state"]
+           "save_training_state", "check_resume_settings"]

@@ -42,7 +42,7 @@ from ..detect.targets import crack_boxes, place, targets_from_boxes
 from ..errors import CheckpointError, DataError, InputError
 from ..metrics.detection import DetMetrics
 from ..checkpoints import atomic_save, make_checkpoint, read_checkpoint
-from .common import check_probabilities, prepare_run_dir
+from .common import check_probabilities, check_resume_settings, prepare_run_dir
 
 ARCH = "yolov8"
 
@@ -317,6 +317,11 @@ def evaluate_detector(model: YOLOv8, specs: Sequence[str], imgsz: int, limit: in
 # --------------------------------------------------------------------------- training
 
 
+#: The settings a resume must keep: they shape the data or the optimisation.
+RESUME_SETTINGS = ("data", "lr", "weight_decay", "batch", "warmup_steps", "seed", "augment", "merge_gap", "min_area",
+                   "negatives", "markings", "crop")
+
+
 def train_detector(cfg: DetectorTrainConfig, resume: str | os.PathLike | None = None,
                    data_root=None) -> DetectorTrainResult:
     """Train (or resume) a YOLOv8 detector; see the module docstring."""
@@ -340,6 +345,7 @@ def train_detector(cfg: DetectorTrainConfig, resume: str | os.PathLike | None = 
         for k in ("scale", "imgsz"):
             if k in saved and saved[k] != getattr(cfg, k):
                 raise InputError(f"cannot resume with {k}={getattr(cfg, k)!r}: the run used {saved[k]!r}")
+        check_resume_settings(saved, asdict(cfg), RESUME_SETTINGS, os.fspath(resume))
         model.load_state_dict(state["model"])
         start_epoch, best_fit, step = int(state["epoch"]) + 1, float(state["best_fitness"]), int(state["step"])
     elif cfg.weights:

@@ -42,6 +42,7 @@ from ..segment.hr_head import HRMaskHead
 from ..segment.transforms import model_input_hw, resize_longest_side
 from .common import (
     DistInfo,
+    check_resume_settings,
     MetricsLog,
     check_probabilities,
     cleanup_distributed,
@@ -442,6 +443,7 @@ def _train(cfg: SegmenterTrainConfig, dinfo: DistInfo) -> dict[str, Any]:
         ts = state.get("train_state")
         if not ts:
             raise CheckpointError(f"{last_path} has no training state to resume from")
+        check_resume_settings(ts.get("config") or {}, _plain(cfg), RESUME_SETTINGS, str(last_path))
         _load_trainable(model, state["state_dict"])
         if hr is not None:
             hr_state = ts.get("hr_head")
@@ -621,6 +623,12 @@ def _checkpoint(model: EdgeSAM, cfg: SegmenterTrainConfig, counts: dict, epoch: 
     data = cfg.data if isinstance(cfg.data, (str, list, tuple)) else repr(cfg.data)
     meta = {"epoch": epoch, "mode": cfg.mode, "data": data, "counts": counts}
     return make_checkpoint("edgesam", model.state_dict(), config, meta)
+
+
+#: The settings a resume must keep: they shape the data, the model or the optimisation.
+RESUME_SETTINGS = ("data", "checkpoint", "mode", "rank", "train_bn", "train_decoder", "batch_size", "lr", "img_size",
+                   "amp", "seed", "augment", "box_jitter", "point_prompts", "native_crops", "point_rounds",
+                   "negatives", "markings", "cmrm_round")
 
 
 def _plain(cfg: SegmenterTrainConfig) -> dict:

@@ -14,6 +14,7 @@ from crackess.cli.main import main
 from crackess.detect import YOLOv8
 from crackess.train.detector import DetectionSet, DetectorTrainConfig, train_detector
 from crackess.checkpoints import read_checkpoint
+from crackess.errors import InputError
 
 
 @pytest.fixture
@@ -165,3 +166,13 @@ def test_crop_option_builds_windows_of_large_frames(data_dir):
         assert im.shape == (3, 160, 160)
     with pytest.raises(Exception, match="crop"):
         DetectionSet(["paveseg_preview:train"], 160, True, crop=-1, limit=1, data_root=data_dir)
+
+
+def test_a_resume_with_other_training_settings_is_refused_by_name(data_dir, tmp_path, threads1):
+    cfg = DetectorTrainConfig(data=["uav_crack_kaggle"], out=str(tmp_path / "run"), imgsz=64, epochs=1, batch=2,
+                              limit=2, val_limit=1, warmup_steps=0, augment=False, progress=False)
+    res = train_detector(cfg, data_root=data_dir)
+    with pytest.raises(InputError, match=r"lr 0.002 -> 0.01"):
+        train_detector(dataclasses.replace(cfg, epochs=2, lr=0.01), resume=res.last, data_root=data_dir)
+    # more epochs is what a resume is for
+    assert len(train_detector(dataclasses.replace(cfg, epochs=2), resume=res.last, data_root=data_dir).history) >= 1

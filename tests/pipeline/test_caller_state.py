@@ -107,3 +107,9 @@ def test_a_path_is_read_as_the_cli_reads_it(pipe, ref, tmp_path):
     assert len(pipe([EXAMPLE, EXAMPLE])) == 2
     with pytest.raises(crackess.ImageReadError, match="nope.jpg"):
         pipe(tmp_path / "nope.jpg")
+
+
+def test_an_ndarray_subclass_is_read_as_its_data(pipe, image):
+    grey = image[..., 1].copy()
+    want = pipe(grey).mask
+    assert np.array_equal(pipe(np.matrix(grey)).mask, want)          # scipy's .todense() returns one

@@ -173,6 +173,12 @@ def test_native_crops_point_rounds_and_hr_head_train_and_resume(tmp_path, data_d
     assert 0 <= row["val_dice_per_image"] <= 1 and 0 <= row["val_dice_oracle4"] <= 1
     head = HRMaskHead.from_checkpoint(out / "hr_head_last.pt")
     assert head.out.weight.abs().sum() > 0                   # it was trained, not left at its zero start
+    # a resume with another learning rate or input size would log the new value and train with the old
+    from crackess.errors import InputError
+
+    for change in ({"lr": 1e-3}, {"img_size": 96}, {"mode": "decoder"}):
+        with pytest.raises(InputError, match=next(iter(change))):
+            train_segmenter(SegmenterTrainConfig(epochs=2, resume=True, **dict(kw, **change)))
     second = train_segmenter(SegmenterTrainConfig(epochs=2, resume=True, **kw))
     assert second["epochs_run"] == 1 and second["history"][0]["epoch"] == 1
     # a run written without the head cannot be resumed with one
