@@ -176,3 +176,11 @@ def test_the_report_never_writes_through_a_link_out_of_the_run(run, tmp_path):
     with pytest.raises(OutputError, match="link out of"):
         write_report(run, progress=False)
     assert list(elsewhere.iterdir()) == []
+
+
+# --------------------------------------------------------------------------- 7. a replaced photo
+def test_a_photo_replaced_after_the_run_is_not_drawn_under_its_old_outlines(run):
+    cv2.imwrite(str(run.parent / "in" / "a.png"), np.full((40, 60, 3), GREEN, np.uint8))
+    info = write_report(run, progress=False)
+    assert _green_views(run) == []                       # the view shows the run's own overlay instead
+    assert _rows(info.path)["b.png"]["status"] == "ok"
