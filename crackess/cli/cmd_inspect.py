@@ -76,6 +76,7 @@ def weight_files(args) -> dict:
     """The weight files ``build_pipeline(args)`` loads, by part: the flags' files, and without
     ``--segmenter`` the shipped files of every part no flag replaces (as ``Pipeline.from_pretrained``
     picks them)."""
+    # imported when the command runs: `crackess --help` and the other commands start without it
     from pathlib import Path
 
     from ..pipeline.chain import SHIPPED, WEIGHTS_DIR

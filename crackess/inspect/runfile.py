@@ -176,7 +176,7 @@ def start_run(out: Path, run: dict, new_settings: bool = False, alone: bool = Tr
 
 # --------------------------------------------------------------------------- locks
 def _flock(f: IO, mode: int, wait_s: float) -> bool:
-    import fcntl
+    import fcntl  # POSIX only: imported where a lock is taken, so the module loads everywhere
 
     deadline = time.monotonic() + wait_s
     while True:
@@ -202,7 +202,7 @@ def _lock_output(out: Path, manifest_name: str, wait_s: float = 0.0) -> IO | Non
     their own manifest part, so each takes its own lock. Released when the file is closed or the
     process ends."""
     try:
-        import fcntl
+        import fcntl  # POSIX only: imported where a lock is taken, so the module loads everywhere
     except ImportError:  # pragma: no cover - POSIX only: elsewhere (Windows) runs go unlocked
         return None
     f = _open_lock(out / f".{manifest_name}.lock")
@@ -237,7 +237,7 @@ class RunLock:
         if manifest_lock is None:   # pragma: no cover - no fcntl (Windows): unlocked, as before
             return
         self._files.append(manifest_lock)
-        import fcntl
+        import fcntl  # POSIX only: imported where a lock is taken, so the module loads everywhere
 
         folder = _open_lock(self.out / FOLDER_LOCK)
         self._files.append(folder)
@@ -254,7 +254,7 @@ class RunLock:
     def share(self) -> None:
         """Hold the folder shared from now on (other ranks of this run may join)."""
         if self.alone and len(self._files) == 2:
-            import fcntl
+            import fcntl  # POSIX only: imported where a lock is taken, so the module loads everywhere
 
             fcntl.flock(self._folder.fileno(), fcntl.LOCK_SH)
 
@@ -282,7 +282,7 @@ def lock_folder_shared(out: Path) -> IO | None:
     report beside the run's results): it may write while runs inspect, never while one moves
     results away (``--new-settings``). :class:`OutputError` when that lasts."""
     try:
-        import fcntl
+        import fcntl  # POSIX only: imported where a lock is taken, so the module loads everywhere
     except ImportError:  # pragma: no cover - POSIX only
         return None
     f = _open_lock(Path(out) / FOLDER_LOCK)

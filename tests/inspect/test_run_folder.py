@@ -55,19 +55,19 @@ def test_new_settings_changes_nothing_while_another_run_writes(frames, tmp_path,
     before = _tree(out)
     held = _lock_output(out, "manifest.jsonl")                  # a live single-process run
     try:
-        assert main([*base, "--points", "0", "--new-settings"]) == 1
+        assert main([*base, "--points", "4", "--new-settings"]) == 1
         assert "another crackess run" in capsys.readouterr().err
         assert _tree(out) == before and not list(out.glob("superseded-*"))
     finally:
         held.close()
     live_rank = RunLock(out, "manifest.rank0-of-2.jsonl", exclusive=False)   # a live rank of a split run
     try:
-        assert main([*base, "--points", "0", "--new-settings"]) == 1
+        assert main([*base, "--points", "4", "--new-settings"]) == 1
         assert "another crackess run is writing there now" in capsys.readouterr().err
         assert _tree(out) == before and not list(out.glob("superseded-*"))
     finally:
         live_rank.close()
-    assert main([*base, "--points", "0", "--new-settings"]) == 0             # alone: it starts over
+    assert main([*base, "--points", "4", "--new-settings"]) == 0             # alone: it starts over
     assert len(list(out.glob("superseded-*/run.json"))) == 1
 
 

@@ -55,7 +55,8 @@ def test_boxes_below_the_cut_are_dropped_with_their_masks(plain, frame, one_thre
 
 def test_a_cut_without_a_head_is_refused(plain):
     with pytest.raises(InputError, match="mask-score head"):
-        plain.with_config(min_mask_score=0.3)
+        Pipeline(plain.segmenter, plain.detector, plain.kernel_head, config=plain.config, hr_head=plain.hr_head,
+                 min_mask_score=0.3)
 
 
 def test_the_cut_comes_from_the_head_file_unless_given(plain, tmp_path):
