@@ -1,5 +1,9 @@
-"""Benchmarks behind ``crackess bench``: the tensor CMRM against the paper's
-reference, and binary elliptical erosion engines.
+"""Benchmarks behind ``crackess bench``, one sub-command each: ``variants`` (0 against
+2/4/6-point CMRM, ground-truth and detector boxes, P/R/IoU/Dice), ``speed`` (frame-rate
+ratios: CMRM's cost, ONNX Runtime against eager, against UNet-VGG16 and SAM ViT-B),
+``efficiency`` (encoder GFLOP/s against the matmul peak), ``memory`` (peak RSS of a
+3500 x 2000 frame), ``oracle`` (does the decoder listen to points?), ``cmrm`` (the tensor
+CMRM against the paper's reference) and ``morphology`` (binary elliptical erosion engines).
 
 Every benchmark follows one contract (``benchmarks/README.md``): inputs come
 from real crack masks with fixed seeds, every timed call is warmed up first,

@@ -1,7 +1,9 @@
 """Export wrappers: thin modules with fixed inputs and outputs around the tensor cores.
 
-The single-graph pipeline export builds on these. Input and output names of
-every graph are defined here and nowhere else.
+The single-graph pipeline export builds on these. The encoder's and decoder's
+input and output names are defined here; the pipeline graph's are
+:data:`crackess.export.ort.PIPELINE_INPUT` and ``PIPELINE_OUTPUTS`` (its runner
+needs them without torch).
 """
 
 from __future__ import annotations

@@ -1,7 +1,9 @@
-"""The whole chain, detector -> segmenter -> CMRM -> paste-back, as one static ONNX graph.
+"""The whole chain, detector -> segmenter -> CMRM -> paste-back, as one ONNX graph.
 
 Input ``image``: float32 ``(1, 3, H, W)``, RGB on the 0..255 scale, for one
-fixed ``H x W`` chosen at export. Outputs (``K`` = ``max_boxes``, ``P`` =
+fixed ``H x W`` chosen at export. Its inputs and outputs are static; inside, the
+native-scale layout runs only the tiles that hold a box (a data-dependent batch) unless
+``dynamic_tiles=False``. Outputs (``K`` = ``max_boxes``, ``P`` =
 ``points``):
 
 ========================  ======================  ==========================================

@@ -326,7 +326,8 @@ class PipelineCore(nn.Module):
         into each tile; ``M'`` is the tile's own box-prompted mask; CMRM's points then prompt
         the tile again. With a high-resolution head, masks come back at ``S`` per tile
         (native pixels when ``seg_tile == S``). ``active_only`` (eager calls) encodes only
-        tiles that hold part of a box; the exported graph encodes every tile and masks the rest.
+        tiles that hold part of a box; the exported graph gathers the tiles that hold a box
+        (``dynamic_tiles``) or encodes every tile and masks the rest.
         With ``scores`` (detector boxes) and a mask-score head, each box's mask is scored from
         what its tiles computed (:mod:`crackess.segment.mask_score`) and ``box_keep`` holds the
         boxes at or above ``min_mask_score``.

@@ -84,3 +84,17 @@ def test_bad_cli_input_is_a_clear_error(argv, msg, capsys, restore_threads):
 def test_missing_data_root_is_a_data_error(tmp_path, capsys):
     assert main(["bench", "cmrm", "--quick", "--data-root", str(tmp_path)]) == 1
     assert "masks" in capsys.readouterr().err
+
+
+def test_the_harness_docstring_names_every_bench_subcommand():
+    import argparse
+
+    import benchmarks.harness as harness
+    from crackess.cli import cmd_bench
+
+    parser = argparse.ArgumentParser()
+    cmd_bench.register(parser.add_subparsers())
+    bench = parser._subparsers._group_actions[0].choices["bench"]
+    names = set(bench._subparsers._group_actions[0].choices)
+    assert names >= {"variants", "speed", "oracle", "cmrm", "morphology"}
+    assert all(f"``{n}``" in (harness.__doc__ or "") for n in names), names
