@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -77,6 +78,15 @@ def loads_strict(text: str | bytes) -> Any:
 
 
 _TEMP_SUFFIX = ".tmp"
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 of a whole file, hex, read a megabyte at a time (``OSError`` as raised)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:

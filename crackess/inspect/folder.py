@@ -50,7 +50,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .._files import atomic_write_bytes, loads_strict, to_json
+from .._files import atomic_write_bytes, file_sha256, loads_strict, to_json
 from ..data.io import read_image, write_png_atomic
 from ..errors import CrackessError, DataError, InputError, OutputError
 from ..pipeline.result import CrackResult
@@ -208,14 +208,6 @@ def valid_scale(v: object) -> bool:
     return v is None or (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0)
 
 
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _redo_reason(row: dict | None, path: Path, out: Path, key: str, notes: list[str] | None = None) -> str | None:
     """Why an image must be inspected (again), or None when its earlier result stands.
 
@@ -250,7 +242,7 @@ def _redo_reason(row: dict | None, path: Path, out: Path, key: str, notes: list[
                     not isinstance(rec.get("sha256"), str):
                 return "no result checksums"
             f = out / row[name]
-            if f.stat().st_size != rec["size"] or _file_sha256(f) != rec["sha256"]:
+            if f.stat().st_size != rec["size"] or file_sha256(f) != rec["sha256"]:
                 return "result files damaged"
     except OSError:
         return "result files damaged"

@@ -15,13 +15,13 @@ at the same path between a run and its resume is seen (:func:`run_differences`, 
 
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from pathlib import Path
 from typing import IO
 
 from .._files import atomic_write_bytes, loads_strict, to_json
+from .._files import file_sha256 as _sha256
 from ..errors import CheckpointError, OutputError
 
 #: The record of a run's settings, weights, scale and input folder.
@@ -49,15 +49,11 @@ def is_run_folder(folder: Path) -> bool:
 
 # --------------------------------------------------------------------------- the weights' content
 def file_sha256(path: Path) -> str:
-    """The SHA-256 of a whole file, hex."""
-    h = hashlib.sha256()
+    """The SHA-256 of a weight file, hex; a file that cannot be read is a CheckpointError."""
     try:
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
+        return _sha256(path)
     except OSError as exc:
         raise CheckpointError(f"cannot read weight file {path}: {exc.strerror or exc}") from None
-    return h.hexdigest()
 
 
 def weight_files_record(files: dict[str, Path]) -> dict[str, dict[str, str]]:

@@ -310,7 +310,7 @@ class Pipeline:
         """The weights shipped in ``crackess/weights/`` (see its model card).
 
         ``points`` defaults to 0 (no CMRM): with the shipped weights CMRM still costs accuracy
-        (-0.3 Dice points on ``nha12d_dev`` self-prompted, -0.6 on ``crack500_448:val`` with
+        (-0.3 Dice points on ``nha12d_dev`` self-prompted, -0.5 on ``crack500_448:val`` with
         ground-truth boxes) and a third more time per frame; ``points=4`` runs the paper's variant.
 
         ``detector``, ``kernel_head`` (files) replace just that part of the shipped set (with the

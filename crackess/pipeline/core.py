@@ -442,7 +442,7 @@ class PipelineCore(nn.Module):
         else:
             # the score reads the tile's grey image and its final mask, before any box is dropped
             thr = self.mask_threshold
-            cells = self.mask_score(head_inputs(crops.float().mean(1) / 255.0, final, thr))
+            cells = self.mask_score(head_inputs(crops.float().mean(1) / 255.0, torch.sigmoid(final[:, 0].float() - thr)))
             sums = box_score_sums(cells, final, score_boxes, tiles, s, thr)
         return low_full, final_low, initial, final, pts, labels, sums
 

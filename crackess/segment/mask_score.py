@@ -112,11 +112,12 @@ def scores_from_sums(sums: torch.Tensor) -> torch.Tensor:
     return sums[:, 0] / sums[:, 1].clamp_min(1e-6)
 
 
-def head_inputs(grey: torch.Tensor, final: torch.Tensor, threshold: float) -> torch.Tensor:
+def head_inputs(grey: torch.Tensor, prob: torch.Tensor) -> torch.Tensor:
     """The head's input ``(T, 2, S, S)``: the standardised grey level of ``grey (T, S, S)`` (0..1)
-    and the crack probability ``sigmoid(final - threshold)`` of ``final (T, 1, S, S)``."""
+    and the crack probability ``prob (T, S, S)`` (0..1; the pipeline's is
+    ``sigmoid(final - mask_threshold)``, so a pixel is crack above 0.5)."""
     g = (grey.float() - GREY_MEAN) / GREY_STD
-    return torch.cat([g[:, None], torch.sigmoid(final.float() - threshold)], 1)
+    return torch.stack([g, prob.float()], 1)
 
 
 def _cbr(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:

@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from .._files import to_json
+from .._files import file_sha256, to_json
 from ..checkpoints import atomic_write_bytes, read_checkpoint
 from ..data.augment import PaintedMarkings, SawCutJoints
 from ..data.datasets import open_dataset
@@ -48,7 +48,7 @@ from ..errors import CheckpointError, DataError, InputError
 from ..pipeline.chain import WEIGHTS_DIR, Pipeline
 from ..pipeline.tiles import crop_tile_grid
 from ..refine.crops import crop_images
-from ..segment.mask_score import GREY_MEAN, GREY_STD, MaskScoreHead, box_score_sums, scores_from_sums
+from ..segment.mask_score import MaskScoreHead, box_score_sums, head_inputs, scores_from_sums
 from .common import MetricsLog, prepare_run_dir, save_training_state, seed_everything
 
 #: A box holds a crack (for the reported box precision and recall) when at least this many true
@@ -149,10 +149,6 @@ class ScoreCache:
             return np.where(gt + pred > 0, 2 * tp / (gt + pred), 1.0)
 
 
-def _empty_cache(size: int) -> dict[str, list[np.ndarray]]:
-    return {k: [] for k in _ARRAYS}
-
-
 def _cover_groups(mask: np.ndarray, gt: np.ndarray, rois: np.ndarray):
     """Each crack pixel's cover signature (which boxes' regions hold it), grouped and counted."""
     h, w = gt.shape
@@ -188,7 +184,7 @@ def collect_tiles(pipe: Pipeline, dataset, *, flip: bool = False, markings: bool
     extras = [t for t, on in ((PaintedMarkings(p=1.0), markings), (SawCutJoints(p=1.0), joints)) if on]
     rng = np.random.default_rng(seed)
     ell = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (HAS_CRACK_DILATION, HAS_CRACK_DILATION))
-    out = _empty_cache(s)
+    out: dict[str, list[np.ndarray]] = {k: [] for k in _ARRAYS}
     frames = 0
     for i in tqdm(range(len(dataset)), desc=desc, disable=not progress, dynamic_ncols=True):
         smp = dataset[i]
@@ -263,8 +259,7 @@ def cell_counts(prob: torch.Tensor, gt: torch.Tensor, cell: int = MaskScoreHead.
 
 def head_input_from_cache(grey: torch.Tensor, prob: torch.Tensor) -> torch.Tensor:
     """The head's input (:func:`~crackess.segment.mask_score.head_inputs`) from cached uint8 tiles."""
-    g = (grey.float() / 255.0 - GREY_MEAN) / GREY_STD
-    return torch.stack([g, prob.float() / 255.0], 1)
+    return head_inputs(grey.float() / 255.0, prob.float() / 255.0)
 
 
 def class_weights(cache: ScoreCache, right: torch.Tensor, wrong: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -439,7 +434,7 @@ def _weights_hash(folder: Path) -> str:
         p = folder / name
         if p.exists():
             h.update(name.encode())
-            h.update(hashlib.sha256(p.read_bytes()).digest())
+            h.update(bytes.fromhex(file_sha256(p)))
     return h.hexdigest()[:12]
 
 
@@ -468,14 +463,14 @@ def fit_head(cache: ScoreCache, cfg: MaskScoreConfig, out: Path | None = None, m
     """Train a :class:`MaskScoreHead` on the cached tiles (module docstring), checkpointing
     ``out/last.pt`` after every epoch; with ``cfg.resume`` it continues from there."""
     seed_everything(cfg.seed)
-    keep = np.ones(len(cache.grey), bool)
+    n = len(cache.grey)
     right_l, wrong_l = [], []
-    for i in range(0, len(cache.grey), 256):
-        r, w = cell_counts(torch.from_numpy(cache.prob[i:i + 256]), _unpack_gt(cache, np.arange(i, min(i + 256, len(keep)))))
+    for i in range(0, n, 256):
+        r, w = cell_counts(torch.from_numpy(cache.prob[i:i + 256]), _unpack_gt(cache, np.arange(i, min(i + 256, n))))
         right_l.append(r)
         wrong_l.append(w)
     right, wrong = torch.cat(right_l), torch.cat(wrong_l)
-    keep &= ((right + wrong).sum((1, 2)) > 0).numpy()          # a tile with no crack pixel teaches nothing
+    keep = ((right + wrong).sum((1, 2)) > 0).numpy()            # a tile with no crack pixel teaches nothing
     wr, ww = class_weights(cache, right, wrong)
     idx = np.where(keep)[0]
     if not len(idx) or not float(right[keep].sum()) or not float(wrong[keep].sum()):

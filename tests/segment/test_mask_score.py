@@ -63,7 +63,7 @@ def test_sums_refuse_mismatched_maps():
 
 def test_the_head_gives_one_logit_per_16_pixel_cell_and_refuses_other_inputs():
     head = MaskScoreHead(width=4).eval()
-    x = head_inputs(torch.rand(2, 64, 64), torch.randn(2, 1, 64, 64), 0.5)
+    x = head_inputs(torch.rand(2, 64, 64), torch.rand(2, 64, 64))
     assert x.shape == (2, 2, 64, 64) and head(x).shape == (2, 1, 4, 4)
     with pytest.raises(InputError, match="MaskScoreHead"):
         head(torch.zeros(1, 3, 64, 64))
