@@ -87,17 +87,4 @@ def run(quick: bool, random_weights: bool, threads: int, data_root=None, pairs: 
     return rep
 
 
-def table_lines(rep: dict) -> list[str]:
-    lines = [f"  allocator, {rep.get('source', 'survey')} frame {rep['frame_hw'][0]}x{rep['frame_hw'][1]}, 0 points "
-             f"({rep['frames']} frames, fresh processes in "
-             f"turns, {rep['pairs']} pairs): glibc defaults / tune_allocator()"]
-    for prec in ("fp32", "bf16"):
-        if prec in rep:
-            r = rep[prec]
-            lines.append(f"    {prec}: {r['untuned_over_tuned']:.2f}x ({r['s_per_frame']['untuned']:.3f} s vs "
-                         f"{r['s_per_frame']['tuned']:.3f} s a frame; page faults a frame "
-                         f"{r['faults_per_frame']['untuned']:.0f} vs {r['faults_per_frame']['tuned']:.0f})")
-    return lines
-
-
-__all__ = ["run", "table_lines"]
+__all__ = ["run"]

@@ -60,7 +60,6 @@ from .common import (
     check_positive,
     describe_machine,
     fmt_ms,
-    format_table,
     load_crack_masks,
     parse_device,
     set_threads,
@@ -68,6 +67,7 @@ from .common import (
     write_json,
 )
 from .options import CMRM_FULL, CMRM_QUICK
+from .render import Table, text
 
 VARIANTS = (2, 4, 6)
 KERNEL_INDEX_HIGH = 4  # exclusive: sizes 3..9
@@ -289,34 +289,35 @@ def run(batch: int | None = None, size: int = 256, device: str = "cpu", quick: b
     return report
 
 
-def table(report: dict) -> str:
-    """The report as the text tables the command prints."""
-    rows = []
-    for key, v in report["variants"].items():
-        rows.append([f"{key} points", fmt_ms(v["auto_engine"]), fmt_ms(v["tensor"]), fmt_ms(v["reference"]),
-                     f"{v['speedup_vs_reference']:.3f}", f"{v['tensor_speedup_vs_reference']:.4f}",
-                     f"{v['agreement_rate']:.3f}", f"{v['tensor_agreement_rate']:.3f}"])
+def tables(report: dict) -> list[Table]:
+    """The report as the tables the command prints (and ``RESULTS.md`` shows)."""
     meta = report["machine"]
-    head = (f"CMRM point extraction, batch {report['batch']} x {report['size']}^2 real crops, "
-            f"device {meta['device']}, {report['threads']} thread(s), {report['repeats']} repeats "
-            f"after {report['warmup']} warm-up ({'quick' if report['quick'] else 'full'})\n"
-            f"CPU: {meta['cpu_model']} ({meta['cpu_cores_usable']} usable cores, load {meta['load_average_1_5_15']})")
-    t1 = format_table(["variant", f"auto = {report['engine']} ms (med ± IQR/2)", "tensor ms", "reference ms",
-                       "auto speedup", "tensor speedup", "auto agreement", "tensor agreement"], rows)
-    st = report["steps_4_points"]
-    srows = [[name, fmt_ms(st[name])] for name in ("erosion", "connected_components", "component_table_incl_cc",
-                                                   "slices", "selection")]
-    srows.append(["component_table_only (diff of medians)", f"{st['component_table_only_median_s'] * 1e3:9.2f}"])
-    t2 = format_table(["tensor step (4 points)", "ms (med ± IQR/2)"], srows)
-    cc = report["cc_rounds"]
-    tail = (f"connected-component rounds per map: max {cc['max']}, median {cc['median_nonempty']} over "
-            f"{cc['nonempty_maps']} non-empty maps (eager loop: {cc['eager_rounds_for_batch']} rounds for the batch)\n"
-            f"engine picked by cmrm_engine='auto' on {meta['device']}: {report['engine']}\n"
+    rows = [[f"{key} points", fmt_ms(v.get("auto_engine", v["tensor"])), fmt_ms(v["tensor"]), fmt_ms(v["reference"]),
+             f"{v['speedup_vs_reference']:.3f}", f"{v.get('tensor_speedup_vs_reference', v['speedup_vs_reference']):.4f}",
+             f"{v['agreement_rate']:.3f}", f"{v.get('tensor_agreement_rate', v['agreement_rate']):.3f}"]
+            for key, v in report["variants"].items()]
+    title = (f"CMRM point extraction, batch {report['batch']} x {report['size']}^2 real crops, device "
+             f"{meta['device']}, {report['threads']} thread(s), {report['repeats']} repeats after {report['warmup']} "
+             f"warm-up ({'quick' if report['quick'] else 'full'}); cmrm_engine='auto' runs {report['engine']}")
+    out = [Table(title, ["variant", f"auto = {report['engine']} ms (med ± IQR/2)", "tensor ms", "reference ms",
+                         "auto speedup", "tensor speedup", "auto agreement", "tensor agreement"], rows, bold=4)]
+    st = report.get("steps_4_points")
+    if st:
+        srows = [[name, fmt_ms(st[name])] for name in ("erosion", "connected_components", "component_table_incl_cc",
+                                                       "slices", "selection")]
+        srows.append(["component_table_only (diff of medians)", f"{st['component_table_only_median_s'] * 1e3:9.2f}"])
+        cc = report["cc_rounds"]
+        out.append(Table("tensor steps, 4 points", ["step", "ms (med ± IQR/2)"], srows, notes=[
+            f"connected-component rounds per map: max {cc['max']}, median {cc['median_nonempty']} over "
+            f"{cc['nonempty_maps']} non-empty maps (eager loop: {cc['eager_rounds_for_batch']} rounds for the batch)",
             f"agreement_rate {report['agreement_rate']:.4f} (tensor {report['tensor_agreement_rate']:.4f}) over "
             f"{report['agreement_checked_crops']} crop-variants; speedup_vs_reference (4 points) "
-            f"{report['speedup_vs_reference']:.3f}, tensor_speedup_vs_reference "
-            f"{report['tensor_speedup_vs_reference']:.4f} (> 1: faster than the reference)")
-    return "\n\n".join([head, t1, t2, tail])
+            f"{report['speedup_vs_reference']:.3f} (> 1: faster than the reference)"]))
+    return out
+
+
+def table(report: dict) -> str:
+    return text(tables(report))
 
 
 def run_from_args(args) -> int:

@@ -31,6 +31,7 @@ from crackess.layers.common import to_channels_last
 from crackess.pipeline.precision import bf16_support
 from crackess.segment import EdgeSAM
 
+from .render import Table, text
 from .common import check_json_path, describe_machine, set_threads, time_call
 from .system import bar_chart_png, finish
 
@@ -117,24 +118,33 @@ def run(quick: bool = False, threads: int = 2, img_size: int | None = None, fuse
     return rep
 
 
-def table(rep: dict) -> str:
-    ms = lambda t: f"{t['median_s'] * 1e3:.0f} ms"  # noqa: E731
-    lines = [f"EdgeSAM encoder at {rep['img_size']} ({'fused' if rep['fused'] else 'unfused'}, {rep['threads']} "
-             f"threads): {rep['encoder_gflop']:.1f} GFLOP",
-             f"  fp32 contiguous     {ms(rep['encoder'])} = {rep['encoder_gflops']:.1f} GFLOP/s "
-             f"({rep['fraction_of_peak_contiguous']:.3f} of the fp32 matmul peak {rep['matmul']['peak_gflops']:.1f})",
-             f"  fp32 channels-last  {ms(rep['encoder_channels_last'])} = {rep['encoder_channels_last_gflops']:.1f} "
-             f"GFLOP/s ({rep['fraction_of_peak']:.3f} of peak; {rep['channels_last_speedup']:.2f}x contiguous)"]
-    if rep["encoder_bf16"]:
-        lines.append(f"  bf16 channels-last  {ms(rep['encoder_bf16'])} = {rep['encoder_bf16_gflops']:.1f} GFLOP/s "
-                     f"({rep['fraction_of_bf16_peak']:.3f} of the bf16 matmul peak "
-                     f"{rep['matmul_bf16']['peak_gflops']:.1f}); {rep['bf16_speedup_over_fp32']:.2f}x fp32, "
-                     f"relative error {rep['bf16_relative_error']:.4f}")
-    else:
-        lines.append(f"  bf16: not measured ({rep['bf16_skipped']})")
+def tables(rep: dict) -> list[Table]:
+    rows: list[list[Any]] = [["fp32, NCHW", rep["encoder"], rep["encoder_gflops"], rep.get("fraction_of_peak_contiguous"),
+             rep["matmul"]["peak_gflops"]]]
+    if "encoder_channels_last" in rep:
+        rows.append(["fp32, channels-last (the pipeline)", rep["encoder_channels_last"],
+                     rep["encoder_channels_last_gflops"], rep["fraction_of_peak"], rep["matmul"]["peak_gflops"]])
+    if rep.get("encoder_bf16"):
+        rows.append(["bf16 autocast, channels-last (precision='bf16')", rep["encoder_bf16"], rep["encoder_bf16_gflops"],
+                     rep["fraction_of_bf16_peak"], rep["matmul_bf16"]["peak_gflops"]])
+    notes = []
+    if rep.get("bf16_speedup_over_fp32"):
+        notes.append(f"bf16 over fp32 (both channels-last): {rep['bf16_speedup_over_fp32']:.2f}x, relative error of "
+                     f"the embedding {rep['bf16_relative_error']:.4f}")
+    elif rep.get("bf16_skipped"):
+        notes.append(f"bf16 not measured: {rep['bf16_skipped']}")
+    out = [Table(f"EdgeSAM encoder at {rep['img_size']} px ({'fused' if rep['fused'] else 'unfused'}), "
+                 f"{rep['encoder_gflop']:.1f} GFLOP a pass, {rep['threads']} threads",
+                 ["layout and precision", "time", "GFLOP/s", "fraction of the matmul peak"],
+                 [[name, f"{t['median_s'] * 1e3:.0f} ms", f"{g:.1f}", f"{frac:.2f} of {pk:.0f}" if frac is not None else "-"]
+                  for name, t, g, frac, pk in rows], bold=3, notes=notes)]
     if rep.get("profile_table"):
-        lines += ["", "profile of the fp32 channels-last pass (self CPU time):", rep["profile_table"]]
-    return "\n".join(lines)
+        out.append(Table("profile of the fp32 channels-last pass (self CPU time)", [], notes=[rep["profile_table"]]))
+    return out
+
+
+def table(rep: dict) -> str:
+    return text(tables(rep))
 
 
 def plot(rep: dict, path: str) -> str:
@@ -153,4 +163,4 @@ def run_from_args(args) -> int:
 
 
 
-__all__ = ["run", "table", "plot", "count_flops", "matmul_peak", "profile_table", "run_from_args"]
+__all__ = ["run", "table", "tables", "plot", "count_flops", "matmul_peak", "profile_table", "run_from_args"]

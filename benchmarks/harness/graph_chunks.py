@@ -57,16 +57,4 @@ def run(models, frame: np.ndarray, points: int, repeats: int, warmup: int, threa
     return out
 
 
-def table_lines(rows: list[dict]) -> list[str]:
-    lines = ["  graph tiles in turns (a Loop, tile_chunk) / in one batch (tile_chunk=0), ONNX Runtime, "
-             "alternating calls:"]
-    for r in rows:
-        o, c = r["one_batch"], r["chunked"]
-        lines.append(f"    {r['frame_hw'][0]}x{r['frame_hw'][1]}, {r['points']} points, {r['tile_chunk']} a turn: "
-                     f"time {r['chunked_over_one_batch_time']:.2f}x ({c['median_s']:.2f} s vs {o['median_s']:.2f} s), "
-                     f"peak memory {c['peak_mib']:.0f} vs {o['peak_mib']:.0f} MiB, file {c['graph_mb']:.0f} vs "
-                     f"{o['graph_mb']:.0f} MB, masks {'identical' if r['masks_equal'] else 'DIFFERENT'}")
-    return lines
-
-
-__all__ = ["run", "table_lines"]
+__all__ = ["run"]

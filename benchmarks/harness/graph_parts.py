@@ -168,14 +168,4 @@ def run(models, frame: np.ndarray, repeats: int, warmup: int, threads: int, dev:
             "parts": parts, "eager_s": total_e, "ort_s": total_o, "eager_over_ort": total_e / total_o}
 
 
-def table_lines(rep: dict) -> list[str]:
-    lines = [f"  the graph's parts alone, ONNX Runtime against eager PyTorch ({rep['tiles']} tiles, "
-             f"{rep['slices']} detector slices; eager s / ONNX Runtime s, above 1 the graph's kernels are faster):"]
-    for name, p in rep["parts"].items():
-        lines.append(f"    {name:<9} {p['eager']['median_s']:.3f} s vs {p['ort']['median_s']:.3f} s: "
-                     f"{p['eager_over_ort']:.2f}x (outputs differ by at most {p['max_abs_diff']:.1e})")
-    lines.append(f"    together  {rep['eager_s']:.3f} s vs {rep['ort_s']:.3f} s: {rep['eager_over_ort']:.2f}x")
-    return lines
-
-
-__all__ = ["compare", "part_inputs", "part_modules", "run", "table_lines"]
+__all__ = ["compare", "part_inputs", "part_modules", "run"]

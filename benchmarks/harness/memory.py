@@ -19,6 +19,7 @@ import torch
 
 from crackess.runtime import allocator_state
 
+from .render import Table, text
 from .common import PEAK_SOURCE, check_json_path, child_env, describe_machine
 from .system import bar_chart_png, finish
 
@@ -63,12 +64,15 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, hw=
             "wall_s": time.perf_counter() - t0}
 
 
+def tables(rep: dict) -> list[Table]:
+    return [Table(f"peak RSS, one image end to end in a fresh process ({rep['weights']} weights)",
+                  ["frame", "points", "boxes", "after loading", "peak", "time"],
+                  [[f"{r['frame_hw'][0]}x{r['frame_hw'][1]}", p, str(r["boxes"]), f"{r['after_load_mib']:.0f} MiB",
+                    f"{r['peak_mib']:.0f} MiB", f"{r['seconds']:.1f} s"] for p, r in rep["variants"].items()], bold=4)]
+
+
 def table(rep: dict) -> str:
-    lines = [f"peak RSS, one image end to end ({rep['weights']} weights):"]
-    for p, r in rep["variants"].items():
-        lines.append(f"  {r['frame_hw'][0]}x{r['frame_hw'][1]}, {p} points, {r['boxes']} boxes: peak "
-                     f"{r['peak_mib']:.0f} MiB (models loaded: {r['after_load_mib']:.0f} MiB), {r['seconds']:.1f} s")
-    return "\n".join(lines)
+    return text(tables(rep))
 
 
 def plot(rep: dict, path: str) -> str:
@@ -83,4 +87,4 @@ def run_from_args(args) -> int:
 
 
 
-__all__ = ["run", "table", "plot", "run_from_args"]
+__all__ = ["run", "table", "tables", "plot", "run_from_args"]

@@ -20,7 +20,8 @@ from crackess.data.augment import Compose, RandomScaleCrop
 from crackess.data.datasets import open_dataset
 from crackess.train.segmenter import SegmenterTrainConfig, validate_crops
 
-from .common import check_json_path, describe_machine, format_table, set_threads
+from .render import Table, text
+from .common import check_json_path, describe_machine, set_threads
 from .system import bar_chart_png, build_models, finish
 
 
@@ -41,12 +42,15 @@ def run(data: str = "crack500_448:val", max_images: int | None = None, quick: bo
             "machine": describe_machine(torch.device("cpu")), "wall_s": time.perf_counter() - t0}
 
 
+def tables(report: dict) -> list[Table]:
+    title = (f"oracle points on {report['data']}: {report['crops']} native-scale {report['img_size']} px windows "
+             f"({report['weights']} weights, high-resolution head: {report['hr_head']})")
+    return [Table(title, ["box only", f"box + {report['points']} oracle points", "gain"],
+                  [[f"{report['dice_box']:.4f}", f"{report['dice_oracle']:.4f}", f"{report['gain']:+.4f}"]], bold=2)]
+
+
 def table(report: dict) -> str:
-    head = (f"oracle points on {report['data']} ({report['weights']} weights, {report['img_size']} px windows, "
-            f"high-resolution head: {report['hr_head']})")
-    return head + "\n" + format_table(["crops", "box only", f"box + {report['points']} oracle points", "gain"],
-                                      [[report["crops"], f"{report['dice_box']:.4f}", f"{report['dice_oracle']:.4f}",
-                                        f"{report['gain']:+.4f}"]])
+    return text(tables(report))
 
 
 def plot(report: dict, path: str) -> str:
@@ -63,4 +67,4 @@ def run_from_args(args) -> int:
 
 
 
-__all__ = ["run", "table", "plot", "run_from_args"]
+__all__ = ["run", "table", "tables", "plot", "run_from_args"]

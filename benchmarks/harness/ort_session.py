@@ -251,18 +251,4 @@ def run(graph: str | os.PathLike, frame: np.ndarray, threads: int, pairs: int = 
     return rep
 
 
-def table_lines(rep: dict) -> list[str]:
-    h, w = rep["frame_hw"]
-    lines = [f"  ORT memory pattern on (ONNX Runtime's default) / off (OrtPipeline's), {h}x{w}, 0 points, "
-             f"fresh processes, first {rep['calls']} calls:"]
-    for side in ("on", "off"):
-        r = rep[side]
-        calls = ", ".join(f"{t:.2f}" for t in r["calls_s"])
-        lines.append(f"    {side:>3}: calls {calls} s; peak {r['peak_mib']:.0f} MiB")
-    if "second_call_on_over_off" in rep:
-        lines.append(f"    second call {rep['second_call_on_over_off']:.2f}x, last call "
-                     f"{rep['last_call_on_over_off']:.2f}x, peak memory {rep['peak_on_over_off']:.2f}x")
-    return lines
-
-
-__all__ = ["OrtWorker", "PartWorker", "run", "table_lines"]
+__all__ = ["OrtWorker", "PartWorker", "run"]

@@ -77,7 +77,8 @@ from crackess.pipeline.precision import bf16_support
 
 from .cmrm import run as cmrm_run
 from . import allocator, graph_chunks, graph_parts, memory, ort_session
-from .common import (StealMeter, Timing, check_json_path, describe_machine, fmt_ms, set_threads, synchronize,
+from .render import Table, text
+from .common import (StealMeter, Timing, check_json_path, describe_machine, set_threads, synchronize,
                      time_alternating, time_call)
 from .peers import unet_vgg16_runner
 from .system import (active_tiles, bar_chart_png, build_models, finish, make_pipeline, stitched_frame,
@@ -498,101 +499,149 @@ def targets(rep: dict) -> list[dict]:
     return out
 
 
-def table(rep: dict) -> str:
-    dev = rep.get("device", "cpu")
-    lines = [f"speed ({rep['weights']} weights, segmenter {rep['img_size']} px, {rep['threads']} threads, "
-             f"median of {rep['repeats']}" + (f", eager on {dev}" if dev != "cpu" else "")
-             + (f", graph on {rep['ort_providers'][0]}" if rep.get("ort_providers") and dev != "cpu" else "") + ")"]
-    for row, why in (rep.get("skipped") or {}).items():
-        lines.append(f"  {row}: left out ({why})")
+def _s(t: dict) -> str:
+    return f"{t['median_s']:.3f} s"
+
+
+def _ratio_rows(rep: dict) -> list[list[str]]:
+    """``[what, value, detail]`` for every ratio the report holds, one family after another."""
+    rows: list[list[str]] = []
     if "cmrm4_over_none" in rep:
         c = rep["cmrm4_over_none"]
-        lines.append(f"  CMRM-4 / no CMRM throughput: {c['ratio']:.3f}  ({c['fps_cmrm4']:.3f} vs "
-                     f"{c['fps_no_cmrm']:.3f} img/s, {c['images']} images, GT boxes; paper: 0.43)")
+        rows.append(["CMRM-4 over no-CMRM throughput", f"{c['ratio']:.3f}",
+                     f"{c['fps_cmrm4']:.2f} vs {c['fps_no_cmrm']:.2f} images/s, {c['images']} images, GT boxes; "
+                     "paper: 0.43"])
         if "ratio_final_only" in c:
-            lines.append(f"  CMRM-4 / no CMRM throughput, initial_mask=False: {c['ratio_final_only']:.3f}  "
-                         f"({c['fps_cmrm4_final_only']:.3f} img/s)")
-    for o in rep.get("ort_over_eager_runs", [rep["ort_over_eager"]] if "ort_over_eager" in rep else []):
-        lines.append(f"  ORT single graph / eager, {o['frame_hw'][0]}x{o['frame_hw'][1]}, {o.get('points', 4)} points: "
-                     f"{o['ratio']:.3f}x  (eager {fmt_ms(o['eager'])} ms, ORT {fmt_ms(o['ort'])} ms, "
-                     f"{o['boxes_found_eager']} boxes, {o.get('tiles', 'static')} tiles, export {o['export_s']:.0f} s, "
-                     f"{o['graph_mb']:.1f} MB, mask IoU {o['mask_iou_ort_vs_eager']:.4f}"
-                     + (f", ratio of the fastest calls {o['ratio_of_minima']:.3f}x" if "ratio_of_minima" in o else "")
-                     + ")")
+            rows.append(["CMRM-4 over no-CMRM throughput, initial_mask=False (the CLI, the graph)",
+                         f"{c['ratio_final_only']:.3f}", f"{c['fps_cmrm4_final_only']:.2f} images/s"])
+    for o in rep.get("ort_over_eager_runs", []):
+        on_dev = (f"; eager on {o['eager_device']}, graph on {o['ort_providers'][0]}"
+                  if o.get("eager_device", "cpu") != "cpu" else "")
+        minima = f"; ratio of the fastest calls {o['ratio_of_minima']:.3f}" if "ratio_of_minima" in o else ""
+        rows.append([f"ONNX Runtime single graph over eager, {o['frame_hw'][0]}x{o['frame_hw'][1]}, "
+                     f"{o.get('points', 4)} points", f"{o['ratio']:.3f}",
+                     f"eager {_s(o['eager'])}, ORT {_s(o['ort'])}; {o['boxes_found_eager']} boxes, "
+                     f"{o.get('tiles', 'static')} tiles; mask IoU {o['mask_iou_ort_vs_eager']:.4f}; export "
+                     f"{o['export_s']:.0f} s, {o['graph_mb']:.1f} MB, {o.get('graph_nodes', '?')} nodes{minima}{on_dev}"])
     if "tensor_cmrm_over_reference" in rep:
         t = rep["tensor_cmrm_over_reference"]
-        lines.append(f"  tensor CMRM / reference speed: {t['ratio']:.4f}x (batch {t['batch']}, "
-                     f"agreement {t['agreement_rate']:.3f})")
+        rows.append([f"tensor CMRM ({rep.get('device', 'cpu').split(':')[0]}) over reference CMRM",
+                     f"{t['ratio']:.4f}", f"point extraction only, batch {t['batch']}, agreement "
+                     f"{t['agreement_rate']:.3f} (`crackess bench cmrm`)"])
     if "cmrm_engine_over_reference" in rep:
         t = rep["cmrm_engine_over_reference"]
-        lines.append(f"  pipeline CMRM engine ({t['engine']}) / reference speed: {t['ratio']:.3f}x "
-                     f"(batch {t['batch']}, agreement {t['agreement_rate']:.3f})")
+        rows.append([f"pipeline CMRM engine (auto = {t['engine']}) over reference CMRM", f"{t['ratio']:.3f}",
+                     f"point extraction only, batch {t['batch']}, agreement {t['agreement_rate']:.3f}"])
     if "segmenter_over_sam_vit_b" in rep:
         s = rep["segmenter_over_sam_vit_b"]
-        lines.append(f"  EdgeSAM / SAM ViT-B speed at {s['img_size']}: {s['ratio']:.2f}x (ViT-B {fmt_ms(s['sam_vit_b'])} ms, "
-                     f"EdgeSAM {fmt_ms(s['edgesam'])} ms; {s['vit_b_source']}; paper: 4.3x on a GPU)")
+        rows.append([f"EdgeSAM over SAM ViT-B (encoder + decoder, {s['img_size']} px)", f"{s['ratio']:.2f}",
+                     f"ViT-B {_s(s['sam_vit_b'])}, EdgeSAM {_s(s['edgesam'])}, same 2 box prompts, random weights; "
+                     f"ViT-B from {s['vit_b_source']}; paper: 4.3 on a GPU"])
+    rows += _survey_rows(rep.get("survey"))
     if "boxes" in rep:
         b = rep["boxes"]
         tiles = b.get("active_tiles", {})
-        parts = ", ".join(f"{k} box(es) {v['median_s']:.2f} s ({tiles.get(k, '?')} tiles)" for k, v in b["times"].items())
-        lines.append(f"  pipeline time by boxes ({b['frame_hw'][0]}x{b['frame_hw'][1]}): {parts}; "
-                     f"{b['per_tile_s']:.3f} s per extra tile")
+        parts = ", ".join(f"{k}: {v['median_s']:.2f} s ({tiles.get(k, '?')} tiles)" for k, v in b["times"].items())
+        rows.append([f"pipeline time by box count, {b['frame_hw'][0]}x{b['frame_hw'][1]}, 4 points: per extra tile",
+                     f"{b['per_tile_s']:.3f} s", f"{parts}; about {b['per_box_s']:.2f} s per extra box"])
         if "jittered" in b:
             j = b["jittered"]
-            lines.append(f"  {j['boxes']} boxes jittered around one crack / its box alone: {j['ratio']:.2f}x "
-                         f"({j['jittered']['median_s']:.2f} s vs {j['one_box']['median_s']:.2f} s, "
-                         f"{j['active_tiles']['jittered']} vs {j['active_tiles']['1']} tiles)")
-    if "survey" in rep:
-        sv = rep["survey"]
-        sp, tg = sv["s_per_frame"], sv["targets"]
-        lines.append(f"  survey frame {sv['frame_hw'][0]}x{sv['frame_hw'][1]}, self-prompted (min of {sv['rounds']} "
-                     f"rounds, {sv['frames']} frames):")
+            rows.append([f"{j['boxes']} boxes jittered around one crack over its box alone", f"{j['ratio']:.2f}",
+                         f"{j['jittered']['median_s']:.2f} s vs {j['one_box']['median_s']:.2f} s, "
+                         f"{j['active_tiles']['jittered']} vs {j['active_tiles']['1']} tiles encoded"])
+    for al in (rep[k] for k in ("allocator", "allocator_stitched") if k in rep):
         for prec in ("fp32", "bf16"):
-            if f"unet_vgg16_{prec}" not in sp:
-                continue
-            row = [f"UNet-VGG16 {sp[f'unet_vgg16_{prec}']:.2f} s"]
-            for p in (0, 4):
-                r = sv[f"speed_over_unet_vgg16_{prec}_{p}pt"]
-                row.append(f"{p} points {sp[f'crackess_{prec}_{p}pt']:.3f} s = {r:.1f}x (target {tg[prec][str(p)]:g}x)")
-            lines.append(f"    {prec}: " + "; ".join(row))
-        if "bf16_over_fp32_0pt" in sv:
-            lines.append(f"    bf16 / fp32 end to end: {sv['bf16_over_fp32_0pt']:.2f}x at 0 points, "
-                         f"{sv['bf16_over_fp32_4pt']:.2f}x at 4 (target {tg['bf16_over_fp32']:g}x)")
-        g = sv.get("bf16_gain_by_op")
-        if g:
-            names = {"convolution": "convolutions", "matmul": "matrix products", "other": "other ops"}
-            by_class = [f"{names.get(k, k)} {g['gain'][k]:.2f}x ({100 * g['fp32_share'][k]:.0f} % of fp32)"
-                        for k in g["gain"]]
-            vgg = ""
-            if "unet_vgg16_bf16" in sp:
-                vgg = f"; UNet-VGG16 end to end {sp['unet_vgg16_fp32'] / sp['unet_vgg16_bf16']:.2f}x"
-            lines.append(f"    bf16 gain by op class, {g['points']} points (one profiled pass): " + ", ".join(by_class)
-                         + f"; profiled frame {g['profiled_gain']:.2f}x" + vgg)
-        for key, st in sv.get("stage_s_per_frame", {}).items():
-            lines.append(f"    stages, {key[len('crackess_'):]}: " + ", ".join(f"{s} {v:.3f} s" for s, v in st.items()))
+            if prec in al:
+                r = al[prec]
+                rows.append([f"{al.get('source', 'survey')} frame {al['frame_hw'][0]}x{al['frame_hw'][1]}, 0 points, "
+                             f"{prec}: glibc's default malloc over tune_allocator()", f"{r['untuned_over_tuned']:.2f}",
+                             f"{r['s_per_frame']['untuned']:.3f} vs {r['s_per_frame']['tuned']:.3f} s a frame, "
+                             f"{r['faults_per_frame']['untuned']:.0f} vs {r['faults_per_frame']['tuned']:.0f} page "
+                             f"faults a frame; fresh processes in turns, {al['pairs']} pairs"])
+    for g in rep.get("graph_chunks", []):
+        o, c = g["one_batch"], g["chunked"]
+        rows.append([f"graph {g['frame_hw'][0]}x{g['frame_hw'][1]}, {g['points']} points: tiles {g['tile_chunk']} a "
+                     "turn (Loop) over one batch, time / peak memory",
+                     f"{g['chunked_over_one_batch_time']:.2f} / {g['chunked_over_one_batch_peak']:.2f}",
+                     f"{c['median_s']:.2f} vs {o['median_s']:.2f} s, {c['peak_mib']:.0f} vs {o['peak_mib']:.0f} MiB, "
+                     f"{c['graph_mb']:.0f} vs {o['graph_mb']:.0f} MB file; masks "
+                     f"{'identical' if g['masks_equal'] else 'DIFFERENT'}; workers in turns"])
+    if "graph_parts" in rep:
+        gp = rep["graph_parts"]
+        parts = ", ".join(f"{k} {v['eager_over_ort']:.2f}x ({v['eager']['median_s']:.3f} vs {v['ort']['median_s']:.3f} s, "
+                          f"outputs within {v['max_abs_diff']:.1e})" for k, v in gp["parts"].items())
+        rows.append([f"the graph's parts alone, {gp['tiles']} tiles, {gp['slices']} detector slices: eager over "
+                     "ONNX Runtime", f"{gp['eager_over_ort']:.2f}",
+                     f"{parts}; random inputs; ONNX Runtime in a worker, turns"])
+    o = rep.get("ort_session")
+    if o and "second_call_on_over_off" in o:
+        calls = " / ".join(f"{t:.2f}" for t in o["on"]["calls_s"]), " / ".join(f"{t:.2f}" for t in o["off"]["calls_s"])
+        rows.append([f"graph {o['frame_hw'][0]}x{o['frame_hw'][1]}, {o['points']} points, second call: ONNX Runtime's "
+                     "memory pattern on over off (OrtPipeline's)", f"{o['second_call_on_over_off']:.2f}",
+                     f"first {o['calls']} calls {calls[0]} s against {calls[1]} s; peak {o['on']['peak_mib']:.0f} vs "
+                     f"{o['off']['peak_mib']:.0f} MiB; fresh processes"])
     if "memory" in rep:
         m = rep["memory"]
-        lines.append(f"  peak RSS, {m['frame_hw'][0]}x{m['frame_hw'][1]}, {m['points']} points, fresh process: "
-                     f"{m['peak_mib']:.0f} MiB (models loaded: {m['after_load_mib']:.0f} MiB)")
-    if "graph_chunks" in rep:
-        lines.extend(graph_chunks.table_lines(rep["graph_chunks"]))
-    if "graph_parts" in rep:
-        lines.extend(graph_parts.table_lines(rep["graph_parts"]))
-    if "ort_session" in rep:
-        lines.extend(ort_session.table_lines(rep["ort_session"]))
-    for key in ("allocator", "allocator_stitched"):
-        if key in rep:
-            lines.extend(allocator.table_lines(rep[key]))
-    if rep.get("targets"):
-        lines.append("  targets:")
-        for t in rep["targets"]:
-            sign = "<=" if t["at_most"] else ">="
-            lines.append(f"    {'met    ' if t['met'] else 'NOT met'}  {t['name']}: {t['measured']:.3f} "
-                         f"(target {sign} {t['target']:g})")
+        rows.append([f"peak RSS, {m['frame_hw'][0]}x{m['frame_hw'][1]}, {m['points']} points", f"{m['peak_mib']:.0f} MiB",
+                     f"fresh process; {m['after_load_mib']:.0f} MiB with the models loaded"])
+    return rows
+
+
+def _survey_rows(sv: dict | None) -> list[list[str]]:
+    if not sv:
+        return []
+    rows: list[list[str]] = []
+    spf, hw = sv["s_per_frame"], f"{sv['frame_hw'][0]}x{sv['frame_hw'][1]}"
+    for prec in ("fp32", "bf16"):
+        if f"unet_vgg16_{prec}" in spf:
+            r0, r4 = (sv[f"speed_over_unet_vgg16_{prec}_{p}pt"] for p in (0, 4))
+            rows.append([f"survey frame {hw}, self-prompted, {prec}: crackess over UNet-VGG16 at 0 / 4 points",
+                         f"{r0:.1f} / {r4:.1f}", f"UNet-VGG16 {spf[f'unet_vgg16_{prec}']:.2f} s, crackess "
+                         f"{spf[f'crackess_{prec}_0pt']:.3f} / {spf[f'crackess_{prec}_4pt']:.3f} s a frame; the minimum "
+                         f"of {sv['rounds']} alternating rounds over {sv['frames']} frames"])
+    if "bf16_over_fp32_0pt" in sv:
+        rows.append([f"survey frame {hw}: bf16 over fp32 end to end at 0 / 4 points",
+                     f"{sv['bf16_over_fp32_0pt']:.2f} / {sv['bf16_over_fp32_4pt']:.2f}", "the same rounds"])
+    g = sv.get("bf16_gain_by_op")
+    if g:
+        names = {"convolution": "convolutions", "matmul": "matrix products", "other": "other ops"}
+        cells = ", ".join(f"{names.get(k, k)} {g['gain'][k]:.2f}x ({100 * g['fp32_share'][k]:.0f} % of fp32)"
+                          for k in g["gain"])
+        rows.append([f"survey frame {hw}, {g['points']} points: bf16 gain by op class", f"{g['profiled_gain']:.2f}",
+                     f"{cells}; one profiled pass (torch.profiler self times): the end-to-end gain is their "
+                     "fp32-share-weighted harmonic mean"])
+    st = sv.get("stage_s_per_frame", {})
+    for npts in (0, 4):
+        by_prec = [(prec, st[f"crackess_{prec}_{npts}pt"]) for prec in ("fp32", "bf16") if st.get(f"crackess_{prec}_{npts}pt")]
+        if by_prec:
+            cells = ", ".join(f"{n} " + " / ".join(f"{r[n]:.3f}" for _, r in by_prec) for n in by_prec[0][1])
+            total = " / ".join(f"{sum(r.values()):.3f} s" for _, r in by_prec)
+            rows.append([f"survey frame {hw}, {npts} points: seconds a frame by stage, "
+                         f"{' / '.join(p for p, _ in by_prec)}", total,
+                         f"{cells}; each stage's minimum over the same rounds"])
+    return rows
+
+
+def tables(rep: dict) -> list[Table]:
+    """The report's ratios and its targets, for the text table and ``RESULTS.md`` alike."""
+    dev = rep.get("device", "cpu")
+    title = (f"speed ({rep['weights']} weights, segmenter {rep['img_size']} px, {rep['threads']} threads, "
+             f"median of {rep['repeats']} after {rep.get('warmup', '?')} warm-up" + (f", eager on {dev}" if dev != "cpu" else "")
+             + (f", graph on {rep['ort_providers'][0]}" if rep.get("ort_providers") and dev != "cpu" else "") + ")")
+    notes = [f"left out: {row} ({why})" for row, why in (rep.get("skipped") or {}).items()]
     steal = rep.get("machine", {}).get("cpu_steal_fraction")
     if steal is not None:
-        lines.append(f"  CPU time taken by the hypervisor during the run: {100 * steal:.0f} %")
-    return "\n".join(lines)
+        notes.append(f"CPU time taken by the hypervisor during the run: {100 * steal:.0f} %")
+    out = [Table(title, ["ratio", "value", "detail"], _ratio_rows(rep), bold=1, notes=notes)]
+    if rep.get("targets"):
+        out.append(Table("frame-rate targets, from the same run", ["target", "measured", "met"],
+                         [[f"{t['name']} {'<=' if t['at_most'] else '>='} {t['target']:g}", f"{t['measured']:.3f}",
+                           "yes" if t["met"] else "NO"] for t in rep["targets"]]))
+    return out
+
+
+def table(rep: dict) -> str:
+    return text(tables(rep))
 
 
 def plot(rep: dict, path: str) -> str:
@@ -612,4 +661,4 @@ def run_from_args(args) -> int:
 
 
 
-__all__ = ["run", "table", "plot", "run_from_args", "ort_providers", "device_skips", "CPU_ONLY_ROWS"]
+__all__ = ["run", "table", "tables", "plot", "run_from_args", "ort_providers", "device_skips", "CPU_ONLY_ROWS"]

@@ -25,7 +25,8 @@ from crackess.metrics.thin import ThinCrackMetrics
 from crackess.pipeline.config import PipelineConfig
 from crackess.pipeline.precision import check_precision
 
-from .common import check_json_path, describe_machine, format_table, set_threads
+from .render import Table, text
+from .common import check_json_path, describe_machine, set_threads
 from .system import bar_chart_png, build_models, finish, make_pipeline
 
 FULL: dict[str, Any] = {"max_images": None, "points": (0, 2, 4, 6)}
@@ -187,30 +188,63 @@ def _det_tiles_per_frame(pipe, samples) -> int:
     return len(pipe.core.det_tile_grid(samples[0].image.shape[:2]))
 
 
+def _num(v: dict, key: str, fmt: str) -> str:
+    """A variant's figure, or "-" where the report has none (older reports, metrics that need a mask)."""
+    x = v.get(key)
+    return "-" if x is None else format(x, fmt)
+
+
+#: the columns of a variants table: header, and the cell of a variant ``v`` of report ``r``
+_COLUMNS: list[tuple[str, Any]] = [
+    ("layout", lambda v, r: v.get("layout", "paper")), ("dtype", lambda v, r: v.get("dtype", "fp32")),
+    ("mask thr", lambda v, r: f"{v.get('mask_threshold', r.get('mask_threshold', 0.0)):g}"),
+    ("conf", lambda v, r: _num(v, 'conf', 'g')), ("fuse", lambda v, r: _num(v, "fuse_boxes", "g")),
+    ("clearance", lambda v, r: _num(v, "neg_clearance", "g")), ("det tile", lambda v, r: _num(v, "det_tile", "g")),
+    ("overlap", lambda v, r: _num(v, "det_overlap", "g")),
+    ("min score", lambda v, r: _num(v, "min_mask_score", "g")),
+    ("boxes", lambda v, r: v["prompts"]), ("points", lambda v, r: str(v["points"])),
+    ("images", lambda v, r: str(v["images"])), ("boxes used", lambda v, r: str(v["boxes"])),
+    ("P", lambda v, r: _num(v, 'precision_per_image', '.4f')),
+    ("R", lambda v, r: _num(v, 'recall_per_image', '.4f')),
+    ("IoU", lambda v, r: _num(v, 'iou_per_image', '.4f')),
+    ("Dice", lambda v, r: _num(v, 'dice_per_image', '.4f')),
+    ("Dice pooled", lambda v, r: _num(v, 'dice_pooled', '.4f')),
+    ("comp. recall", lambda v, r: _num(v, 'component_recall', '.3f')),
+    ("width ratio", lambda v, r: _num(v, 'width_ratio', '.2f')),
+    ("Dice (crack frames)", lambda v, r: _num(v, 'dice_crack_frames', '.4f')),
+    ("box recall", lambda v, r: _num(v, 'box_recall', '.3f')),
+    ("boxes/crack", lambda v, r: _num(v, 'boxes_per_crack', '.2f')),
+    ("false boxes", lambda v, r: _num(v, 'false_boxes', '.0f')),
+    ("free frames w/ cracks", lambda v, r: f"{v.get('free_frames_with_cracks', 0)}/{v.get('free_frames', 0):.0f}"),
+    ("+pts on crack", lambda v, r: _num(v, 'pos_on_crack', '.2f')),
+    ("-pts near crack", lambda v, r: _num(v, 'neg_near_crack', '.2f')),
+    ("FPS", lambda v, r: f"{v['fps']:.3f}"),
+    ("s per stage", lambda v, r: " ".join(f"{k} {t:.2f}" for k, t in v.get("stage_s", {}).items())),
+]
+#: the columns kept even when every variant has the same value (what each row is about)
+_ALWAYS = {"boxes", "points", "Dice"}
+
+
+def tables(report: dict) -> list[Table]:
+    """One table, a row per variant. A column whose cell is the same in every row (or empty in
+    every row: the report predates it) moves into the title, so the table shows what varies."""
+    vs = list(report["variants"].values())
+    cells = [[str(f(v, report)) for _, f in _COLUMNS] for v in vs]
+    keep, fixed = [], []
+    for i, (name, _) in enumerate(_COLUMNS):
+        col = {c[i] for c in cells}
+        if name in _ALWAYS or len(col) > 1:
+            keep.append(i)
+        elif col and not col <= {"nan", "0/0", "-", "", "?"}:
+            fixed.append(f"{name} {next(iter(col))}")
+    title = (f"variants on {report['data']} ({report['weights']} weights, segmenter {report['img_size']} px, "
+             f"{report['threads']} threads" + (f"; every row: {', '.join(fixed)}" if fixed else "") + ")")
+    return [Table(title, [_COLUMNS[i][0] for i in keep], [[c[i] for i in keep] for c in cells],
+                  bold=keep.index(16))]
+
+
 def table(report: dict) -> str:
-    rows = []
-    for v in report["variants"].values():
-        rows.append([v.get("layout", "paper"), v.get("dtype", "fp32"),
-                     f"{v.get('mask_threshold', report.get('mask_threshold', 0.0)):g}",
-                     f"{v.get('conf', float('nan')):g}", f"{v.get('fuse_boxes', 0.0):g}", v.get("neg_clearance", 0),
-                     v.get("det_tile", "?"), f"{v.get('det_overlap', 0.2):g}",
-                     v["prompts"], v["points"], v["images"], v["boxes"], f"{v.get('precision_per_image', float('nan')):.4f}",
-                     f"{v.get('recall_per_image', float('nan')):.4f}", f"{v.get('iou_per_image', float('nan')):.4f}",
-                     f"{v.get('dice_per_image', float('nan')):.4f}", f"{v.get('dice_pooled', float('nan')):.4f}",
-                     f"{v.get('component_recall', float('nan')):.3f}", f"{v.get('width_ratio', float('nan')):.2f}",
-                     f"{v.get('dice_crack_frames', float('nan')):.4f}",
-                     f"{v.get('box_recall', float('nan')):.3f}", f"{v.get('boxes_per_crack', float('nan')):.2f}",
-                     f"{v.get('false_boxes', float('nan')):.0f}",
-                     f"{v.get('free_frames_with_cracks', 0)}/{v.get('free_frames', 0):.0f}",
-                     f"{v.get('pos_on_crack', float('nan')):.2f}", f"{v.get('neg_near_crack', float('nan')):.2f}",
-                     f"{v['fps']:.3f}", " ".join(f"{k} {t:.2f}" for k, t in v.get("stage_s", {}).items())])
-    head = (f"variants on {report['data']} ({report['weights']} weights, segmenter {report['img_size']} px, "
-            f"{report['threads']} threads)")
-    return head + "\n" + format_table(["layout", "dtype", "thr", "conf", "fuse", "clear", "det tile", "overlap", "prompts", "points", "images", "boxes", "P", "R", "IoU", "Dice", "Dice pooled",
-                                       "comp. recall", "width ratio", "Dice (crack frames)", "box recall",
-                                       "boxes/crack", "false boxes", "free frames w/ cracks", "+pts on crack",
-                                       "-pts near crack", "FPS",
-                                       "s per stage"], rows)
+    return text(tables(report))
 
 
 def plot(report: dict, path: str) -> str:
@@ -234,4 +268,4 @@ def run_from_args(args) -> int:
 
 
 
-__all__ = ["run", "table", "plot", "run_from_args"]
+__all__ = ["run", "table", "tables", "plot", "run_from_args"]

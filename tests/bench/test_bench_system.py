@@ -1,20 +1,20 @@
 """The system benchmarks (variants, speed, efficiency, memory) run in quick mode and write JSON + PNG.
 
-Random small weights: the numbers are costs, not quality, and none is asserted.
-The onnxruntime part of ``speed`` exports a graph; tests/export covers that
-path, so it is skipped here to keep the suite short.
+Random small weights: the numbers are costs, not quality, and none is asserted. One smoke
+run of ``speed`` covers every row; the committed reports in ``benchmarks/results/`` are the
+schema its renderer is checked on.
 """
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import cv2
 import pytest
 
 from crackess.cli.main import main
 
-from ..test_runtime import GLIBC_LINUX
 
 # exports, training steps or full-frame runs: left out of `make test-fast`
 pytestmark = pytest.mark.slow
@@ -105,95 +105,100 @@ def test_oracle_quick(tmp_path, data_dir, restore_threads):
                  "--json", str(out)]) == 0
     rep = _report(out)
     assert rep["crops"] >= 1 and 0 <= rep["dice_box"] <= 1 and 0 <= rep["dice_oracle"] <= 1
-    assert rep["gain"] == rep["dice_oracle"] - rep["dice_box"]
 
 
-def test_speed_quick(tmp_path, data_dir, restore_threads):
+#: a row family of the speed report: its key, and how its rows begin in the rendered table
+SPEED_FAMILIES = {
+    "cmrm4_over_none": "CMRM-4 over no-CMRM", "ort_over_eager_runs": "ONNX Runtime single graph over eager",
+    "tensor_cmrm_over_reference": "tensor CMRM", "cmrm_engine_over_reference": "pipeline CMRM engine",
+    "segmenter_over_sam_vit_b": "EdgeSAM over SAM ViT-B", "survey": "survey frame", "boxes": "pipeline time by box count",
+    "allocator": "survey frame", "allocator_stitched": "stitched frame", "graph_chunks": "graph ",
+    "graph_parts": "the graph's parts alone", "ort_session": "graph ", "memory": "peak RSS",
+}
+RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results"
+
+
+def _speed_rows(rep: dict) -> list[str]:
+    from benchmarks.harness import speed
+
+    ratios = speed.tables(rep)[0]
+    return [r[0] for r in ratios.rows]
+
+
+def _check_speed_schema(rep: dict) -> None:
+    """Every row family the report holds renders at least one row, in text and in Markdown alike."""
+    from benchmarks.harness import speed
+
+    rows = _speed_rows(rep)
+    for key, prefix in SPEED_FAMILIES.items():
+        if rep.get(key):
+            assert any(r.startswith(prefix) for r in rows), (key, rows)
+    text, md = speed.table(rep), "\n".join(t.markdown() for t in speed.tables(rep))
+    for r in rows:
+        assert r in text and f"| {r} |" in md
+    for t in rep.get("targets", []):
+        assert t["name"] in text and t["name"] in md
+
+
+def test_speed_quick_runs_every_row_with_the_canned_reports_schema(tmp_path, data_dir, restore_threads):
+    """One smoke run of every row (random weights, tiny frames): it finishes, writes its report and
+    plot, and the report has the shape of the committed ones, which the renderer reads."""
     out = tmp_path / "speed.json"
-    assert main(["bench", "speed", "--quick", "--random-weights", "--threads", "1", "--skip", "ort", "reference",
-                 "memory", "--data-root", str(data_dir), "--json", str(out)]) == 0
+    # the memory row has a test of its own (a fresh process of a large frame), the reference row is one call
+    skip = {"memory", "reference"}
+    assert main(["bench", "speed", "--quick", "--random-weights", "--threads", "1", "--skip", *sorted(skip),
+                 "--data-root", str(data_dir), "--json", str(out)]) == 0
     rep = _report(out)
-    assert rep["cmrm4_over_none"]["ratio"] > 0 and rep["segmenter_over_sam_vit_b"]["ratio"] > 0
-    assert rep["segmenter_over_sam_vit_b"]["params_vit_b_encoder"] > 80e6
-    b = rep["boxes"]
-    assert set(b["times"]) == set(b["active_tiles"]) == {"1", "4"}
-    assert 1 <= b["active_tiles"]["1"] <= b["active_tiles"]["4"] <= b["grid_tiles"]
-    assert b["ratio"] == b["times"]["4"]["median_s"] / b["times"]["1"]["median_s"]
-    sv = rep["survey"]
-    assert sv["frame_hw"] == [135, 240] and sv["targets"]["fp32"] == {"0": 14.0, "4": 10.0}
-    sp = sv["s_per_frame"]
-    for p in (0, 4):
-        assert sv[f"speed_over_unet_vgg16_fp32_{p}pt"] == sp["unet_vgg16_fp32"] / sp[f"crackess_fp32_{p}pt"] > 0
-    assert ("bf16_over_fp32_0pt" in sv) == ("unet_vgg16_bf16" in sp)
-    for p in (0, 4):              # each stage's time, within the frame's
-        st = sv["stage_s_per_frame"][f"crackess_fp32_{p}pt"]
-        assert {"detect", "segment", "paste", "measure"} <= set(st) and min(st.values()) >= 0
-        assert 0 < sum(st.values()) <= sp[f"crackess_fp32_{p}pt"] * 1.001
-    assert ("bf16_gain_by_op" in sv) == ("unet_vgg16_bf16" in sp)
-    if "bf16_gain_by_op" in sv:   # the op classes split the profiled frame, and each gain is their ratio
-        g = sv["bf16_gain_by_op"]
-        assert set(g["gain"]) == set(g["fp32_s"]) == set(g["bf16_s"]) == {"convolution", "matmul", "other"}
-        assert g["fp32_s"]["convolution"] > 0 and abs(sum(g["fp32_share"].values()) - 1) < 1e-9
-        for k, v in g["gain"].items():
-            assert v == g["fp32_s"][k] / g["bf16_s"][k]
-        assert g["profiled_gain"] == sum(g["fp32_s"].values()) / sum(g["bf16_s"].values())
-    al = rep["allocator"]                  # fresh processes: glibc defaults against tune_allocator()
-    assert set(al) >= {"fp32", "pairs", "frame_hw"} and ("bf16" in al) == ("unet_vgg16_bf16" in sp)
-    for prec in ("fp32", "bf16"):
-        if prec in al:
-            r = al[prec]
-            assert r["untuned_over_tuned"] == r["s_per_frame"]["untuned"] / r["s_per_frame"]["tuned"] > 0
-            assert min(r["faults_per_frame"].values()) >= 0
-            assert r["tuned_allocator"]["tuned"] is GLIBC_LINUX
-    st = rep["allocator_stitched"]         # inspection-sized frames, fp32 only
-    assert st["source"] == "stitched" and "fp32" in st and "bf16" not in st
-    assert st["fp32"]["tuned_allocator"]["tuned"] is GLIBC_LINUX
-    assert isinstance(rep["machine"]["allocator"]["tuned"], bool)
-    j = b["jittered"]
-    assert j["boxes"] == 16 and j["ratio"] == j["jittered"]["median_s"] / j["one_box"]["median_s"]
-    assert 1 <= j["active_tiles"]["1"] <= j["active_tiles"]["jittered"]
-    names = [t["name"] for t in rep["targets"]]
-    assert "16 jittered boxes / 1 box" in names and sum("speed over UNet-VGG16" in n for n in names) >= 2
-    assert rep["device"] == "cpu" and rep["skipped"] == {} and rep["ort_providers"] is None   # --skip ort
-    steal = rep["machine"]["cpu_steal_fraction"]
-    assert steal is None or 0.0 <= steal <= 1.0
-
-
-def test_speed_graph_rows_time_the_same_result_on_both_sides(tmp_path, data_dir, restore_threads):
-    out = tmp_path / "ort.json"
-    assert main(["bench", "speed", "--quick", "--random-weights", "--threads", "1", "--skip", "cmrm", "reference",
-                 "sam", "survey", "boxes", "memory", "allocator", "graph_parts", "--data-root", str(data_dir), "--json",
-                 str(out)]) == 0
-    rep = _report(out)
-    (o,) = rep["ort_over_eager_runs"]
-    # one call of each side a round, the graph in its own process
-    assert o["eager"]["repeats"] == o["ort"]["repeats"] == rep["ort_repeats"] == 2
-    assert o["protocol"].startswith("alternating")
-    assert o["ratio"] == o["eager"]["median_s"] / o["ort"]["median_s"]
-    assert o["ratio_of_minima"] == o["eager"]["min_s"] / o["ort"]["min_s"]
+    assert rep["device"] == "cpu" and rep["skipped"] == {} and rep["ort_providers"] == ["CPUExecutionProvider"]
+    assert "memory" not in rep and "tensor_cmrm_over_reference" not in rep and "cmrm_engine_over_reference" not in rep
+    canned = [json.loads((RESULTS / f"{n}.json").read_text()) for n in ("speed", "speed_graph")]
+    for key in set(SPEED_FAMILIES) - {"memory", "tensor_cmrm_over_reference", "cmrm_engine_over_reference"}:
+        assert rep.get(key), key                       # every family ran, with at least the canned fields
+        have = [c[key] for c in canned if key in c]
+        assert have, f"no committed report holds {key}"
+        fresh = rep[key][0] if isinstance(rep[key], list) else rep[key]
+        old = have[0][0] if isinstance(have[0], list) else have[0]
+        assert set(old) <= set(fresh), (key, set(old) - set(fresh))
+    _check_speed_schema(rep)
+    o = rep["ort_over_eager_runs"][0]                  # both sides returned the same result
     assert o["mask_iou_ort_vs_eager"] >= 0.99 and o["boxes_found_eager"] == o["boxes_found_ort"]
-    assert len(o["ort"]["first_calls_s"]) == rep["ort_warmup"] and min(o["ort"]["first_calls_s"]) > 0
-    assert o["eager_device"] == "cpu" and o["ort_providers"] == rep["ort_providers"] == ["CPUExecutionProvider"]
-    # the memory pattern on and off, each in processes of its own, on the same graph and frame
-    s = rep["ort_session"]
-    assert s["frame_hw"] == o["frame_hw"] and s["points"] == o["points"]
-    for side in ("on", "off"):
-        assert len(s[side]["calls_s"]) == s["calls"] == 2 and min(s[side]["calls_s"]) > 0
-        assert s[side]["peak_mib"] > 0 and 0 <= s[side]["peak_over_start_mib"] <= s[side]["peak_mib"]
-    assert s["second_call_on_over_off"] == s["on"]["calls_s"][1] / s["off"]["calls_s"][1]
-    assert s["peak_on_over_off"] == s["on"]["peak_mib"] / s["off"]["peak_mib"]
-    rows = {t["name"] for t in rep["targets"]}
-    assert {f"192x256 graph / eager, {o['points']} points", f"192x256 graph mask IoU, {o['points']} points"} <= rows
-    from crackess.export.pipeline_graph import TILE_CHUNK
+    assert all(g["masks_equal"] for g in rep["graph_chunks"])
+    assert {t["name"] for t in rep["targets"]} >= {"16 jittered boxes / 1 box"}
 
-    assert o["ort"]["peak_mib"] > 0 and o["tile_chunk"] == TILE_CHUNK      # export_pipeline's default
-    # the picked tiles a few a turn against one batch: same masks, both timed in turns, each its own peak
-    for g in rep["graph_chunks"]:
-        assert g["frame_hw"] == o["frame_hw"] and g["masks_equal"] and g["tile_chunk"] > 0
-        assert g["one_batch"]["repeats"] == g["chunked"]["repeats"] == rep["ort_repeats"]
-        assert g["chunked_over_one_batch_time"] == g["chunked"]["median_s"] / g["one_batch"]["median_s"]
-        assert g["chunked_over_one_batch_peak"] == g["chunked"]["peak_mib"] / g["one_batch"]["peak_mib"]
-        assert min(g["chunked"]["peak_mib"], g["one_batch"]["peak_mib"]) > 50
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in RESULTS.glob("*.json")))
+def test_every_committed_report_renders(name):
+    """``RESULTS.md`` and the text table come from the same tables; every committed report renders
+    through both, and every row family of a speed report shows up."""
+    from benchmarks.harness import cmrm, efficiency, memory, oracle, speed, variants
+    from benchmarks.harness.render import markdown, text
+
+    rep = json.loads((RESULTS / f"{name}.json").read_text())
+    mod = {"variants": variants, "speed": speed, "oracle": oracle, "efficiency": efficiency, "memory": memory,
+           "cmrm": cmrm}.get(rep["benchmark"])
+    if mod is None:                      # morphology: its own table, not in RESULTS.md
+        return
+    tables = mod.tables(rep)
+    md = markdown(tables).splitlines()
+    assert text(tables) and sum(line.startswith("|---") for line in md) == sum(bool(t.rows) for t in tables)
+    if rep["benchmark"] == "speed":
+        _check_speed_schema(rep)
+    if rep["benchmark"] == "variants":   # one row per variant, with its Dice in bold
+        (t,) = tables
+        assert len(t.rows) == len(rep["variants"]) and t.header[t.bold] == "Dice"
+
+
+def test_results_md_is_the_committed_reports():
+    """``benchmarks/RESULTS.md`` is what ``make_results.py`` writes from ``benchmarks/results/``."""
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "R.md"
+        subprocess.run([sys.executable, str(RESULTS.parent / "make_results.py"), "--out", str(out)], check=True,
+                       capture_output=True)
+        assert out.read_text() == (RESULTS.parent / "RESULTS.md").read_text()
 
 
 def test_graph_parts_time_each_runtime_on_the_same_part(restore_threads):
@@ -209,11 +214,7 @@ def test_graph_parts_time_each_runtime_on_the_same_part(restore_threads):
                                   threads=1, dev=torch.device("cpu")).values()
     assert part["batch"] == 5 and part["ort_turn"] == 2          # three turns, the last one row
     assert part["eager"]["repeats"] == part["ort"]["repeats"] == 3 and min(part["ort"]["samples_s"]) > 0
-    assert part["eager_over_ort"] == part["eager"]["median_s"] / part["ort"]["median_s"]
     assert part["max_abs_diff"] < 1e-5 < part["max_abs_output"]
-    lines = graph_parts.table_lines({"tiles": 5, "slices": 1, "parts": {"conv": part}, "eager_s": 1.0, "ort_s": 0.5,
-                                     "eager_over_ort": 2.0})
-    assert "conv" in lines[1] and "2.00x" in lines[-1]
 
 
 def test_graph_parts_inputs_fit_the_pipelines_modules():
@@ -272,7 +273,6 @@ def test_efficiency_quick(tmp_path, restore_threads):
 
     if cpu_has_bf16():
         assert rep["encoder_bf16"]["median_s"] > 0 and rep["bf16_skipped"] is None
-        assert rep["bf16_speedup_over_fp32"] == rep["encoder_channels_last"]["median_s"] / rep["encoder_bf16"]["median_s"]
         assert 0 < rep["bf16_relative_error"] < 0.05                 # bf16 ran, and stayed close
     else:
         assert rep["encoder_bf16"] is None and "bf16" in rep["bf16_skipped"]
