@@ -197,19 +197,5 @@ class YOLOv8Postprocess(nn.Module):
             raise InputError("postprocess input has no anchors (A = 0)")
 
 
-class PostprocessExport(nn.Module):
-    """Tuple-returning wrapper of :class:`YOLOv8Postprocess` for ``torch.onnx.export``.
-
-    Outputs, in order, :data:`ONNX_OUTPUT_NAMES`.
-    """
-
-    def __init__(self, post: YOLOv8Postprocess):
-        super().__init__()
-        self.post = post
-
-    def forward(self, raw: torch.Tensor):
-        return self.post.tensors(raw)
-
-
-__all__ = ["Detections", "YOLOv8Postprocess", "PostprocessExport", "ONNX_INPUT_NAMES",
+__all__ = ["Detections", "YOLOv8Postprocess", "ONNX_INPUT_NAMES",
            "ONNX_OUTPUT_NAMES", "MAX_WH"]

@@ -1,10 +1,7 @@
-"""Export wrappers: thin modules with fixed inputs and outputs around the tensor cores.
-
-The single-graph pipeline export builds on these. The encoder's and decoder's
-input and output names are defined here; the pipeline graph's are
-:data:`crackess.export.ort.PIPELINE_INPUT` and ``PIPELINE_OUTPUTS`` (its runner
-needs them without torch).
-"""
+"""The one ONNX export call crackess makes (either exporter), the op counter, and the ops TensorRT
+refuses. The pipeline graph's input and output names are
+:data:`crackess.export.ort.PIPELINE_INPUT` and ``PIPELINE_OUTPUTS`` (its runner needs them
+without torch)."""
 
 from __future__ import annotations
 
@@ -16,49 +13,11 @@ import torch
 from torch import nn
 
 from ..errors import ExportError
-from ..segment.edge_sam import EdgeSAM
 from .onnx_walk import subgraphs
 
-ENCODER_IO = (["image"], ["image_embeddings"])
-DECODER_IO = (["image_embeddings", "point_coords", "point_labels"], ["low_res_masks", "iou_predictions"])
 
 # Ops that TensorRT rejects or that need data-dependent shapes.
 FORBIDDEN_OPS = frozenset({"OneHot", "NonZero", "Unique", "Compress", "Loop", "If", "Scan", "SequenceConstruct"})
-
-
-class SegmenterEncoderGraph(nn.Module):
-    """``image (B, 3, H, W)`` normalised + padded -> ``image_embeddings (B, 256, H/16, W/16)``."""
-
-    def __init__(self, model: EdgeSAM):
-        super().__init__()
-        self.encoder = model.image_encoder
-
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
-        return self.encoder(image)
-
-
-class SegmenterDecoderGraph(nn.Module):
-    """Prompt encoder + mask decoder with every prompt as a labelled point.
-
-    ``point_coords (B, N, 2)`` in the 1024 frame; ``point_labels (B, N)``:
-    1 positive, 0 negative, -1 padding, 2 box top-left, 3 box bottom-right.
-    A box is two points labelled 2 and 3, which gives exactly the box path;
-    no padding point is added. Outputs all four masks ``(B, 4, 256, 256)``
-    and IoU scores ``(B, 4)``.
-    """
-
-    def __init__(self, model: EdgeSAM):
-        super().__init__()
-        self.prompt_encoder = model.prompt_encoder
-        self.mask_decoder = model.mask_decoder
-
-    def forward(self, image_embeddings, point_coords, point_labels):
-        pe = self.prompt_encoder
-        sparse = pe.embed_points(point_coords, point_labels, pad=False)
-        b = point_coords.shape[0]
-        h, w = pe.image_embedding_size
-        dense = pe.no_mask_embed.weight.reshape(1, -1, 1, 1).expand(b, -1, h, w)
-        return self.mask_decoder.predict_masks(image_embeddings, pe.get_dense_pe(), sparse, dense)
 
 
 def export_onnx(module: nn.Module, args: tuple, path: str | os.PathLike, input_names, output_names,
@@ -69,7 +28,8 @@ def export_onnx(module: nn.Module, args: tuple, path: str | os.PathLike, input_n
     graph is written at ``opset`` by the exporter's version converter; needs ``onnxscript``).
 
     The dynamo exporter was once seen to store large folded constants (hundreds of MB for one
-    morphology op); ``docs/export.md`` records what it writes for today's graphs.
+    morphology op); ``docs/export.md`` records what it writes for today's graphs. Its per-node
+    notes are dropped (:func:`_strip_node_metadata`).
     """
     module.eval()
     with torch.no_grad():
@@ -87,8 +47,19 @@ def export_onnx(module: nn.Module, args: tuple, path: str | os.PathLike, input_n
                                     output_names=list(output_names), verbose=False)
         if program is None:  # pragma: no cover - dynamo=True always returns a program
             raise ExportError("torch.onnx.export(dynamo=True) returned no program")
+        _strip_node_metadata(program.model)
         program.save(os.fspath(path))
     return os.fspath(path)
+
+
+def _strip_node_metadata(model) -> None:
+    """Drop the dynamo exporter's per-node notes (the FX node, module path, name scopes and Python
+    stack trace of every node): they made a tenth of the file, and the stack traces hold the
+    exporting machine's source paths. ONNX Runtime and TensorRT read none of them."""
+    import onnx_ir as ir
+
+    for node in ir.traversal.RecursiveGraphIterator(model.graph):
+        node.metadata_props.clear()
 
 
 def graph_op_types(path: str | os.PathLike) -> collections.Counter:
@@ -106,5 +77,4 @@ def graph_op_types(path: str | os.PathLike) -> collections.Counter:
     return counts
 
 
-__all__ = ["SegmenterEncoderGraph", "SegmenterDecoderGraph", "export_onnx", "graph_op_types", "FORBIDDEN_OPS",
-           "ENCODER_IO", "DECODER_IO"]
+__all__ = ["export_onnx", "graph_op_types", "FORBIDDEN_OPS"]

@@ -57,10 +57,16 @@ from ..pipeline.core import TiledSegmented
 from ..refine.rounds import unrolled_cc_rounds
 from ..graph.chunks import MARK_DOMAIN, chunked_region
 from .chunk_loop import chunk_region
-from .cmrm_graph import EXPORT_CC_MAX_ROUNDS, EXPORT_CC_ROUNDS
 from .graphs import export_onnx, graph_op_types
 from .onnx_walk import subgraphs
 from .ort import PIPELINE_INPUT, PIPELINE_OUTPUTS, POINT_ROWS_KEY
+
+# Rounds of connected-component propagation in exported graphs. Real crack masks at 256 x 256
+# need at most about 11, most 0-4 (docs/cmrm.md). A graph with unrolled rounds pays for all 24 on every
+# frame; one with an ONNX Loop stops as soon as a round changes nothing, so its cap can be higher.
+EXPORT_CC_ROUNDS = 24
+EXPORT_CC_MAX_ROUNDS = 64
+
 
 PIPELINE_IO = ([PIPELINE_INPUT], list(PIPELINE_OUTPUTS))
 # Tiles a turn in a dynamic-tile graph (export_pipeline(tile_chunk=...)); see docs/export.md.
@@ -125,6 +131,8 @@ class ExportReport:
     dynamic_tiles: bool = False
     cc_loop: bool = False
     tile_chunk: int = 0
+    exporter: str = "torchscript"
+    opset: int = 16
 
     def _tiles(self) -> str:
         if not self.dynamic_tiles:
@@ -324,7 +332,8 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
     ops = graph_op_types(path)
     return ExportReport(os.fspath(path), path.stat().st_size, seconds, height, width, points, max_boxes, fp16,
                         sum(ops.values()), dict(sorted(ops.items())),
-                        dynamic_tiles=dynamic, cc_loop=bool(cc_loop and points > 0), tile_chunk=chunk)
+                        dynamic_tiles=dynamic, cc_loop=bool(cc_loop and points > 0), tile_chunk=chunk,
+                        exporter=exporter, opset=opset)
 
 
 __all__ = ["PipelineGraph", "export_pipeline", "weights_to_fp16", "ExportReport", "PIPELINE_IO"]

@@ -128,28 +128,6 @@ def sample_into_crops(full: torch.Tensor, rois: torch.Tensor, size: int, out: in
     return vals + fill
 
 
-def paste_from_crops(crop_maps: torch.Tensor, rois: torch.Tensor, size: int, image_hw: tuple[int, int],
-                     out_hw: tuple[int, int] | None = None) -> torch.Tensor:
-    """Inverse of :func:`sample_into_crops` for ``(K, 1, L, L)`` crop logits ->
-    ``(K, 1, H', W')`` logits in the original frame (``-inf``-like outside each ROI)."""
-    h, w = image_hw
-    oh, ow = out_hw or image_hw
-    k, _, low, _ = crop_maps.shape
-    s = crop_scale(rois, size)
-    ys = (torch.arange(oh, device=rois.device).float() + 0.5) * (h / oh)
-    xs = (torch.arange(ow, device=rois.device).float() + 0.5) * (w / ow)
-    # original -> crop model frame -> crop low-res normalised coords
-    mx = (xs[None] - rois[:, 0:1]) * s[:, None]
-    my = (ys[None] - rois[:, 1:2]) * s[:, None]
-    gx = 2 * mx / size - 1
-    gy = 2 * my / size - 1
-    grid = torch.stack([gx[:, None, :].expand(k, oh, ow), gy[:, :, None].expand(k, oh, ow)], dim=-1)
-    inside = ((xs[None] >= rois[:, 0:1]) & (xs[None] < rois[:, 2:3]))[:, None, :] & \
-             ((ys[None] >= rois[:, 1:2]) & (ys[None] < rois[:, 3:4]))[:, :, None]
-    vals = F.grid_sample(crop_maps, grid, mode="bilinear", padding_mode="border", align_corners=False)
-    return torch.where(inside[:, None], vals, torch.tensor(-20.0, device=rois.device))
-
-
 def _bilinear_taps(centres: torch.Tensor, length: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Bilinear taps (``align_corners=False``, border clamp) of sample positions ``centres`` given in
     source pixels (pixel ``j`` covers ``[j, j + 1)``): ``(lo, hi, frac)`` with ``lo, hi`` int64."""
@@ -165,7 +143,7 @@ def paste_crops_max(crop_maps: torch.Tensor, rois: torch.Tensor, size: int, imag
                     valid: torch.Tensor | None = None, fill: float = -20.0) -> torch.Tensor:
     """Paste ``(K, 1, L, L)`` crop logits into the original frame and take their maximum -> ``(H, W)``.
 
-    Equal to ``paste_from_crops(...).amax(0)[0]`` but O(H x W) per crop and
+    Equal to pasting each crop with a sampling grid and taking the maximum (tests/refine/graphs.py) but O(H x W) per crop and
     without a sampling grid: the crop frames are axis-aligned, so bilinear
     interpolation is separable into two 1-D gathers (rows, then columns).
     ``valid (K,)`` bool leaves out unused rows (fixed-K exported graphs).
@@ -197,4 +175,4 @@ def paste_crops_max(crop_maps: torch.Tensor, rois: torch.Tensor, size: int, imag
 
 
 __all__ = ["ENLARGE", "paste_crops_max", "enlarge_boxes", "crop_scale", "crop_images", "crop_valid_mask", "boxes_to_crop_frame",
-           "sample_into_crops", "paste_from_crops"]
+           "sample_into_crops"]

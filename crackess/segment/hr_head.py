@@ -51,21 +51,9 @@ def _cbr(cin: int, cout: int, dilation: int = 1) -> nn.Sequential:
                          nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
-def hr_head_forward(image_feats: torch.Tensor, early_feats: torch.Tensor, up_logits: torch.Tensor,
-                    fuse: nn.Sequential, out: nn.Conv2d) -> torch.Tensor:
-    """The head's tensor core: fuse the three inputs and predict the residual (used by :class:`HRMaskHead`).
-
-    ``fuse[0]``'s convolution reads the channel concatenation ``[image, early, up]``; it runs as
-    the sum of one convolution per part with the matching slice of its weight, which is the same
-    sum of products without writing the ``(B, 2 * width + 1, S, S)`` concatenation (at full crop
-    resolution that copy cost more than the convolution itself, in PyTorch and in ONNX Runtime).
-    """
-    return hr_head_forward_many(image_feats, early_feats, [up_logits], fuse, out)[0]
-
-
 def hr_head_forward_many(image_feats: torch.Tensor, early_feats: torch.Tensor, ups: list[torch.Tensor],
                          fuse: nn.Sequential, out: nn.Conv2d) -> list[torch.Tensor]:
-    """:func:`hr_head_forward` for several upsampled logits ``(B, 1, S, S)`` of the same crops.
+    """The head's forward pass for several upsampled logits ``(B, 1, S, S)`` of the same crops.
 
     The image and early-feature parts of the first convolution are the same for all of them, so
     they are computed once; only the one-channel logits part and the layers after it run per
@@ -265,4 +253,4 @@ class HRMaskHead(nn.Module):
                            hint="Expected a crackess hr_head.pt (crackess train segmenter --hr-head).")
 
 
-__all__ = ["HRMaskHead", "PointMapPrompt", "render_point_maps", "hr_head_forward", "hr_head_forward_many", "ARCH"]
+__all__ = ["HRMaskHead", "PointMapPrompt", "render_point_maps", "hr_head_forward_many", "ARCH"]

@@ -14,7 +14,7 @@ atomically; ``--resume`` continues from ``last.pt``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -99,7 +99,6 @@ class SegmenterTrainConfig:
         cmrm_round: also train on the crop refined by CMRM as the pipeline runs it.
         cache_passes: > 0 trains from the frozen encoder's outputs on this many augmentation
             passes, computed once (:mod:`~crackess.train.embedding_cache`; ``mode="decoder"``).
-        extra: free-form values recorded with the run.
     """
 
     data: Sequence[str] | Dataset
@@ -135,7 +134,6 @@ class SegmenterTrainConfig:
     markings: float = 0.0
     cmrm_round: bool = False
     cache_passes: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 class _Indexed(Dataset):

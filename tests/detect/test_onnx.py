@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from crackess.detect.postprocess import ONNX_INPUT_NAMES, ONNX_OUTPUT_NAMES, PostprocessExport, YOLOv8Postprocess
+from crackess.detect.postprocess import ONNX_INPUT_NAMES, ONNX_OUTPUT_NAMES, YOLOv8Postprocess
+
+from .graphs import PostprocessExport
 
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")

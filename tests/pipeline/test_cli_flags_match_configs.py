@@ -48,7 +48,7 @@ def test_pipeline_flags_have_the_configs_defaults_and_choices():
 
 
 # the config fields a command line cannot carry, and why
-TRAIN_WITHOUT_FLAG = {"extra": "a free-form dict for code callers", "data_root": "set by CRACKESS_DATA"}
+TRAIN_WITHOUT_FLAG = {"data_root": "set by CRACKESS_DATA"}
 
 
 def test_every_segmenter_training_setting_has_a_flag_with_its_default():

@@ -8,7 +8,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from crackess.export.cmrm_graph import CMRM_IO, CMRMPointsGraph
+from .graphs import CMRM_IO, CMRMPointsGraph
 from crackess.export.graphs import FORBIDDEN_OPS, export_onnx, graph_op_types
 from crackess.export.trt_ops import check_trt_compatible
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .graphs import paste_from_crops
 from crackess.refine.crops import (
     boxes_to_crop_frame,
     crop_images,
     crop_valid_mask,
     enlarge_boxes,
-    paste_from_crops,
     sample_into_crops,
 )
 

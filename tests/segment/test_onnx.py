@@ -8,15 +8,9 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from crackess.export.graphs import (
-    DECODER_IO,
-    ENCODER_IO,
-    FORBIDDEN_OPS,
-    SegmenterDecoderGraph,
-    SegmenterEncoderGraph,
-    export_onnx,
-    graph_op_types,
-)
+from crackess.export.graphs import FORBIDDEN_OPS, export_onnx, graph_op_types
+
+from .graphs import DECODER_IO, ENCODER_IO, SegmenterDecoderGraph, SegmenterEncoderGraph
 
 
 def _run(path, feeds):
