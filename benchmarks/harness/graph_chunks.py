@@ -1,6 +1,7 @@
-"""The ``graph_chunks`` rows of ``crackess bench speed``: the exported graph with its picked tiles in
-one batch (``tile_chunk=0``) against a few a turn in a Loop (``export_pipeline``'s default), same
-frame, same pipeline.
+"""Two exported graphs of one pipeline timed against each other, same frame: the ``graph_chunks``
+rows of ``crackess bench speed`` (its picked tiles in one batch, ``tile_chunk=0``, against a few a
+turn in a Loop, ``export_pipeline``'s default) and the ``graph_exporters`` rows (the TorchScript
+exporter's graph, the default, against ``torch.export``'s).
 
 Each graph runs in an :class:`~.ort_session.OrtWorker` of its own; the two take turns, one call each
 a round, the order flipping every round, so a slow spell of the host hits both. Each worker's peak
@@ -12,6 +13,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+import time
 
 import numpy as np
 
@@ -22,6 +24,40 @@ from .common import Timing
 from .system import make_pipeline
 
 
+def _pair(pipe, frame: np.ndarray, sides: dict[str, dict], repeats: int, warmup: int, threads: int) -> dict:
+    """Export ``pipe`` once per side (``export_pipeline`` keywords) and time the two graphs in turns."""
+    h, w = frame.shape[:2]
+    (a, kw_a), (b, kw_b) = sides.items()
+    folder = tempfile.mkdtemp(prefix="crackess-pair-")
+    try:
+        reps, export_s = {}, {}
+        for k, kw in sides.items():
+            t0 = time.perf_counter()
+            reps[k] = export_pipeline(pipe, os.path.join(folder, f"{k}.onnx"), h, w, **kw)
+            export_s[k] = time.perf_counter() - t0
+        with ort_session.OrtWorker(reps[a].path, frame, threads) as wa, \
+                ort_session.OrtWorker(reps[b].path, frame, threads) as wb:
+            workers = {a: wa, b: wb}
+            first = {k: [wk.call() for _ in range(warmup)] for k, wk in workers.items()}
+            samples: dict[str, list[float]] = {k: [] for k in workers}
+            for r in range(repeats):
+                for k in ((a, b) if r % 2 == 0 else (b, a)):
+                    samples[k].append(workers[k].call())
+            peaks = {k: wk.peak_mib() for k, wk in workers.items()}
+            masks = {k: wk.result()[0] for k, wk in workers.items()}
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    out: dict = {"frame_hw": [h, w], "protocol": "alternating, each graph in its own process"}
+    for k, rep in reps.items():
+        out[k] = {**Timing(samples[k], warmup).to_dict(), "first_calls_s": first[k], "peak_mib": peaks[k],
+                  "graph_mb": rep.bytes / 1e6, "graph_nodes": rep.nodes, "export_s": export_s[k],
+                  "tile_chunk": rep.tile_chunk}
+    u = (masks[a] | masks[b]).sum()
+    out["masks_equal"] = bool(np.array_equal(masks[a], masks[b]))
+    out["mask_iou"] = 1.0 if u == 0 else float((masks[a] & masks[b]).sum() / u)
+    return out
+
+
 def run(models, frame: np.ndarray, points: int, repeats: int, warmup: int, threads: int,
         chunk: int | None = None) -> dict | None:
     """``{"one_batch": {...}, "chunked": {...}, "chunked_over_one_batch_time": ..., ...}`` for ``frame``;
@@ -29,32 +65,24 @@ def run(models, frame: np.ndarray, points: int, repeats: int, warmup: int, threa
     pipe = make_pipeline(models, points, initial_mask=False)
     if pipe.core.seg_tile <= 0:
         return None
-    h, w = frame.shape[:2]
-    folder = tempfile.mkdtemp(prefix="crackess-chunks-")
-    try:
-        reps = {"one_batch": export_pipeline(pipe, os.path.join(folder, "one.onnx"), h, w, tile_chunk=0),
-                "chunked": export_pipeline(pipe, os.path.join(folder, "chunked.onnx"), h, w, tile_chunk=chunk)}
-        with ort_session.OrtWorker(reps["one_batch"].path, frame, threads) as one, \
-                ort_session.OrtWorker(reps["chunked"].path, frame, threads) as chunked:
-            workers = {"one_batch": one, "chunked": chunked}
-            first = {k: [wk.call() for _ in range(warmup)] for k, wk in workers.items()}
-            samples: dict[str, list[float]] = {k: [] for k in workers}
-            for r in range(repeats):
-                for k in (("one_batch", "chunked") if r % 2 == 0 else ("chunked", "one_batch")):
-                    samples[k].append(workers[k].call())
-            peaks = {k: wk.peak_mib() for k, wk in workers.items()}
-            masks = {k: wk.result()[0] for k, wk in workers.items()}
-    finally:
-        shutil.rmtree(folder, ignore_errors=True)
-    out: dict = {"frame_hw": [h, w], "points": points, "tile_chunk": reps["chunked"].tile_chunk,
-                 "protocol": "alternating, each graph in its own process"}
-    for k, rep in reps.items():
-        out[k] = {**Timing(samples[k], warmup).to_dict(), "first_calls_s": first[k], "peak_mib": peaks[k],
-                  "graph_mb": rep.bytes / 1e6}
+    out = _pair(pipe, frame, {"one_batch": {"tile_chunk": 0}, "chunked": {"tile_chunk": chunk}}, repeats, warmup,
+                threads)
+    out.update(points=points, tile_chunk=out["chunked"]["tile_chunk"])
     out["chunked_over_one_batch_time"] = out["chunked"]["median_s"] / out["one_batch"]["median_s"]
-    out["chunked_over_one_batch_peak"] = peaks["chunked"] / peaks["one_batch"]
-    out["masks_equal"] = bool(np.array_equal(masks["one_batch"], masks["chunked"]))
+    out["chunked_over_one_batch_peak"] = out["chunked"]["peak_mib"] / out["one_batch"]["peak_mib"]
     return out
 
 
-__all__ = ["run"]
+def exporters(models, frame: np.ndarray, points: int, repeats: int, warmup: int, threads: int) -> dict:
+    """The default graph (TorchScript exporter, tiles a few a turn) against the ``torch.export``
+    graph (``exporter="dynamo"``, whose tiles run in one batch: the chunk markers are TorchScript
+    symbolics), same pipeline and frame: time, file, nodes, export time, and the masks' IoU."""
+    pipe = make_pipeline(models, points, initial_mask=False)
+    out = _pair(pipe, frame, {"torchscript": {}, "dynamo": {"exporter": "dynamo"}}, repeats, warmup, threads)
+    out["points"] = points
+    out["dynamo_over_torchscript_time"] = out["dynamo"]["median_s"] / out["torchscript"]["median_s"]
+    out["dynamo_over_torchscript_file"] = out["dynamo"]["graph_mb"] / out["torchscript"]["graph_mb"]
+    return out
+
+
+__all__ = ["run", "exporters"]

@@ -129,7 +129,8 @@ def add_speed_arguments(p: argparse.ArgumentParser) -> None:
                    help="time crackess' own ViT-B even if the segment-anything package is installed")
     p.add_argument("--keep-graph", metavar="FILE", help="keep the exported graph here")
     p.add_argument("--skip", nargs="+", choices=["cmrm", "ort", "reference", "sam", "boxes", "survey", "memory",
-                                                "allocator", "ort_session", "graph_chunks", "graph_parts"])
+                                                "allocator", "ort_session", "graph_chunks", "graph_exporters",
+                                                "graph_parts"])
     p.add_argument("--device", default="cpu",
                    help="cpu, cuda or cuda:N: where the eager pipelines, the peers and the segmenters run; on a GPU "
                         "the CPU-memory rows are left out (default cpu)")

@@ -25,6 +25,10 @@
   batch (``tile_chunk=0``) against a few a turn in a Loop (the export default): time and each
   graph's peak memory, both graphs in worker processes taking turns (:mod:`.graph_chunks`);
   skipped with ``ort``;
+* ``graph_exporters``: the first of those frames' graph at the most points timed, written by the
+  TorchScript exporter (the default) and by ``torch.export`` (``--exporter dynamo``): time, file
+  size, nodes and export time, the two graphs in worker processes taking turns, and their masks'
+  IoU (:func:`.graph_chunks.exporters`); skipped with ``ort``;
 * ``graph_parts``: the detector, encoder, decoder and high-resolution head of the first of those
   frames, each exported alone and run by ONNX Runtime against the same module eager, on the
   batches that frame gives (:mod:`.graph_parts`): how the two runtimes' kernels compare on this
@@ -97,6 +101,8 @@ SURVEY_TARGETS: dict[str, Any] = {"fp32": {"0": 14.0, "4": 10.0}, "bf16": {"0": 
 # graph / eager at 0 and 4 points (at least), mask IoU (at least), 16 jittered boxes / 1 (at most),
 # peak RSS of a 2000 x 3500 frame in MB of 10**6 bytes (at most)
 GRAPH_TARGETS = {"0": 1.2, "4": 1.0, "mask_iou": 0.99}
+#: the torch.export graph against the TorchScript one (at most): ONNX Runtime time and file size
+EXPORTER_TARGETS = {"time": 1.1, "file": 1.1}
 JITTER_TARGET = 1.3
 RSS_TARGET_MB = 1500.0
 JITTER_BOXES = 16
@@ -432,6 +438,10 @@ def run(quick: bool = False, random_weights: bool = False, threads: int = 2, dat
             rows = [(name, graph_chunks.run(models, f, p, cfg["ort_repeats"], cfg["ort_warmup"], threads))
                     for name, f in _ort_frames(cfg, data_root, frame)]
             rep["graph_chunks"] = [{"frame": name, **r} for name, r in rows if r is not None]
+        if "graph_exporters" not in skip:
+            name, f = _ort_frames(cfg, data_root, frame)[0]
+            rep["graph_exporters"] = {"frame": name, **graph_chunks.exporters(
+                models, f, cfg["ort_points"][-1], cfg["ort_repeats"], cfg["ort_warmup"], threads)}
         if "graph_parts" not in skip:
             name, f = _ort_frames(cfg, data_root, frame)[0]
             rep["graph_parts"] = {"frame": name, **graph_parts.run(models, f, cfg["ort_repeats"], cfg["ort_warmup"],
@@ -489,6 +499,14 @@ def targets(rep: dict) -> list[dict]:
         hw = f"{o['frame_hw'][0]}x{o['frame_hw'][1]}"
         add(f"{hw} graph / eager, {o['points']} points", o["ratio"], GRAPH_TARGETS[str(o["points"])])
         add(f"{hw} graph mask IoU, {o['points']} points", o["mask_iou_ort_vs_eager"], GRAPH_TARGETS["mask_iou"])
+    ge = rep.get("graph_exporters")
+    if ge:
+        hw = f"{ge['frame_hw'][0]}x{ge['frame_hw'][1]}"
+        add(f"{hw} torch.export graph / TorchScript graph, time", ge["dynamo_over_torchscript_time"],
+            EXPORTER_TARGETS["time"], at_most=True)
+        add(f"{hw} torch.export graph / TorchScript graph, file", ge["dynamo_over_torchscript_file"],
+            EXPORTER_TARGETS["file"], at_most=True)
+        add(f"{hw} torch.export graph mask IoU against TorchScript's", ge["mask_iou"], GRAPH_TARGETS["mask_iou"])
     if "boxes" in rep and "jittered" in rep["boxes"]:
         j = rep["boxes"]["jittered"]
         add(f"{j['boxes']} jittered boxes / 1 box", j["ratio"], JITTER_TARGET, at_most=True)
@@ -566,6 +584,15 @@ def _ratio_rows(rep: dict) -> list[list[str]]:
                      f"{c['median_s']:.2f} vs {o['median_s']:.2f} s, {c['peak_mib']:.0f} vs {o['peak_mib']:.0f} MiB, "
                      f"{c['graph_mb']:.0f} vs {o['graph_mb']:.0f} MB file; masks "
                      f"{'identical' if g['masks_equal'] else 'DIFFERENT'}; workers in turns"])
+    ge = rep.get("graph_exporters")
+    if ge:
+        t, d = ge["torchscript"], ge["dynamo"]
+        rows.append([f"graph {ge['frame_hw'][0]}x{ge['frame_hw'][1]}, {ge['points']} points: torch.export's over the "
+                     "TorchScript exporter's, time / file", f"{ge['dynamo_over_torchscript_time']:.2f} / "
+                     f"{ge['dynamo_over_torchscript_file']:.2f}",
+                     f"{d['median_s']:.2f} vs {t['median_s']:.2f} s, {d['graph_mb']:.1f} vs {t['graph_mb']:.1f} MB, "
+                     f"{d['graph_nodes']} vs {t['graph_nodes']} nodes, export {d['export_s']:.0f} vs {t['export_s']:.0f} s, "
+                     f"tiles one batch vs {t['tile_chunk']} a turn; mask IoU {ge['mask_iou']:.4f}; workers in turns"])
     if "graph_parts" in rep:
         gp = rep["graph_parts"]
         parts = ", ".join(f"{k} {v['eager_over_ort']:.2f}x ({v['eager']['median_s']:.3f} vs {v['ort']['median_s']:.3f} s, "

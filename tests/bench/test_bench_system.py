@@ -114,6 +114,7 @@ SPEED_FAMILIES = {
     "segmenter_over_sam_vit_b": "EdgeSAM over SAM ViT-B", "survey": "survey frame", "boxes": "pipeline time by box count",
     "allocator": "survey frame", "allocator_stitched": "stitched frame", "graph_chunks": "graph ",
     "graph_parts": "the graph's parts alone", "ort_session": "graph ", "memory": "peak RSS",
+    "graph_exporters": "graph ",
 }
 RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results"
 
@@ -144,15 +145,17 @@ def test_speed_quick_runs_every_row_with_the_canned_reports_schema(tmp_path, dat
     """One smoke run of every row (random weights, tiny frames): it finishes, writes its report and
     plot, and the report has the shape of the committed ones, which the renderer reads."""
     out = tmp_path / "speed.json"
-    # the memory row has a test of its own (a fresh process of a large frame), the reference row is one call
-    skip = {"memory", "reference"}
+    # the memory row has a test of its own (a fresh process of a large frame), the reference row is one
+    # call, and the exporters row shares graph_chunks' protocol (its torch.export graph is tests/export's)
+    skip = {"memory", "reference", "graph_exporters"}
     assert main(["bench", "speed", "--quick", "--random-weights", "--threads", "1", "--skip", *sorted(skip),
                  "--data-root", str(data_dir), "--json", str(out)]) == 0
     rep = _report(out)
     assert rep["device"] == "cpu" and rep["skipped"] == {} and rep["ort_providers"] == ["CPUExecutionProvider"]
-    assert "memory" not in rep and "tensor_cmrm_over_reference" not in rep and "cmrm_engine_over_reference" not in rep
+    left_out = {"memory", "tensor_cmrm_over_reference", "cmrm_engine_over_reference", "graph_exporters"}
+    assert not left_out & set(rep)
     canned = [json.loads((RESULTS / f"{n}.json").read_text()) for n in ("speed", "speed_graph")]
-    for key in set(SPEED_FAMILIES) - {"memory", "tensor_cmrm_over_reference", "cmrm_engine_over_reference"}:
+    for key in set(SPEED_FAMILIES) - left_out:
         assert rep.get(key), key                       # every family ran, with at least the canned fields
         have = [c[key] for c in canned if key in c]
         assert have, f"no committed report holds {key}"

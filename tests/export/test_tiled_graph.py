@@ -61,6 +61,20 @@ def other_chunks(tiled, tmp_path_factory):
         return {0: export_pipeline(pipe, folder / "c0.onnx", H, W, tile_chunk=0)}
 
 
+@pytest.fixture(scope="module")
+def dynamo_graphs(tiled, tmp_path_factory):
+    """The pipeline at 0 points through ``torch.export`` (``exporter="dynamo"``) and through the
+    TorchScript exporter. CMRM's sub-graph through ``torch.export`` is tests/refine's: the
+    exporter takes about a minute more for the 4-point chain, which ``crackess bench speed``
+    (its ``graph_exporters`` row) exports and compares whole."""
+    pytest.importorskip("onnxscript", reason="the dynamo exporter's dependency (the 'dynamo' extra)")
+    pipe = tiled[0].with_config(points=0)
+    folder = tmp_path_factory.mktemp("dynamo")
+    with single_thread():
+        return pipe, {e: export_pipeline(pipe, folder / f"{e}.onnx", H, W, exporter=e)
+                      for e in ("dynamo", "torchscript")}
+
+
 def _frames(img):
     blank = np.full((H, W, 3), 128, np.uint8)
     corner = blank.copy()
@@ -228,3 +242,32 @@ def test_fp16_weights_reach_the_tile_loop_body(tiled, tmp_path):
     a = OrtPipeline(p16).run_raw(img)["mask"][0, 0] > 0.5
     b = OrtPipeline(path).run_raw(img)["mask"][0, 0] > 0.5
     assert b.sum() > 0 and (a & b).sum() / (a | b).sum() >= 0.9
+
+
+def test_the_dynamo_graph_matches_eager_and_keeps_the_checks_and_the_size(tiled, dynamo_graphs):
+    """``torch.export``'s graph: the eager pipeline's mask, boxes and mask scores on the real image
+    and on a blank frame; ``onnx.checker`` passed at export and the TensorRT op check passes; its
+    per-node notes (Python stack traces with this machine's paths) are dropped; and its file is
+    within 1.1x of the TorchScript graph of the same pipeline."""
+    import onnx
+
+    from crackess.export.trt_ops import check_trt_compatible
+
+    img = tiled[1]
+    pipe, reps = dynamo_graphs
+    dyn = reps["dynamo"]
+    assert dyn.exporter == "dynamo" and dyn.opset >= 18 and dyn.tile_chunk == 0 and dyn.dynamic_tiles
+    assert check_trt_compatible(dyn.path) == []
+    ort = OrtPipeline(dyn.path)
+    for frame in (img, np.zeros_like(img)):
+        prob, boxes, segd = _eager_probability(pipe, frame)
+        raw = ort.run_raw(frame)
+        n = int(raw["num_boxes"][0])
+        assert n == len(boxes) and (n == 0 or np.abs(raw["boxes"][:n] - boxes).max() < 1e-2)
+        assert np.abs(raw["mask"][0, 0] - prob).max() < 1e-3
+        if n:
+            np.testing.assert_allclose(raw["mask_scores"][:n], segd.mask_scores.numpy(), atol=1e-4)
+    assert n == 0 and len(boxes) == 0
+    notes = [p.key for g in _graphs(onnx.load(dyn.path).graph) for n in g.node for p in n.metadata_props]
+    assert notes == []
+    assert dyn.bytes <= 1.1 * reps["torchscript"].bytes, (dyn.bytes, reps["torchscript"].bytes)
