@@ -56,7 +56,7 @@ def _strip_node_metadata(model) -> None:
     """Drop the dynamo exporter's per-node notes (the FX node, module path, name scopes and Python
     stack trace of every node): they made a tenth of the file, and the stack traces hold the
     exporting machine's source paths. ONNX Runtime and TensorRT read none of them."""
-    import onnx_ir as ir
+    import onnx_ir as ir  # optional: onnxscript's dependency, the dynamo extra
 
     for node in ir.traversal.RecursiveGraphIterator(model.graph):
         node.metadata_props.clear()

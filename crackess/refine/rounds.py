@@ -195,7 +195,8 @@ def loop_rounds(one_round: Any, lab: torch.Tensor, bg: torch.Tensor, *extra: Any
     from torch._higher_order_ops.while_loop import while_loop  # a private module: loaded only by graphs that need it
 
     *maps, max_rounds = extra
-    limit = float(max_rounds)
+    # an int, not a float: torch 2.16 refuses a float captured by a loop body (a SymFloat input)
+    limit = int(max_rounds)
     # a map without foreground is labelled already
     active = (bg.amin(2).amin(1) < 0.5).any()
 

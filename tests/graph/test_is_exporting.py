@@ -22,7 +22,8 @@ def test_eager_calls_are_not_exporting():
 
 def test_jit_trace_onnx_export_and_torch_export_all_count():
     x = torch.zeros(2)
-    assert torch.jit.trace(_Probe(), x)(x).tolist() == [1.0, 1.0]
+    if hasattr(torch.jit, "trace"):           # torch 2.16 removed torch.jit.trace (its ONNX exporter still traces)
+        assert torch.jit.trace(_Probe(), x)(x).tolist() == [1.0, 1.0]
     buf = io.BytesIO()
     torch.onnx.export(_Probe(), (x,), buf, dynamo=False)
     ops = [n.op_type for n in onnx.load_from_string(buf.getvalue()).graph.node]
