@@ -119,7 +119,27 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 
 # the names atomic_write_bytes gives its temporary files: ".<name>.", mkstemp's 8 random
 # characters, _TEMP_SUFFIX
-_TEMP_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}" + re.escape(_TEMP_SUFFIX) + "$")
+_TEMP_NAME = re.compile(r"^\.(.+)\.[A-Za-z0-9_]{8}" + re.escape(_TEMP_SUFFIX) + "$")
+#: the bytes a temporary file's name adds to its target's: "." before, "." + 8 random + ".tmp" after
+TEMP_NAME_EXTRA = 1 + 1 + 8 + len(_TEMP_SUFFIX)
+
+
+def temp_target(name: str) -> str | None:
+    """The file name whose temporary file (:func:`atomic_write_bytes`, :func:`temp_path`) is
+    called ``name``, or None when ``name`` is not such a temporary file."""
+    m = _TEMP_NAME.match(name)
+    return m.group(1) if m else None
+
+
+def temp_path(path: str | os.PathLike) -> Path:
+    """A new, empty temporary file beside ``path``, named by the same rule as
+    :func:`atomic_write_bytes`' (so :func:`remove_stale_temps` finds it after a crash), for
+    writers that need a path rather than bytes; move it over ``path`` with ``os.replace``."""
+    p = _as_path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=_TEMP_SUFFIX, dir=p.parent)
+    os.close(fd)
+    os.chmod(tmp, 0o666 & ~_umask())        # what a plain open() would give, as atomic_write_bytes does
+    return Path(tmp)
 
 
 def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
@@ -160,4 +180,5 @@ def _umask() -> int:
     return mask
 
 
-__all__ = ["atomic_write_bytes", "ensure_writable_dir", "remove_stale_temps", "loads_strict"]
+__all__ = ["atomic_write_bytes", "ensure_writable_dir", "remove_stale_temps", "loads_strict", "temp_path",
+           "temp_target", "TEMP_NAME_EXTRA"]

@@ -1,5 +1,6 @@
 """Concepts that exist once: the crack record, the box IoU, the CMRM variant check, the file checks,
-CMRM's input checks and each step of its algorithm."""
+CMRM's input checks and each step of its algorithm, the export switch, the image-suffix list and
+the temporary-file rule."""
 
 from __future__ import annotations
 
@@ -85,3 +86,38 @@ def test_each_cmrm_step_has_one_home():
                        ("def one_round", "refine/rounds.py"), ("cv2.MORPH_ELLIPSE", "refine/erosion.py")]:
         holders = sorted(name for name, src in srcs.items() if text in src and name.startswith("refine/"))
         assert holders == [home], (text, holders)
+
+
+def test_the_export_switch_is_asked_in_one_place():
+    """Only :mod:`crackess.graph` asks torch whether a call is being recorded, and compiles
+    TorchScript; everything else asks ``is_exporting()`` / ``is_dynamo_tracing()``."""
+    asks = ("jit.is_tracing(", "onnx.is_in_onnx_export(", "compiler.is_compiling(", "jit.CompilationUnit(",
+            "jit.is_scripting(")
+    holders = sorted({name for name, src in _sources().items() for a in asks if a in src})
+    assert all(name.startswith("graph/") for name in holders), holders
+
+
+def test_one_image_suffix_list():
+    holders = [name for name, src in _sources().items() if '".webp"' in src]
+    assert holders == ["data/datasets.py"], holders
+    from crackess.data.datasets import IMAGE_EXTENSIONS
+    from crackess.inspect.folder import IMAGE_SUFFIXES
+
+    assert IMAGE_SUFFIXES is IMAGE_EXTENSIONS
+
+
+def test_one_temporary_file_rule(tmp_path):
+    """Every temporary file crackess writes is named by ``_files`` and recognised by it: a crashed
+    export's file and a crashed result's file are both found by the same rule."""
+    import re
+
+    from crackess._files import atomic_write_bytes, remove_stale_temps, temp_path, temp_target
+
+    code = {name: "\n".join(line for line in src.splitlines() if not line.lstrip().startswith("#"))
+            for name, src in _sources().items()}
+    holders = sorted(name for name, src in code.items() if re.search(r"""\.tmp["']""", src) or "mkstemp(" in src)
+    assert holders == ["_files.py", "inspect/folder.py"], holders      # folder.py: its write probe
+    t = temp_path(tmp_path / "graph.onnx")
+    assert t.exists() and temp_target(t.name) == "graph.onnx" and temp_target("graph.onnx") is None
+    atomic_write_bytes(tmp_path / "a.json", b"{}")
+    assert remove_stale_temps(tmp_path) == [t] and (tmp_path / "a.json").exists()

@@ -49,6 +49,7 @@ import torch
 from onnx import helper, numpy_helper
 from torch import nn
 
+from .._files import temp_path
 from .._files import ensure_writable_dir
 from ..errors import ExportError, InputError
 from ..pipeline.chain import Pipeline
@@ -299,7 +300,7 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
     chunk = (TILE_CHUNK if tile_chunk is None else tile_chunk) if (dynamic and exporter == "torchscript") else 0
     graph = PipelineGraph(pipe, height, width, core=core).eval()
     example = torch.full((1, 3, height, width), 114.0)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = temp_path(path)
     t0 = time.perf_counter()
     try:
         with _export_mode(pipe, upsample, bool(cc_loop)), chunked_region(chunk > 0), torch.no_grad():

@@ -8,6 +8,9 @@ keep every tile, take the loop that ONNX can express) asks :func:`is_exporting`,
 
 from __future__ import annotations
 
+import warnings
+from typing import Any
+
 import torch
 
 
@@ -31,4 +34,19 @@ def is_dynamo_tracing() -> bool:
     return bool(torch.compiler.is_compiling())
 
 
-__all__ = ["is_exporting", "is_dynamo_tracing"]
+def torchscript_unit(source: str) -> Any:
+    """``torch.jit.CompilationUnit(source)``: the TorchScript functions that the TorchScript ONNX
+    exporter records as ONNX ``Loop`` s (CMRM's labelling rounds and erosion rows), compiled only
+    when such an export first needs them.
+
+    From torch 2.16 compiling them warns that ``torch.jit.script`` is deprecated, once per unit, in
+    the middle of an export: that notice is held back here, because the exporter itself already
+    tells the user that the TorchScript exporter is deprecated (its own DeprecationWarning, which
+    reaches them), and ``export_pipeline(..., exporter="dynamo")`` is the path without TorchScript.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"`torch\.jit\.script` is deprecated", category=FutureWarning)
+        return torch.jit.CompilationUnit(source)
+
+
+__all__ = ["is_exporting", "is_dynamo_tracing", "torchscript_unit"]

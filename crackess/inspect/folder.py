@@ -46,6 +46,8 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
+from .._files import temp_target
+from ..data.datasets import IMAGE_EXTENSIONS
 from ..data.io import read_image
 from ..errors import CrackessError, DataError, OutputError
 from ..metrics.distress import DistressRules
@@ -57,7 +59,8 @@ from .summary import write_summary
 from .runfile import (RESULT_ENTRIES, RUN_FILE, RUN_MARKERS, VOLATILE_SETTINGS, RunLock, _lock_output,
                       is_run_folder, run_differences, start_run)
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+#: the image files a folder run reads: the data stage's list
+IMAGE_SUFFIXES = IMAGE_EXTENSIONS
 # Write errors that belong to one file's name, not to the folder or the disk: that frame fails,
 # the run goes on (every other error stops it: nothing later could be written either).
 _NAME_ERRNOS = frozenset({errno.ENAMETOOLONG, errno.EILSEQ, errno.EINVAL})
@@ -178,11 +181,8 @@ def _remove_stale_temps(folder: Path, names: set[str]) -> int:
     if not folder.is_dir():
         return 0
     for p in folder.iterdir():
-        nm = p.name
-        if not (nm.startswith(".") and nm.endswith(".tmp")):
-            continue
-        target = nm[1:-4].rsplit(".", 1)[0]
-        if target in names:
+        target = temp_target(p.name)
+        if target is not None and target in names:
             try:
                 p.unlink()
                 n += 1

@@ -21,6 +21,7 @@ import hashlib
 import os
 from pathlib import Path
 
+from .._files import TEMP_NAME_EXTRA
 from ..errors import DataError
 
 #: The longest file name (bytes) of the file systems crackess writes to: ext4, XFS, Btrfs, ZFS,
@@ -29,9 +30,8 @@ NAME_MAX = 255
 #: The longest ending a result file gets, and what ``atomic_write_bytes`` adds for its temporary
 #: file (``.`` before; ``.``, 8 random characters and ``.tmp`` after).
 _LONGEST_END = "_overlay.png"
-_TEMP_EXTRA = 1 + 1 + 8 + 4
 #: The longest result stem, in bytes: its longest file's temporary name is then NAME_MAX.
-STEM_MAX = NAME_MAX - len(_LONGEST_END.encode()) - _TEMP_EXTRA
+STEM_MAX = NAME_MAX - len(_LONGEST_END.encode()) - TEMP_NAME_EXTRA
 # Marks a shortened stem. An escaped key never holds it: each of its "%" starts "%25" or "%2F".
 _SHORTENED = "%#"
 _DIGEST_CHARS = 20          # 80 bits of SHA-256: no two keys of any folder meet

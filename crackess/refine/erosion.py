@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from ..errors import InputError
 from ._scan import FAR, as_bool, nearest_background, positions, shift_fill
 from .rounds import rounds_unrolled
-from ..graph import is_dynamo_tracing, is_exporting
+from ..graph import is_dynamo_tracing, is_exporting, torchscript_unit
 
 KERNEL_SIZES = tuple(range(3, 32, 2))  # the 15 odd sizes 3..31 (Eq. 6 with n = 15)
 
@@ -153,7 +153,7 @@ def _rows_loop():
     ``1 .. reach``, ``reach`` the largest half-size of the batch's kernels: ``rad`` is the
     ``(B, H, W)`` radius map, ``out`` the centre row's result, ``thr`` the ``(B, 2 c + 1)``
     thresholds. Exported graphs only (a data-dependent trip count becomes one ONNX ``Loop``)."""
-    return torch.jit.CompilationUnit(_ROWS_SOURCE).erode_rows
+    return torchscript_unit(_ROWS_SOURCE).erode_rows
 
 
 def _rows_while_loop(rad: torch.Tensor, out: torch.Tensor, thr: torch.Tensor, reach: torch.Tensor,

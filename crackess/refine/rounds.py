@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from ..graph import is_dynamo_tracing
+from ..graph import is_dynamo_tracing, torchscript_unit
 from ._scan import EXACT_FLOAT, pow2_above
 
 _UNROLLED_ROUNDS: contextvars.ContextVar[bool] = contextvars.ContextVar("crackess_unrolled_cc_rounds", default=False)
@@ -181,7 +181,7 @@ def label_rounds(h: int, w: int, offsets: bool) -> tuple[Any, Any]:
 
 @lru_cache(maxsize=None)
 def _scripted(round_src: str) -> Any:
-    return torch.jit.CompilationUnit(round_src + "\n".join(_LOOP_SOURCE) + "\n").rounds
+    return torchscript_unit(round_src + "\n".join(_LOOP_SOURCE) + "\n").rounds
 
 
 def loop_rounds(one_round: Any, lab: torch.Tensor, bg: torch.Tensor, *extra: Any) -> torch.Tensor:
