@@ -72,11 +72,11 @@ $PY -m crackess train segmenter --data crack500_448:train uav_crack_kaggle:train
     --mode full --img-size 256 --native-crops --point-rounds 3 --point-prompts 4 --hr-head \
     --epochs 5 --batch-size 4 --lr 2e-4 --no-progress
 
-# 4. Kernel head: Huber targets from a kernel sweep and the end-to-end mixture relaxation, compared on
-#    val crops; the better one is shipped.
-$PY -m crackess train kernel-head --segmenter $RUNS/segpts/best.pt --data uav_crack_kaggle:train \
-    crack500_448:train --val uav_crack_kaggle:val --out $RUNS/kh --mode both --relaxation mixture --points 4 \
-    --max-images 30 --max-val-images 15 --epochs 6 --no-progress
+# 4. Kernel head on the segmenter of step 3b: Huber targets from a sweep of the 15 kernels (the shipped head;
+#    about 3 min on one thread). `--mode soft` trains the end-to-end mixture relaxation instead (24 min).
+$PY -m crackess train kernel-head --segmenter $RUNS/seg_pm/best.pt --data crack500_448:train deepcrack:train \
+    paveseg_preview:train uav_crack_kaggle:train crackforest_cfd --val crack500_448:val --out $RUNS/kh \
+    --mode huber --points 4 --max-images 400 --max-val-images 40 --epochs 15 --no-progress
 
 # 5. Package: fp16, no optimizer state, bilinear fusion upsampling (what the exported graph uses), the
 #    detector's confidence threshold and sliced-detection tile (448 px: the scale of its training images at
