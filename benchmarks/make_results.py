@@ -74,6 +74,7 @@ def main(argv=None) -> int:
         lines += _section("Oracle points (does the decoder listen to points?)", orc, oracle.tables(orc))
     # the full run, and (when recorded) a run of the graph rows alone, e.g. on a second machine
     for name, title in (("speed", "Speed ratios"), ("speed_graph", "Speed ratios: the exported graph rows alone"),
+                        ("speed_exporters", "Speed ratios: the TorchScript and torch.export graphs"),
                         ("speed_cuda", "Speed ratios on a GPU (`crackess bench speed --device cuda`)")):
         sp = _load(folder, name)
         if sp:

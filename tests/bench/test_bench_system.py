@@ -154,7 +154,7 @@ def test_speed_quick_runs_every_row_with_the_canned_reports_schema(tmp_path, dat
     assert rep["device"] == "cpu" and rep["skipped"] == {} and rep["ort_providers"] == ["CPUExecutionProvider"]
     left_out = {"memory", "tensor_cmrm_over_reference", "cmrm_engine_over_reference", "graph_exporters"}
     assert not left_out & set(rep)
-    canned = [json.loads((RESULTS / f"{n}.json").read_text()) for n in ("speed", "speed_graph")]
+    canned = [json.loads((RESULTS / f"{n}.json").read_text()) for n in ("speed", "speed_graph", "speed_exporters")]
     for key in set(SPEED_FAMILIES) - left_out:
         assert rep.get(key), key                       # every family ran, with at least the canned fields
         have = [c[key] for c in canned if key in c]
