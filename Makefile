@@ -33,13 +33,17 @@ $(LATEST_STAMP): pyproject.toml
 .PHONY: install test test-fast test-newest-torch demo docs-images test-latest lock clean device-pack device-clean
 install: $(STAMP)
 
+# two pytest workers (pytest-xdist), each test file on one of them so that a file's exported graphs and
+# pipelines are built once: the suite runs in about 5.5 min on a 2-core machine, 7.5 min in one process
+PYTEST_PAR := -n 2 --dist loadfile
+
 test: $(STAMP)
 	$(PY) -m mypy
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(PYTEST_PAR)
 
 # the suite without the tests marked slow (exports, full frames, training steps): for the edit-test loop
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q $(PYTEST_PAR) -m "not slow"
 
 demo: $(STAMP)
 	$(PY) -m crackess segment examples/uav_crack.jpg --out out/demo --points 4
@@ -63,7 +67,7 @@ test-latest:
 	rm -rf $(LATEST_VENV)
 	$(MAKE) $(LATEST_STAMP)
 	$(LATEST_PY) -m mypy
-	$(LATEST_PY) -m pytest -q
+	$(LATEST_PY) -m pytest -q $(PYTEST_PAR)
 
 # the suite on the newest torch the index serves, which is what a plain `pip install crackess` gets: the
 # CUDA build, about 6 GB installed, runs on a CPU. Its own venv and its own constraint (a pip configuration
@@ -79,7 +83,7 @@ test-newest-torch:
 	    -e '.[dev,bench]'
 	$(NEWEST_VENV)/bin/python -c "import torch; print('torch', torch.__version__)"
 	$(NEWEST_VENV)/bin/python -m mypy
-	$(NEWEST_VENV)/bin/python -m pytest -q
+	$(NEWEST_VENV)/bin/python -m pytest -q $(PYTEST_PAR)
 
 # adopt what test-latest installed as the new lock (run after a green `make test-latest`)
 lock: $(LATEST_STAMP)
