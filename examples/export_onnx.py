@@ -2,10 +2,10 @@
 
     python examples/export_onnx.py [image.jpg] [out.onnx]
 
-Two graphs of the same pipeline: the picked tiles up to 16 at a time in a Loop (``export_pipeline``'s
-default, for ONNX Runtime: its memory follows the chunk) and in one batch (``tile_chunk=0``, the
-form TensorRT's op check accepts with CMRM's loops). Each export takes a few seconds to a minute
-(docs/export.md).
+Two graphs of the same pipeline: the default (``torch.export``, the picked tiles in one batch: the
+form TensorRT's op check accepts with CMRM's loops; about a minute) and the picked tiles 16 at a time
+in a Loop (``tile_chunk=16``, the TorchScript exporter's, for ONNX Runtime on a CPU: its memory
+follows the chunk; a few seconds). docs/export.md compares them.
 """
 
 import os
@@ -24,8 +24,8 @@ h, w = image.shape[:2]
 pipe = crackess.Pipeline.from_pretrained(points=4)
 eager = pipe(image)
 
-for chunk in (None, 0):            # None: the default, crackess.export.pipeline_graph.TILE_CHUNK
-    path = out if chunk is None else out.replace(".onnx", ".one_batch.onnx")
+for chunk in (None, 16):           # None: the default (one batch, torch.export)
+    path = out if chunk is None else out.replace(".onnx", ".chunked.onnx")
     report = export_pipeline(pipe, path, h, w, tile_chunk=chunk)
     print(report.summary())
     problems = check_trt_compatible(report.path)

@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from crackess.export import export_pipeline
+from crackess.export.pipeline_graph import TILE_CHUNK
 
 from . import ort_session
 from .common import Timing
@@ -65,8 +66,9 @@ def run(models, frame: np.ndarray, points: int, repeats: int, warmup: int, threa
     pipe = make_pipeline(models, points, initial_mask=False)
     if pipe.core.seg_tile <= 0:
         return None
-    out = _pair(pipe, frame, {"one_batch": {"tile_chunk": 0}, "chunked": {"tile_chunk": chunk}}, repeats, warmup,
-                threads)
+    sides = {"one_batch": {"tile_chunk": 0, "exporter": "torchscript"},
+             "chunked": {"tile_chunk": chunk or TILE_CHUNK, "exporter": "torchscript"}}
+    out = _pair(pipe, frame, sides, repeats, warmup, threads)
     out.update(points=points, tile_chunk=out["chunked"]["tile_chunk"])
     out["chunked_over_one_batch_time"] = out["chunked"]["median_s"] / out["one_batch"]["median_s"]
     out["chunked_over_one_batch_peak"] = out["chunked"]["peak_mib"] / out["one_batch"]["peak_mib"]
@@ -78,7 +80,8 @@ def exporters(models, frame: np.ndarray, points: int, repeats: int, warmup: int,
     graph (``exporter="dynamo"``, whose tiles run in one batch: the chunk markers are TorchScript
     symbolics), same pipeline and frame: time, file, nodes, export time, and the masks' IoU."""
     pipe = make_pipeline(models, points, initial_mask=False)
-    out = _pair(pipe, frame, {"torchscript": {}, "dynamo": {"exporter": "dynamo"}}, repeats, warmup, threads)
+    out = _pair(pipe, frame, {"torchscript": {"exporter": "torchscript", "tile_chunk": TILE_CHUNK},
+                              "dynamo": {"exporter": "dynamo"}}, repeats, warmup, threads)
     out["points"] = points
     out["dynamo_over_torchscript_time"] = out["dynamo"]["median_s"] / out["torchscript"]["median_s"]
     out["dynamo_over_torchscript_file"] = out["dynamo"]["graph_mb"] / out["torchscript"]["graph_mb"]

@@ -21,12 +21,13 @@
   calls);
 * ``memory``: peak resident memory of one stitched 2000 x 3500 frame end to end, 4 points,
   in a fresh process (:mod:`.memory`);
-* ``graph_chunks``: the same frames' graphs at the most points timed, with the picked tiles in one
-  batch (``tile_chunk=0``) against a few a turn in a Loop (the export default): time and each
+* ``graph_chunks``: the same frames' graphs at the most points timed (TorchScript exporter), with the
+  picked tiles in one batch (``tile_chunk=0``) against 16 a turn in a Loop: time and each
   graph's peak memory, both graphs in worker processes taking turns (:mod:`.graph_chunks`);
   skipped with ``ort``;
 * ``graph_exporters``: the first of those frames' graph at the most points timed, written by the
-  TorchScript exporter (the default) and by ``torch.export`` (``--exporter dynamo``): time, file
+  TorchScript exporter with its tile loop (16 a turn; the default until this release) and by
+  ``torch.export`` (the default): time, file
   size, nodes and export time, the two graphs in worker processes taking turns, and their masks'
   IoU (:func:`.graph_chunks.exporters`); skipped with ``ort``;
 * ``graph_parts``: the detector, encoder, decoder and high-resolution head of the first of those

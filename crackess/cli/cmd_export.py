@@ -31,13 +31,14 @@ def register(sub) -> None:
                         "compare every erosion kernel row, instead of two Loops (for runtimes whose Loop support "
                         "you have not checked)")
     o.add_argument("--tile-chunk", type=int, default=0, metavar="N",
-                   help="segment the picked tiles N at a time in an ONNX Loop (for ONNX Runtime: memory "
-                        "follows N, not the number of tiles; export_pipeline's default is 16). The tile loop then "
-                        "holds CMRM's loops, which the TensorRT op check refuses, so the default 0 runs the tiles "
-                        "as one batch")
-    o.add_argument("--exporter", default="torchscript", choices=["torchscript", "dynamo"],
-                   help="torchscript: torch.onnx.export(dynamo=False), the default; dynamo: through torch.export, "
-                        "CMRM's loops as torch while_loop operators (needs onnxscript; docs/export.md compares them)")
+                   help="segment the picked tiles N at a time in an ONNX Loop (for ONNX Runtime on a CPU: memory "
+                        "follows N, not the number of tiles; 16 works well). It needs the TorchScript exporter, "
+                        "and the tile loop then holds CMRM's loops, which the TensorRT op check refuses, so the "
+                        "default 0 runs the tiles as one batch")
+    o.add_argument("--exporter", choices=["dynamo", "torchscript"],
+                   help="dynamo: through torch.export, CMRM's loops as torch while_loop operators (the default "
+                        "without --tile-chunk); torchscript: torch.onnx.export(dynamo=False), deprecated from torch "
+                        "2.16 (the default with --tile-chunk). docs/export.md compares them")
     add_pipeline_args(o)
     o.set_defaults(func=run_onnx)
     c = kinds.add_parser("check", help="list what would stop TensorRT 8.6 / 10.x from building a graph")

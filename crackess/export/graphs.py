@@ -41,8 +41,8 @@ def export_onnx(module: nn.Module, args: tuple, path: str | os.PathLike, input_n
         try:
             import onnxscript  # noqa: F401 - the dynamo exporter's dependency, named in the error
         except ImportError:
-            raise ExportError("the dynamo exporter needs the onnxscript package (pip install "
-                              "'crackess[dynamo]'); the default TorchScript exporter does not") from None
+            raise ExportError("the dynamo exporter needs the onnxscript package, a dependency of crackess "
+                              "(pip install onnxscript), or pass exporter='torchscript'") from None
         program = torch.onnx.export(module, args, dynamo=True, opset_version=opset, input_names=list(input_names),
                                     output_names=list(output_names), verbose=False)
         if program is None:  # pragma: no cover - dynamo=True always returns a program
@@ -56,7 +56,7 @@ def _strip_node_metadata(model) -> None:
     """Drop the dynamo exporter's per-node notes (the FX node, module path, name scopes and Python
     stack trace of every node): they made a tenth of the file, and the stack traces hold the
     exporting machine's source paths. ONNX Runtime and TensorRT read none of them."""
-    import onnx_ir as ir  # optional: onnxscript's dependency, the dynamo extra
+    import onnx_ir as ir  # onnxscript's dependency: loaded by dynamo exports only
 
     for node in ir.traversal.RecursiveGraphIterator(model.graph):
         node.metadata_props.clear()

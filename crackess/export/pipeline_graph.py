@@ -70,11 +70,12 @@ EXPORT_CC_MAX_ROUNDS = 64
 
 
 PIPELINE_IO = ([PIPELINE_INPUT], list(PIPELINE_OUTPUTS))
-# Tiles a turn in a dynamic-tile graph (export_pipeline(tile_chunk=...)); see docs/export.md.
+#: Tiles a turn that bounds a dynamic-tile graph's memory well on ONNX Runtime (``tile_chunk=``;
+#: the TorchScript exporter's), docs/export.md.
 TILE_CHUNK = 16
-#: The two exporters: TorchScript's (``torch.onnx.export(dynamo=False)``, the default) and
-#: ``torch.export``'s (``dynamo=True``; needs the ``onnxscript`` package), ``docs/export.md``.
-EXPORTERS = ("torchscript", "dynamo")
+#: The two exporters: ``torch.export``'s (``torch.onnx.export(dynamo=True)`` with ``onnxscript``, the
+#: default) and TorchScript's (``dynamo=False``), which only the tile loop (``tile_chunk``) needs.
+EXPORTERS = ("dynamo", "torchscript")
 FP16_MIN_ELEMENTS = 64  # smaller float32 tensors stay float32 under fp16=True (scalars, shapes)
 MAX_SIDE = 16384  # larger frames would need int64 pixel indices everywhere; split them instead
 
@@ -211,7 +212,7 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
                     max_boxes: int | None = None, fp16: bool = False, opset: int | None = None,
                     upsample: str = "bilinear", check: bool = True, dynamic_tiles: bool = True,
                     cc_loop: bool | None = None, tile_chunk: int | None = None,
-                    exporter: str = "torchscript") -> ExportReport:
+                    exporter: str | None = None) -> ExportReport:
     """Export ``pipeline`` as one ONNX graph for ``height x width`` images.
 
     Args:
@@ -242,7 +243,12 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
             native-scale graph, unrolled in static graphs and in the paper's layout.
         tile_chunk: with dynamic tiles, run the picked tiles this many at a time in an ONNX ``Loop``
             (:mod:`~crackess.export.chunk_loop`), so that the graph's memory follows the chunk, not
-            the number of tiles; 0 runs them as one batch. Default: :data:`TILE_CHUNK`.
+            the number of tiles (:data:`TILE_CHUNK` is a good value for ONNX Runtime on a CPU);
+            0 or None (the default) runs them as one batch. The tile loop is the one part that
+            needs the TorchScript exporter, so a ``tile_chunk`` picks it.
+        exporter: ``"dynamo"`` (``torch.export``; the default) or ``"torchscript"``
+            (``torch.onnx.export(dynamo=False)``, deprecated from torch 2.16); default
+            ``"torchscript"`` with a ``tile_chunk`` and ``"dynamo"`` without.
 
     The file is written next to its final name and renamed into place, so a
     crash never leaves a half-written graph at ``path``.
@@ -285,8 +291,10 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
         cc_loop = dynamic
     if tile_chunk and not dynamic:
         raise InputError("tile_chunk needs a graph with dynamic tiles (native-scale tiles, dynamic_tiles=True)")
+    if exporter is None:
+        exporter = "torchscript" if tile_chunk else "dynamo"
     if exporter not in EXPORTERS:
-        raise InputError(f"exporter must be one of {EXPORTERS}, got {exporter!r}")
+        raise InputError(f"exporter must be one of {EXPORTERS} or None, got {exporter!r}")
     if opset is None:
         opset = 18 if exporter == "dynamo" else 16
     if isinstance(opset, bool) or not isinstance(opset, int) or not 13 <= opset <= 21:
@@ -297,7 +305,7 @@ def export_pipeline(pipeline, path: str | os.PathLike, height: int, width: int, 
     if exporter == "dynamo" and tile_chunk:
         raise InputError("tile_chunk needs the TorchScript exporter (its chunk markers are TorchScript symbolics); "
                          "the dynamo exporter runs the tiles that hold a box as one batch")
-    chunk = (TILE_CHUNK if tile_chunk is None else tile_chunk) if (dynamic and exporter == "torchscript") else 0
+    chunk = (tile_chunk or 0) if dynamic else 0
     graph = PipelineGraph(pipe, height, width, core=core).eval()
     example = torch.full((1, 3, height, width), 114.0)
     tmp = temp_path(path)

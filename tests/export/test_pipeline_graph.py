@@ -68,7 +68,8 @@ def exported(tmp_path_factory, images):
                         det_imgsz=base.core.det_imgsz, max_downscale=None, det_tile=0)
         eager = [pipe(img) for img in images]
         path = tmp_path_factory.mktemp("graph") / "pipe.onnx"
-        report = export_pipeline(pipe, path, H, W)
+        # TorchScript: a tenth of the export time; tests/export/test_tiled_graph.py checks torch.export's
+        report = export_pipeline(pipe, path, H, W, exporter="torchscript")
         yield path, report, eager, pipe
 
 

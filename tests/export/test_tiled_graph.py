@@ -48,7 +48,8 @@ def tiled(tmp_path_factory, data_dir):
         folder = tmp_path_factory.mktemp("tiled")
         # three tiles a turn: the 2 x 2 grid's four tiles take two turns, the second filled with copies
         report = export_pipeline(pipe, folder / "tiled.onnx", H, W, tile_chunk=3)
-        static = export_pipeline(pipe, folder / "static.onnx", H, W, dynamic_tiles=False)
+        # TorchScript here: its exports take a tenth of the time (the dynamo graph is tested below)
+        static = export_pipeline(pipe, folder / "static.onnx", H, W, dynamic_tiles=False, exporter="torchscript")
         yield pipe, img, report.path, report, static
 
 
@@ -58,21 +59,17 @@ def other_chunks(tiled, tmp_path_factory):
     pipe = tiled[0]
     folder = tmp_path_factory.mktemp("chunks")
     with single_thread():
-        return {0: export_pipeline(pipe, folder / "c0.onnx", H, W, tile_chunk=0)}
+        return {0: export_pipeline(pipe, folder / "c0.onnx", H, W, tile_chunk=0, exporter="torchscript")}
 
 
 @pytest.fixture(scope="module")
-def dynamo_graphs(tiled, tmp_path_factory):
-    """The pipeline at 0 points through ``torch.export`` (``exporter="dynamo"``) and through the
-    TorchScript exporter. CMRM's sub-graph through ``torch.export`` is tests/refine's: the
-    exporter takes about a minute more for the 4-point chain, which ``crackess bench speed``
-    (its ``graph_exporters`` row) exports and compares whole."""
-    pytest.importorskip("onnxscript", reason="the dynamo exporter's dependency (the 'dynamo' extra)")
+def dynamo_graph(tiled, tmp_path_factory):
+    """The pipeline at 0 points through ``torch.export`` (the default exporter). CMRM's sub-graph
+    through ``torch.export`` is tests/refine's: the exporter takes about a minute more for the
+    4-point chain, which ``crackess bench speed`` (its ``graph_exporters`` row) exports whole."""
     pipe = tiled[0].with_config(points=0)
-    folder = tmp_path_factory.mktemp("dynamo")
     with single_thread():
-        return pipe, {e: export_pipeline(pipe, folder / f"{e}.onnx", H, W, exporter=e)
-                      for e in ("dynamo", "torchscript")}
+        return pipe, export_pipeline(pipe, tmp_path_factory.mktemp("dynamo") / "dynamo.onnx", H, W)
 
 
 def _frames(img):
@@ -244,18 +241,18 @@ def test_fp16_weights_reach_the_tile_loop_body(tiled, tmp_path):
     assert b.sum() > 0 and (a & b).sum() / (a | b).sum() >= 0.9
 
 
-def test_the_dynamo_graph_matches_eager_and_keeps_the_checks_and_the_size(tiled, dynamo_graphs):
-    """``torch.export``'s graph: the eager pipeline's mask, boxes and mask scores on the real image
-    and on a blank frame; ``onnx.checker`` passed at export and the TensorRT op check passes; its
-    per-node notes (Python stack traces with this machine's paths) are dropped; and its file is
-    within 1.1x of the TorchScript graph of the same pipeline."""
+def test_the_dynamo_graph_matches_eager_and_keeps_the_checks_and_the_size(tiled, dynamo_graph):
+    """``torch.export``'s graph, the default: the eager pipeline's mask, boxes and mask scores on
+    the real image and on a blank frame; ``onnx.checker`` passed at export and the TensorRT op
+    check passes; its per-node notes (Python stack traces with this machine's paths) are dropped;
+    and its file is within 1.1x of the fp32 weights it holds (the TorchScript graph of the same
+    pipeline is their size)."""
     import onnx
 
     from crackess.export.trt_ops import check_trt_compatible
 
     img = tiled[1]
-    pipe, reps = dynamo_graphs
-    dyn = reps["dynamo"]
+    pipe, dyn = dynamo_graph
     assert dyn.exporter == "dynamo" and dyn.opset >= 18 and dyn.tile_chunk == 0 and dyn.dynamic_tiles
     assert check_trt_compatible(dyn.path) == []
     ort = OrtPipeline(dyn.path)
@@ -270,4 +267,6 @@ def test_the_dynamo_graph_matches_eager_and_keeps_the_checks_and_the_size(tiled,
     assert n == 0 and len(boxes) == 0
     notes = [p.key for g in _graphs(onnx.load(dyn.path).graph) for n in g.node for p in n.metadata_props]
     assert notes == []
-    assert dyn.bytes <= 1.1 * reps["torchscript"].bytes, (dyn.bytes, reps["torchscript"].bytes)
+    mods = [pipe.segmenter, pipe.detector, pipe.hr_head, pipe.mask_score]
+    weights = sum(4 * t.numel() for m in mods for t in [*m.parameters(), *m.buffers()] if t.is_floating_point())
+    assert dyn.bytes <= 1.1 * weights, (dyn.bytes, weights)

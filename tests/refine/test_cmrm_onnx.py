@@ -128,7 +128,6 @@ def test_the_cmrm_graph_through_torch_export_matches_pytorch(tmp_path, mask_pair
     """The dynamo exporter: the same CMRM sub-graph with its two data-dependent loops written as
     torch ``while_loop`` operators (no TorchScript), ONNX ``Loop`` nodes in the file, the same
     points as eager code, and TensorRT's op list."""
-    pytest.importorskip("onnxscript", reason="the dynamo exporter's dependency (the 'dynamo' extra)")
     import cv2
 
     pairs = mask_pairs[:3]

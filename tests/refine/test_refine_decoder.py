@@ -109,7 +109,7 @@ def test_the_exported_graph_runs_the_refine_decoder(data_dir, tmp_path, one_thre
     eager, plain = pipe(img), shipped(img)
     assert (eager.point_labels >= 0).any() and not np.array_equal(eager.mask, plain.mask)
     h, w = img.shape[:2]
-    export_pipeline(pipe, tmp_path / "g.onnx", h, w)
+    export_pipeline(pipe, tmp_path / "g.onnx", h, w, exporter="torchscript")
     got = OrtPipeline(tmp_path / "g.onnx")(img)
     union = (got.mask | eager.mask).sum()
     assert union > 0 and (got.mask & eager.mask).sum() / union >= 0.99
