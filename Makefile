@@ -34,7 +34,8 @@ $(LATEST_STAMP): pyproject.toml
 install: $(STAMP)
 
 # two pytest workers (pytest-xdist), each test file on one of them so that a file's exported graphs and
-# pipelines are built once: the suite runs in about 5.5 min on a 2-core machine, 7.5 min in one process
+# pipelines are built once, one torch thread each (tests/conftest.py): about 4.5 min on a 2-core machine,
+# 7.5 min in one process; `make test-fast` 1.5 min
 PYTEST_PAR := -n 2 --dist loadfile
 
 test: $(STAMP)

@@ -20,6 +20,12 @@ import torch
 
 from .threads import single_thread
 
+# Under pytest-xdist (`make test`), each worker gets its share of the cores: two workers each using
+# every core's thread would oversubscribe the CPU (the quick tests then ran 1.6x slower than in one
+# process). Tests that time or compare thread counts set their own.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))))
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("CRACKESS_SHARED", REPO.parent / "shared"))
 FIXTURES = SHARED / "fixtures"
