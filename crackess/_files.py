@@ -89,12 +89,23 @@ def file_sha256(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    p = _as_path(path)
+def _open_temp(p: Path) -> tuple[int, str]:
+    """A new temporary file beside ``p`` (``.<name>.<8 random>.tmp``, the rule :func:`temp_target`
+    reads back), open, with the permissions a plain ``open()`` would give (mkstemp makes 0600)."""
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=_TEMP_SUFFIX, dir=p.parent)
     try:
-        # mkstemp creates 0600; give the file the permissions a plain open() would.
         os.chmod(tmp, 0o666 & ~_umask())
+    except BaseException:
+        os.close(fd)
+        os.unlink(tmp)
+        raise
+    return fd, tmp
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    p = _as_path(path)
+    fd, tmp = _open_temp(p)
+    try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -135,10 +146,8 @@ def temp_path(path: str | os.PathLike) -> Path:
     """A new, empty temporary file beside ``path``, named by the same rule as
     :func:`atomic_write_bytes`' (so :func:`remove_stale_temps` finds it after a crash), for
     writers that need a path rather than bytes; move it over ``path`` with ``os.replace``."""
-    p = _as_path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=_TEMP_SUFFIX, dir=p.parent)
+    fd, tmp = _open_temp(_as_path(path))
     os.close(fd)
-    os.chmod(tmp, 0o666 & ~_umask())        # what a plain open() would give, as atomic_write_bytes does
     return Path(tmp)
 
 

@@ -142,6 +142,12 @@ class StealMeter:
         return (t1[0] - self._t0[0]) / (t1[1] - self._t0[1])
 
 
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two boolean masks of one frame; 1.0 when both are empty (they agree)."""
+    union = int((a | b).sum())
+    return 1.0 if union == 0 else float((a & b).sum() / union)
+
+
 def fmt_ms(t: dict) -> str:
     """``median ± IQR/2`` in milliseconds, as the tables print it."""
     return f"{t['median_s'] * 1e3:9.2f} ± {t['iqr_s'] * 500:7.2f}"

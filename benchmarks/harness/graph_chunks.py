@@ -1,7 +1,7 @@
 """Two exported graphs of one pipeline timed against each other, same frame: the ``graph_chunks``
-rows of ``crackess bench speed`` (its picked tiles in one batch, ``tile_chunk=0``, against a few a
-turn in a Loop, ``export_pipeline``'s default) and the ``graph_exporters`` rows (the TorchScript
-exporter's graph, the default, against ``torch.export``'s).
+rows of ``crackess bench speed`` (TorchScript exporter, its picked tiles in one batch,
+``tile_chunk=0``, against 16 a turn in a Loop) and the ``graph_exporters`` row (that chunked
+TorchScript graph against ``torch.export``'s, the default, whose tiles run in one batch).
 
 Each graph runs in an :class:`~.ort_session.OrtWorker` of its own; the two take turns, one call each
 a round, the order flipping every round, so a slow spell of the host hits both. Each worker's peak
@@ -21,14 +21,14 @@ from crackess.export import export_pipeline
 from crackess.export.pipeline_graph import TILE_CHUNK
 
 from . import ort_session
-from .common import Timing
+from .common import Timing, mask_iou
 from .system import make_pipeline
 
 
 def _pair(pipe, frame: np.ndarray, sides: dict[str, dict], repeats: int, warmup: int, threads: int) -> dict:
     """Export ``pipe`` once per side (``export_pipeline`` keywords) and time the two graphs in turns."""
     h, w = frame.shape[:2]
-    (a, kw_a), (b, kw_b) = sides.items()
+    a, b = sides
     folder = tempfile.mkdtemp(prefix="crackess-pair-")
     try:
         reps, export_s = {}, {}
@@ -53,9 +53,8 @@ def _pair(pipe, frame: np.ndarray, sides: dict[str, dict], repeats: int, warmup:
         out[k] = {**Timing(samples[k], warmup).to_dict(), "first_calls_s": first[k], "peak_mib": peaks[k],
                   "graph_mb": rep.bytes / 1e6, "graph_nodes": rep.nodes, "export_s": export_s[k],
                   "tile_chunk": rep.tile_chunk}
-    u = (masks[a] | masks[b]).sum()
     out["masks_equal"] = bool(np.array_equal(masks[a], masks[b]))
-    out["mask_iou"] = 1.0 if u == 0 else float((masks[a] & masks[b]).sum() / u)
+    out["mask_iou"] = mask_iou(masks[a], masks[b])
     return out
 
 
@@ -76,9 +75,10 @@ def run(models, frame: np.ndarray, points: int, repeats: int, warmup: int, threa
 
 
 def exporters(models, frame: np.ndarray, points: int, repeats: int, warmup: int, threads: int) -> dict:
-    """The default graph (TorchScript exporter, tiles a few a turn) against the ``torch.export``
-    graph (``exporter="dynamo"``, whose tiles run in one batch: the chunk markers are TorchScript
-    symbolics), same pipeline and frame: time, file, nodes, export time, and the masks' IoU."""
+    """The TorchScript exporter's graph with its tile loop (16 a turn; the default until the switch)
+    against the ``torch.export`` graph (the default, whose tiles run in one batch: the chunk markers
+    are TorchScript symbolics), same pipeline and frame: time, file, nodes, export time, and the
+    masks' IoU."""
     pipe = make_pipeline(models, points, initial_mask=False)
     out = _pair(pipe, frame, {"torchscript": {"exporter": "torchscript", "tile_chunk": TILE_CHUNK},
                               "dynamo": {"exporter": "dynamo"}}, repeats, warmup, threads)

@@ -83,7 +83,7 @@ from crackess.pipeline.precision import bf16_support
 from .cmrm import run as cmrm_run
 from . import allocator, graph_chunks, graph_parts, memory, ort_session
 from .render import Table, text
-from .common import (StealMeter, Timing, check_json_path, describe_machine, set_threads, synchronize,
+from .common import (StealMeter, Timing, check_json_path, describe_machine, mask_iou, set_threads, synchronize,
                      time_alternating, time_call)
 from .peers import unet_vgg16_runner
 from .system import (active_tiles, bar_chart_png, build_models, finish, make_pipeline, stitched_frame,
@@ -170,8 +170,7 @@ def _ort_ratio(models, frame, repeats, warmup, dev, threads, keep_graph: str | N
     a = eager_pipe(frame)
     eager = Timing(samples["eager"], warmup).to_dict()
     ort = {**Timing(samples["ort"], warmup).to_dict(), "first_calls_s": first, "peak_mib": peak}
-    u = (a.mask | b_mask).sum()
-    iou = 1.0 if u == 0 else float((a.mask & b_mask).sum() / u)
+    iou = mask_iou(a.mask, b_mask)
     probed = probe(path) if probe is not None else None
     if not keep_graph:
         os.unlink(path)

@@ -49,8 +49,7 @@ import torch
 from onnx import helper, numpy_helper
 from torch import nn
 
-from .._files import temp_path
-from .._files import ensure_writable_dir
+from .._files import ensure_writable_dir, temp_path
 from ..errors import ExportError, InputError
 from ..pipeline.chain import Pipeline
 from ..pipeline.config import check_graph_limits
