@@ -245,6 +245,14 @@ def test_export_argument_errors(exported, tmp_path):
     # this pipeline has no tiles (the paper's layout): nothing to run in turns, so asking is an error
     with pytest.raises(InputError, match="tile_chunk needs a graph with dynamic tiles"):
         export_pipeline(pipe, tmp_path / "a.onnx", H, W, tile_chunk=2)
+    with pytest.raises(InputError, match="exporter must be one of"):
+        export_pipeline(pipe, tmp_path / "a.onnx", H, W, exporter="onnx")
+    for bad in (12, 22, True, 17.0):
+        with pytest.raises(InputError, match="opset must be an int in"):
+            export_pipeline(pipe, tmp_path / "a.onnx", H, W, opset=bad, exporter="torchscript")
+    # the default exporter (torch.export) writes opset 18 or later; TorchScript's goes lower
+    with pytest.raises(InputError, match="the dynamo exporter writes opset 18 or later"):
+        export_pipeline(pipe, tmp_path / "a.onnx", H, W, opset=17)
     assert not list(tmp_path.iterdir())
 
 

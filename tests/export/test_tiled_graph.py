@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from crackess.data.io import read_image
+from crackess.errors import InputError
 from crackess.export import export_pipeline
 from crackess.export.ort import OrtPipeline
 from crackess.pipeline import Pipeline
@@ -270,3 +271,18 @@ def test_the_dynamo_graph_matches_eager_and_keeps_the_checks_and_the_size(tiled,
     mods = [pipe.segmenter, pipe.detector, pipe.hr_head, pipe.mask_score]
     weights = sum(4 * t.numel() for m in mods for t in [*m.parameters(), *m.buffers()] if t.is_floating_point())
     assert dyn.bytes <= 1.1 * weights, (dyn.bytes, weights)
+
+
+def test_the_tile_loop_asks_for_the_torchscript_exporter(tiled, tmp_path, capsys):
+    """A ``tile_chunk`` picks the TorchScript exporter; asking for it with ``torch.export`` is
+    refused before any work, naming why (the CLI says the same in one line)."""
+    from crackess.cli.main import main
+
+    pipe = tiled[0]
+    with pytest.raises(InputError, match="tile_chunk needs the TorchScript exporter"):
+        export_pipeline(pipe, tmp_path / "g.onnx", H, W, tile_chunk=2, exporter="dynamo")
+    assert tiled[3].exporter == "torchscript" and tiled[3].tile_chunk == 3     # the fixture's tile_chunk=3
+    assert main(["export", "onnx", "--out", str(tmp_path / "c.onnx"), "--height", "64", "--width", "64",
+                 "--tile-chunk", "4", "--exporter", "dynamo"]) == 1
+    assert "tile_chunk needs the TorchScript exporter" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
